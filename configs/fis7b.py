@@ -1,0 +1,53 @@
+"""FiS-VLA at the paper's sizes: LLaMA-2-7B, SigLIP-So400m/14 + DINOv2-L/14-reg4 at 224 px.
+
+System 1 = the last 2 LLM blocks, slow:fast = 1:4, 1024 points, 4 DDIM steps. Starts from
+`configs/tiny.py` and changes sizes only, so both configs have the same fields.
+"""
+
+import importlib.util
+import os
+
+import ml_collections
+
+
+def _tiny():
+  path = os.path.join(os.path.dirname(__file__), "tiny.py")
+  spec = importlib.util.spec_from_file_location("fisjax_config_tiny", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def get_config():
+  config = _tiny()
+  model = config.model
+  model.image_size = 224
+  model.dtype = "bfloat16"
+  model.s1_blocks = 2
+  model.slow_fast_ratio = 4
+  model.vision.patch_size = 14
+  # SigLIP So400m/14 (timm vit_so400m_patch14_siglip_224): 1152 wide, 27 blocks, MLP 4304.
+  model.vision.siglip = ml_collections.ConfigDict(dict(width=1152, depth=27, heads=16,
+                                                       mlp_dim=4304))
+  # DINOv2 ViT-L/14 with 4 registers (timm vit_large_patch14_reg4_dinov2).
+  model.vision.dino = ml_collections.ConfigDict(dict(width=1024, depth=24, heads=16, mlp_dim=4096,
+                                                     num_registers=4, layer_scale_init=1e-5))
+  model.pointcloud.num_points = 1024
+  model.pointcloud.num_groups = (256, 128, 64)
+  model.pointcloud.group_size = (32, 32, 32)
+  # LLaMA-2-7B.
+  model.llm.vocab_size = 32000
+  model.llm.width = 4096
+  model.llm.depth = 32
+  model.llm.heads = 32
+  model.llm.kv_heads = 32
+  model.llm.mlp_dim = 11008
+  model.llm.max_seq_len = 2048
+  model.text.tokenizer = "sentencepiece"
+  model.text.prompt = "In: What action should the robot take to {instruction}?\nOut:"
+  model.text.max_len = 128
+  config.sim.image_size = 224
+  config.sim.num_points = 1024
+  config.data.batch_size = 256
+  config.train.learning_rate = 2e-5
+  return config

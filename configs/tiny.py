@@ -1,0 +1,127 @@
+"""Tiny FiS-VLA that trains on 2 CPU cores in minutes on the built-in MJX suite.
+
+    python train.py --config configs/tiny.py --workdir runs/tiny
+    python eval.py  --config configs/tiny.py --workdir runs/tiny
+
+Every field is documented where it is defined; `configs/fis7b.py` starts from this file and
+changes only sizes. Units: metres, radians, pixels; images are uint8 RGB.
+"""
+
+import ml_collections
+
+
+def get_config():
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+
+  # ----------------------------------------------------------------------------------------------
+  # The model (fisjax/models). Paper section 3.2.
+  model = config.model = ml_collections.ConfigDict()
+  model.cameras = ("front",)  # views, in the order they are stacked on axis 1 of obs["images"]
+  model.image_size = 64  # square images, pixels (the paper: 224)
+  model.state_dim = 7  # ee xyz (m), ee roll/pitch/yaw (rad, relative to top-down), gripper (0..1)
+  model.action_dim = 7  # dx, dy, dz (m), droll, dpitch, dyaw (rad), gripper (1 open, 0 closed)
+  model.action_chunk = 1  # H: actions predicted per System 1 call
+  model.s1_blocks = 2  # k: System 1 = the last k LLM blocks (shared with System 2)
+  model.slow_fast_ratio = 4  # n: System 2 runs once per n System 1 steps
+  # Which observation each system sees (the paper's default; its variants 1-3 change these).
+  model.system1_inputs = ("image", "point_cloud", "state")
+  model.system2_inputs = ("image", "language")
+  # "fis" (the paper), "autoregressive" (OpenVLA-like: actions decoded from System 2 tokens), or
+  # "separate_head" (CogACT-like: a diffusion head on System 2's final hidden state).
+  model.variant = "fis"
+  model.dtype = "float32"  # compute dtype ("bfloat16" for mixed precision); params stay float32
+
+  model.vision = ml_collections.ConfigDict()
+  model.vision.patch_size = 8
+  model.vision.siglip = ml_collections.ConfigDict(dict(width=96, depth=3, heads=4, mlp_dim=384))
+  model.vision.dino = ml_collections.ConfigDict(
+      dict(width=96, depth=3, heads=4, mlp_dim=384, num_registers=4, layer_scale_init=1.0))
+  model.vision.feature_layer = -2  # patch features from the second-to-last block (official code)
+
+  model.pointcloud = ml_collections.ConfigDict()
+  model.pointcloud.num_points = 256  # points per cloud fed to the tokenizer
+  model.pointcloud.num_groups = (64, 32, 16)  # FPS centres per tokenizer stage
+  model.pointcloud.group_size = (16, 16, 16)  # kNN neighbours per centre, per stage
+  model.pointcloud.random_centres = False  # True: random centres as the official code does
+
+  model.llm = ml_collections.ConfigDict()
+  model.llm.vocab_size = 515  # byte tokenizer (3 specials + 256 bytes) + 256 action bins
+  model.llm.width = 192
+  model.llm.depth = 4
+  model.llm.heads = 4
+  model.llm.kv_heads = 4
+  model.llm.mlp_dim = 512
+  model.llm.rope_theta = 10000.0
+  model.llm.norm_eps = 1e-5
+  model.llm.max_seq_len = 512
+
+  model.text = ml_collections.ConfigDict()
+  model.text.tokenizer = "byte"  # "byte" or "sentencepiece"
+  model.text.sentencepiece_model = ""  # path to a LLaMA tokenizer.model when "sentencepiece"
+  model.text.prompt = "{instruction}\n"  # fis7b uses OpenVLA's "In: What action should ...?"
+  model.text.max_len = 96  # prompt + plan + action tokens + eos, padded
+
+  model.action_tokens = ml_collections.ConfigDict(dict(n_bins=256, low=-1.0, high=1.0))
+
+  model.diffusion = ml_collections.ConfigDict()
+  model.diffusion.num_timesteps = 100  # T
+  model.diffusion.schedule = "squaredcos_cap_v2"  # or "linear"
+  model.diffusion.repeated_diffusion_steps = 4  # fresh noise/timesteps per batch (official: 4)
+  model.diffusion.sampler = "ddim"  # or "ddpm"
+  model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
+  model.diffusion.ddim_eta = 0.0
+
+  model.loss = ml_collections.ConfigDict()
+  model.loss.use_slow = True  # L = L_fast + slow_weight * L_slow; False drops L_slow
+  model.loss.slow_weight = 1.0
+  model.loss.plan_tokens = True  # L_slow also on the language sub-task plan, where data has it
+
+  # ----------------------------------------------------------------------------------------------
+  # Data (fisjax/data). Paper section 3.4; DESIGN.md section 3.
+  data = config.data = ml_collections.ConfigDict()
+  data.datasets = (
+      ml_collections.ConfigDict(dict(
+          name="fisjax_sim",  # the built-in MJX suite's demonstrations
+          data_dir="data",  # tfds data directory holding <name>/<version>/
+          weight=1.0,
+          mapping="fisjax_sim",  # feature-name mapping (fisjax/data/mappings.py)
+      )),
+  )
+  data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
+  data.episodes_per_task = 100
+  data.batch_size = 32
+  data.shuffle_seed = 0
+  data.augment = False
+
+  # ----------------------------------------------------------------------------------------------
+  # Training (fisjax/training).
+  train = config.train = ml_collections.ConfigDict()
+  train.steps = 2000
+  train.learning_rate = 3e-4
+  train.warmup_steps = 100
+  train.weight_decay = 0.0
+  train.grad_clip = 1.0
+  train.grad_accum_steps = 1
+  train.ema_decay = 0.0  # 0 disables the EMA of params
+  train.log_every = 20
+  train.checkpoint_every = 500
+  train.keep_checkpoints = 3
+  train.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))  # -1: all remaining devices
+
+  # ----------------------------------------------------------------------------------------------
+  # Simulation suite (fisjax/sim) and evaluation (fisjax/eval).
+  sim = config.sim = ml_collections.ConfigDict()
+  sim.tasks = "all"
+  sim.mode = "keyframe"  # "keyframe" (the paper's RLBench protocol) or "dense"
+  sim.image_size = 64
+  sim.num_points = 256
+  sim.domain = ml_collections.ConfigDict(dict(colours=False, lighting=False, distractors=0))
+
+  evaluation = config.eval = ml_collections.ConfigDict()
+  evaluation.episodes = 20
+  evaluation.seeds = 3
+  evaluation.tasks = "all"
+  evaluation.gifs_per_task = 2
+  evaluation.temporal_ensemble = False
+  return config

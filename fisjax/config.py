@@ -1,0 +1,87 @@
+"""Loading ml_collections configs from Python files.
+
+A config file is a Python file with a ``get_config()`` that returns an
+``ml_collections.ConfigDict`` (see ``configs/tiny.py``). ``train.py`` and ``eval.py`` load the same
+files through ``ml_collections.config_flags``, so ``--config.model.s1_blocks=4`` works there;
+:func:`load_config` is the same thing for scripts and tests.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from typing import Any, Mapping
+
+import ml_collections
+
+
+def _flatten(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+  flat = {}
+  for key, value in overrides.items():
+    name = f"{prefix}{key}"
+    if isinstance(value, Mapping) and not isinstance(value, ml_collections.ConfigDict):
+      flat.update(_flatten(value, name + "."))
+    else:
+      flat[name] = value
+  return flat
+
+
+def apply_overrides(config: ml_collections.ConfigDict,
+                    overrides: Mapping[str, Any] | None) -> ml_collections.ConfigDict:
+  """Sets ``overrides`` on ``config`` in place and returns it.
+
+  Args:
+    config: the config to change.
+    overrides: ``{"model.s1_blocks": 4}`` or nested ``{"model": {"s1_blocks": 4}}``. Every key
+      must already exist in the config: a typo is an error that names the key and lists the
+      valid keys at that level, never a silently ignored setting.
+  """
+  for dotted, value in _flatten(overrides or {}).items():
+    node = config
+    parts = dotted.split(".")
+    for i, part in enumerate(parts):
+      keys = list(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+      if part not in keys:
+        where = ".".join(parts[:i]) or "<root>"
+        raise KeyError(f"config override {dotted!r}: {where!r} has no key {part!r}; "
+                       f"valid keys there: {sorted(keys)}")
+      if i == len(parts) - 1:
+        old = node[part]
+        if isinstance(old, tuple) and isinstance(value, list):
+          value = tuple(value)
+        node[part] = value
+      else:
+        node = node[part]
+  return config
+
+
+def load_config(path: str | os.PathLike,
+                overrides: Mapping[str, Any] | None = None) -> ml_collections.ConfigDict:
+  """Loads ``get_config()`` from the Python file at ``path`` and applies ``overrides``.
+
+  Args:
+    path: a config file such as ``configs/tiny.py``. A bare name such as ``"tiny"`` is looked up
+      in the ``configs/`` folder beside the package.
+    overrides: see :func:`apply_overrides`.
+
+  Returns:
+    The config, unlocked for further edits.
+  """
+  path = os.fspath(path)
+  if not os.path.exists(path) and os.sep not in path and not path.endswith(".py"):
+    candidate = os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs", path + ".py")
+    if os.path.exists(candidate):
+      path = candidate
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"config file {path!r} does not exist")
+  spec = importlib.util.spec_from_file_location(
+      f"fisjax_config_{os.path.splitext(os.path.basename(path))[0]}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  if not hasattr(module, "get_config"):
+    raise AttributeError(f"config file {path!r} defines no get_config()")
+  config = module.get_config()
+  if not isinstance(config, ml_collections.ConfigDict):
+    raise TypeError(f"get_config() in {path!r} returned {type(config).__name__}, "
+                    "expected ml_collections.ConfigDict")
+  return apply_overrides(config, overrides)

@@ -1,0 +1,20 @@
+"""Small helpers used across fisjax."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+
+def count_params(params) -> int:
+  """Total number of scalars in a params pytree (works on arrays and ``jax.ShapeDtypeStruct``)."""
+  return int(sum(np.prod(x.shape, dtype=np.int64) for x in jax.tree_util.tree_leaves(params)))
+
+
+def param_breakdown(params, depth: int = 1) -> dict[str, int]:
+  """Parameter counts grouped by the first ``depth`` levels of the pytree path."""
+  out: dict[str, int] = {}
+  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+    key = "/".join(str(getattr(p, "key", getattr(p, "idx", p))) for p in path[:depth])
+    out[key] = out.get(key, 0) + int(np.prod(leaf.shape, dtype=np.int64))
+  return out

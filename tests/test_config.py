@@ -1,0 +1,53 @@
+"""Config loading, overrides and the XLA flag fisjax sets before JAX starts."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+import fisjax
+from fisjax import _xla_flags
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.parametrize("name", ["tiny", "fis7b"])
+def test_configs_load(name):
+  config = fisjax.load_config(os.path.join(ROOT, "configs", f"{name}.py"))
+  assert config.model.s1_blocks < config.model.llm.depth
+  assert config.model.image_size % config.model.vision.patch_size == 0
+
+
+def test_bare_name_and_overrides():
+  config = fisjax.load_config("tiny", {"model.s1_blocks": 3, "train": {"steps": 7}})
+  assert config.model.s1_blocks == 3 and config.train.steps == 7
+
+
+def test_unknown_override_names_the_key():
+  with pytest.raises(KeyError, match=r"s1_blokcs.*valid keys"):
+    fisjax.load_config("tiny", {"model.s1_blokcs": 3})
+
+
+def test_missing_config_file():
+  with pytest.raises(FileNotFoundError, match="nope.py"):
+    fisjax.load_config("configs/nope.py")
+
+
+def test_xla_flag_appended_without_clobbering_user_flags():
+  env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+  _xla_flags.apply(env)
+  assert env["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=8",
+                                      "--xla_cpu_use_fusion_emitters=false"]
+  env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+  _xla_flags.apply(env)  # the user's own choice wins
+  assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+
+
+def test_import_sets_flag_in_a_fresh_process():
+  code = ("import os, fisjax, jax; jax.numpy.zeros(1).block_until_ready(); "
+          "print(os.environ['XLA_FLAGS'])")
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
+                       text=True, check=True).stdout
+  assert "--xla_cpu_use_fusion_emitters=false" in out.split()
