@@ -12,7 +12,8 @@ index (1 before index 0).
 
 - forward:  ``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps``
 - x0 from eps: ``x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t)``
-- DDPM step: ``x_{t-1} ~ N(c1 x0 + c2 x_t, var)`` with ``c1 = beta_t sqrt(abar_prev) / (1 - abar_t)``,
+- DDPM step: ``x_{t-1} ~ N(c1 x0 + c2 x_t, var)`` with
+  ``c1 = beta_t sqrt(abar_prev) / (1 - abar_t)``,
   ``c2 = (1 - abar_prev) sqrt(1 - beta_t) / (1 - abar_t)``,
   ``var = beta_t (1 - abar_prev) / (1 - abar_t)``; no noise at ``t = 0``.
 - DDIM step (eq. 12 of Song et al.): ``x_{t-1} = sqrt(abar_prev) x0 + sqrt(1 - abar_prev - s^2) eps
@@ -81,8 +82,8 @@ def make_schedule(name: str, num_timesteps: int = 100) -> Schedule:
   Args:
     name: ``"linear"`` (Ho et al.'s, scaled for ``T`` steps: betas evenly spaced from
       ``1e-4 * 1000 / T`` to ``0.02 * 1000 / T``) or ``"squaredcos_cap_v2"`` (Nichol & Dhariwal's
-      cosine: ``abar(s) = cos((s + 0.008) / 1.008 * pi / 2)^2``, ``beta_i = min(1 - abar((i + 1) / T)
-      / abar(i / T), 0.999)``).
+      cosine: ``abar(s) = cos((s + 0.008) / 1.008 * pi / 2)^2``,
+      ``beta_i = min(1 - abar((i + 1) / T) / abar(i / T), 0.999)``).
     num_timesteps: T.
 
   Returns:
@@ -223,7 +224,7 @@ def posterior_mean_variance(schedule: Schedule, x0: jax.Array, x_t: jax.Array, t
 
 def ddpm_step(schedule: Schedule, rng: jax.Array, x_t: jax.Array, eps: jax.Array, t,
               clip_x0=None) -> jax.Array:
-  """One ancestral DDPM step from index ``t`` to ``t - 1`` (IDDPM ``p_sample``, fixed-small variance).
+  """One ancestral DDPM step from index ``t`` to ``t - 1`` (IDDPM ``p_sample``, fixed-small var).
 
   Args:
     schedule: the schedule being sampled (full or respaced).

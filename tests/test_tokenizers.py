@@ -107,8 +107,9 @@ def test_build_prompt_too_long():
 
 
 def test_make_text_tokenizer_errors():
+  missing = "/no/such/tokenizer.model"
   config = ml_collections.ConfigDict(dict(text=dict(tokenizer="sentencepiece",
-                                                    sentencepiece_model="/no/such/tokenizer.model")))
+                                                    sentencepiece_model=missing)))
   with pytest.raises(FileNotFoundError, match=r"sentencepiece_model.*/no/such/tokenizer.model"):
     tk.make_text_tokenizer(config)
   config.text.sentencepiece_model = ""
