@@ -1,0 +1,180 @@
+"""Action/state statistics and BOUNDS_Q99 normalisation (OpenVLA's convention).
+
+Per dimension, with ``lo = q01`` and ``hi = q99`` of the dataset:
+
+    normalize:   y = clip(2 (x - lo) / (hi - lo) - 1, -1, 1)      where mask
+                 y = x                                           where not mask (the gripper)
+    unnormalize: x = (y + 1) / 2 (hi - lo) + lo                  where mask, else y
+
+A normalised dimension that is constant in the data (``hi == lo``) maps to 0 and back to ``lo``
+(OpenVLA maps unused dimensions to 0 too); no division by zero, no NaN. ``unnormalize`` inverts
+``normalize`` exactly on ``[q01, q99]``; outside it the clip loses the excess, by design.
+
+Statistics are a plain nested dict of lists (JSON-able, saved into every checkpoint)::
+
+    {"action": {"mean", "std", "q01", "q99", "min", "max": [A] floats, "mask": [A] bools,
+                "count": steps},
+     "state":  {... the same with [S]}}
+
+They are computed once per dataset (with a progress bar) and cached as JSON beside the dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from typing import Any, Callable, Iterable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from etils import epath
+
+STATS_VERSION = 1
+STAT_NAMES = ("mean", "std", "q01", "q99", "min", "max")
+
+
+def _xp(x):
+  return jnp if isinstance(x, jax.Array) else np
+
+
+def compute_stats(values: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
+  """Statistics of ``values`` [N, D] over its first axis, with the normalisation ``mask`` [D].
+
+  Quantiles are NumPy's (linear interpolation), in float64.
+  """
+  values = np.asarray(values, np.float64)
+  if values.ndim != 2 or values.shape[0] == 0:
+    raise ValueError(f"statistics need values of shape [N > 0, D]; got {values.shape}")
+  mask = np.asarray(mask, bool)
+  if mask.shape != values.shape[1:]:
+    raise ValueError(f"mask of shape {mask.shape} for values with {values.shape[1]} dimensions")
+  q01, q99 = np.quantile(values, [0.01, 0.99], axis=0)
+  stats = {"mean": values.mean(0), "std": values.std(0), "q01": q01, "q99": q99,
+           "min": values.min(0), "max": values.max(0)}
+  out: dict[str, Any] = {k: [float(x) for x in v] for k, v in stats.items()}
+  out["mask"] = [bool(m) for m in mask]
+  out["count"] = int(values.shape[0])
+  return out
+
+
+def _bounds(stats: Mapping[str, Any], x):
+  xp = _xp(x)
+  lo = xp.asarray(stats["q01"], dtype=xp.float32)
+  hi = xp.asarray(stats["q99"], dtype=xp.float32)
+  mask = xp.asarray(stats["mask"], dtype=bool)
+  if x.shape[-1] != lo.shape[-1]:
+    raise ValueError(f"normalisation statistics have {lo.shape[-1]} dimensions; the values "
+                     f"have shape {tuple(x.shape)}")
+  constant = hi <= lo
+  span = xp.where(constant, 1.0, hi - lo)
+  return xp, lo, span, mask, constant
+
+
+def normalize(x, stats: Mapping[str, Any]):
+  """BOUNDS_Q99: [..., D] raw -> [..., D] in [-1, 1] on the masked dims. NumPy or jnp."""
+  xp = _xp(x)
+  x = xp.asarray(x, dtype=xp.float32)
+  xp, lo, span, mask, constant = _bounds(stats, x)
+  y = xp.clip(2.0 * (x - lo) / span - 1.0, -1.0, 1.0)
+  y = xp.where(constant, 0.0, y)
+  return xp.where(mask, y, x).astype(xp.float32)
+
+
+def unnormalize(y, stats: Mapping[str, Any]):
+  """Inverse of :func:`normalize` (on ``[q01, q99]``): [..., D] -> raw units. NumPy or jnp."""
+  xp = _xp(y)
+  y = xp.asarray(y, dtype=xp.float32)
+  xp, lo, span, mask, constant = _bounds(stats, y)
+  x = (y + 1.0) * 0.5 * span + lo
+  x = xp.where(constant, lo, x)
+  return xp.where(mask, x, y).astype(xp.float32)
+
+
+def stats_cache_path(version_dir: epath.PathLike, mapping_name: str) -> epath.Path:
+  """Where the statistics of a dataset, read through ``mapping_name``, are cached."""
+  return epath.Path(version_dir) / f"fisjax_norm_stats.{mapping_name}.json"
+
+
+def _fallback_cache_path(dataset: str, mapping_name: str, fingerprint: str) -> epath.Path:
+  # For read-only dataset folders (a shared bucket): a per-user cache keyed by the fingerprint.
+  root = os.environ.get("FISJAX_CACHE", os.path.expanduser("~/.cache/fisjax"))
+  key = hashlib.sha1(fingerprint.encode()).hexdigest()[:16]
+  return epath.Path(root) / "norm_stats" / f"{dataset.replace('/', '_')}.{mapping_name}.{key}.json"
+
+
+def _read(path: epath.Path) -> dict | None:
+  try:
+    return json.loads(path.read_text())
+  except (FileNotFoundError, json.JSONDecodeError, OSError):
+    return None
+
+
+def _write_atomic(path: epath.Path, payload: dict) -> None:
+  path.parent.mkdir(parents=True, exist_ok=True)
+  text = json.dumps(payload, indent=1)
+  if str(path).startswith("/"):
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+      f.write(text)
+    os.replace(tmp, path)  # readers never see a half-written file
+  else:
+    path.write_text(text)
+
+
+def load_or_compute_stats(
+    *,
+    dataset: str,
+    version_dir: epath.PathLike,
+    mapping_name: str,
+    fingerprint: str,
+    num_episodes: int,
+    read_action_state: Callable[[], Iterable[tuple[np.ndarray, np.ndarray]]],
+    action_mask: np.ndarray,
+    state_mask: np.ndarray,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+  """The dataset's statistics, from its JSON cache or computed once and cached.
+
+  Args:
+    dataset: the dataset's name (for messages).
+    version_dir: the tfds folder ``<data_dir>/<name>/<version>``; the cache goes there, or to
+      ``$FISJAX_CACHE`` (default ``~/.cache/fisjax``) when that folder is not writable.
+    mapping_name, fingerprint: identify how actions/states were read; a cache written under a
+      different fingerprint or episode count is stale and recomputed.
+    num_episodes: episodes in the dataset (all of them: every host must get the same stats).
+    read_action_state: yields ``(action [T, A], state [T, S])`` per episode, mapped but not
+      normalised; called only when the cache misses.
+    action_mask, state_mask: the normalisation masks stored with the stats.
+    log: where to say that stats are being computed.
+
+  Returns:
+    ``{"action": {...}, "state": {...}}`` as in the module docstring.
+  """
+  key = {"version": STATS_VERSION, "dataset": dataset, "mapping": mapping_name,
+         "fingerprint": fingerprint, "num_episodes": int(num_episodes)}
+  primary = stats_cache_path(version_dir, mapping_name)
+  fallback = _fallback_cache_path(dataset, mapping_name, fingerprint)
+  for path in (primary, fallback):
+    cached = _read(path)
+    if cached is not None and cached.get("key") == key:
+      return {"action": cached["action"], "state": cached["state"]}
+
+  from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
+  log(f"fisjax.data: computing normalisation statistics of dataset {dataset!r} "
+      f"({num_episodes} episodes), once; cached in {primary}")
+  actions, states = [], []
+  for action, state in tqdm(read_action_state(), total=num_episodes,
+                            desc=f"stats {dataset}", unit="episode"):
+    actions.append(np.asarray(action))
+    states.append(np.asarray(state))
+  stats = {"action": compute_stats(np.concatenate(actions), action_mask),
+           "state": compute_stats(np.concatenate(states), state_mask)}
+  payload = {"key": key, **stats}
+  try:
+    _write_atomic(primary, payload)
+  except OSError:
+    _write_atomic(fallback, payload)
+  return stats

@@ -1,0 +1,497 @@
+"""The training loader: a weighted mixture of RLDS datasets -> FiS training batches.
+
+    loader = make_train_loader(config, jax.process_index(), jax.process_count())
+    batch = next(loader)          # host-local NumPy, docs/design.md "Training batch"
+    loader.norm_stats             # {dataset name: {"action": {...}, "state": {...}}}: checkpoint it
+    position = loader.state()     # small JSON-able dict: checkpoint it
+    loader.restore(position)      # the next batches are exactly those an unbroken run would give
+
+How data flows:
+- Each host reads a disjoint shard of every dataset: episodes
+  ``[n p / P, n (p+1) / P)`` of the dataset's ``n`` for process ``p`` of ``P``.
+- A shard is read in blocks of at most ``config.data.cache_episodes`` episodes, decoded once
+  into memory (images resized to the model's size, actions and states normalised). A small
+  dataset (the sim suite) is one block that stays in memory for the whole run. A large one
+  streams: every epoch visits its blocks in a fresh random order, and the next block is decoded
+  by a background thread while the current one is used; memory holds about two blocks per
+  dataset. array_record reads a block by random access, tfrecord reads it as the sub-split
+  ``train[a:b]`` (from the right file on; no pass over earlier data).
+- Within a block, every step of every episode is one window start ``t``; an epoch of a block
+  takes them all in a random permutation. Windows (System 2 at ``t-j``, System 1 at ``t``,
+  the action chunk) are built by NumPy indexing (fisjax/data/windows.py).
+- Each sample of a batch picks its dataset at random with the config's weights.
+- Randomness is a pure function of ``config.data.shuffle_seed`` and positions: permutations of
+  (seed, dataset, process, epoch, block), per-batch draws (dataset choice, ``j``, augmentation,
+  point sampling) of (seed, process, batch index). So the data position is a few integers per
+  dataset, and ``restore`` reproduces the uninterrupted sequence exactly.
+- A background thread prepares ``config.data.prefetch`` batches ahead; ``state()`` is the
+  position after the last batch handed out, not the thread's.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import copy
+import math
+import queue
+import threading
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from fisjax.data import images as image_ops
+from fisjax.data import mappings as mappings_lib
+from fisjax.data import normalization
+from fisjax.data import points as points_lib
+from fisjax.data import rlds
+from fisjax.data import validation
+from fisjax.data.windows import EpisodeBlock, PromptFn, sample_offsets
+
+STATE_VERSION = 1
+# Separate random streams for separate purposes (entropy prefixes of np.random.SeedSequence).
+_BLOCK_ORDER, _WINDOW_ORDER, _BATCH = 1, 2, 3
+_DEFAULT_AUGMENT = {"shift": 4, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2}
+
+
+def make_prompt_fn(model_config) -> PromptFn:
+  """System 2's text for a window, from fisjax.tokenizers and ``config.model``."""
+  from fisjax import tokenizers  # pylint: disable=g-import-not-at-top
+  text_tok, action_tok = tokenizers.make_tokenizers(model_config)
+  max_len = model_config.text.max_len
+  template = model_config.text.prompt
+
+  def prompt_fn(instruction, plan, actions):
+    return tokenizers.build_prompt(text_tok, action_tok, instruction, max_len, template,
+                                   plan=plan, actions=actions)
+
+  return prompt_fn
+
+
+def _rng(*entropy: int) -> np.random.Generator:
+  return np.random.default_rng(np.random.SeedSequence([int(e) for e in entropy]))
+
+
+def _per_step(value, num_steps: int, path: str, kind: str = "array"):
+  """A per-episode value repeated over the steps, or a per-step value as it is."""
+  if path.startswith("steps/"):
+    return value
+  if kind == "text":
+    return [value] * num_steps
+  return np.broadcast_to(value, (num_steps, *np.shape(value)))
+
+
+class _Dataset:
+  """One dataset of the mixture: its source, mapping, stats, shard and decoded blocks."""
+
+  def __init__(self, index: int, entry, config, process_index: int, process_count: int,
+               log: Callable[[str], None]):
+    self.index = index
+    self.entry = entry
+    self.name = entry["name"]
+    self.model_config = config.model
+    self.mapping_name = entry.get("mapping", self.name)
+    self.mapping = mappings_lib.get_mapping(self.mapping_name)
+    self.source = rlds.RldsSource(self.name, entry["data_dir"], entry.get("version", None) or None,
+                                  entry.get("split", "train"))
+    self.use_plan = bool(config.model.loss.plan_tokens)
+    self.roles = validation.required_paths(self.source, self.mapping, config.model,
+                                           self.use_plan)
+    validation.validate_features(self.source, self.mapping, entry, config.model, self.roles)
+    self.cloud_kind = (validation.point_cloud_source(self.source, self.mapping)
+                       if validation.needs_point_cloud(config.model) else None)
+
+    action_dim, state_dim = config.model.action_dim, config.model.state_dim
+    self.stats = normalization.load_or_compute_stats(
+        dataset=self.name, version_dir=self.source.version_dir, mapping_name=self.mapping_name,
+        fingerprint=self.mapping.fingerprint(), num_episodes=self.source.num_episodes,
+        read_action_state=self._read_action_state,
+        action_mask=mappings_lib.action_norm_mask(self.mapping, action_dim),
+        state_mask=mappings_lib.state_norm_mask(self.mapping, state_dim), log=log)
+
+    n = self.source.num_episodes
+    if n < process_count:
+      raise ValueError(f"dataset {self.name!r} has {n} episodes; expected at least one per "
+                       f"process (process_count = {process_count})")
+    self.lo, self.hi = n * process_index // process_count, n * (process_index + 1) // process_count
+    size = max(1, int(config.data.get("cache_episodes", 2000)))
+    num_blocks = math.ceil((self.hi - self.lo) / size)
+    edges = [self.lo + (self.hi - self.lo) * b // num_blocks for b in range(num_blocks + 1)]
+    self.blocks = list(zip(edges[:-1], edges[1:]))
+    self._cache: dict[int, concurrent.futures.Future] = {}
+    self._lock = threading.Lock()
+    self._executor = concurrent.futures.ThreadPoolExecutor(1, f"fisjax-data-{self.name}")
+
+  # -- reading -------------------------------------------------------------------------------
+
+  def _mapped_vectors(self, raw, index: int) -> tuple[np.ndarray, np.ndarray]:
+    m = self.mapping
+    state = np.asarray(raw[self.roles["state"]], np.float32)
+    if m.state_indices is not None:
+      state = state[:, list(m.state_indices)]
+    if m.state_transform is not None:
+      state = np.asarray(m.state_transform(state), np.float32)
+    action = np.asarray(raw[self.roles["action"]], np.float32)
+    if m.action_transform is not None:
+      action = np.asarray(m.action_transform(action), np.float32)
+    for key, array in ((self.roles["state"], state), (self.roles["action"], action)):
+      if not np.all(np.isfinite(array)):
+        raise ValueError(f"dataset {self.name!r}, episode {index}: {key!r} has non-finite "
+                         f"values; expected finite numbers")
+    return action, state
+
+  def _read_action_state(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    paths = [self.roles["state"], self.roles["action"]]
+    for i, raw in enumerate(self.source.read(0, self.source.num_episodes, paths)):
+      action, state = self._mapped_vectors(raw, i)
+      validation.validate_episode(self.name, self.entry, self.model_config, self.roles, {},
+                                  state, action, i)
+      yield action, state
+
+  def _load(self, block: int) -> EpisodeBlock:
+    lo, hi = self.blocks[block]
+    size = int(self.model_config.image_size)
+    paths = sorted(set(self.roles.values()))
+    ids, lengths = [], []
+    cols: dict[str, list] = {"state": [], "action": [], "instructions": [], "plans": [],
+                             "point_cloud": []}
+    images = {cam: [] for cam in self.model_config.cameras}
+    depth: dict[str, list] = {}
+    intrinsics: dict[str, list] = {}
+    extrinsics: dict[str, list] = {}
+    for offset, raw in enumerate(self.source.read(lo, hi, paths)):
+      index = lo + offset
+      action, state = self._mapped_vectors(raw, index)
+      num_steps = action.shape[0]
+      ep_images = {cam: np.asarray(raw[self.roles[f"images/{cam}"]])
+                   for cam in self.model_config.cameras}
+      validation.validate_episode(self.name, self.entry, self.model_config, self.roles,
+                                  ep_images, state, action, index)
+      if state.shape[0] != num_steps:
+        raise ValueError(f"dataset {self.name!r}, episode {index}: {num_steps} actions but "
+                         f"{state.shape[0]} states; expected one of each per step")
+      for cam, array in ep_images.items():
+        images[cam].append(image_ops.resize(array, size))
+      cols["state"].append(state)
+      cols["action"].append(action)
+      cols["instructions"] += _per_step(raw[self.roles["language"]], num_steps,
+                                        self.roles["language"], "text")
+      if "plan" in self.roles:
+        cols["plans"] += _per_step(raw[self.roles["plan"]], num_steps, self.roles["plan"],
+                                   "text")
+      if self.cloud_kind == "point_cloud":
+        cols["point_cloud"].append(np.asarray(raw[self.roles["point_cloud"]], np.float32))
+      elif self.cloud_kind == "depth":
+        for cam in self.mapping.depth:
+          d = np.asarray(raw[self.roles[f"depth/{cam}"]], np.float32) * self.mapping.depth_scale
+          depth.setdefault(cam, []).append(d)
+          k_path = self.roles[f"intrinsics/{cam}"]
+          intrinsics.setdefault(cam, []).append(_per_step(raw[k_path], num_steps, k_path))
+          e_path = self.roles.get(f"extrinsics/{cam}")
+          if e_path:
+            extrinsics.setdefault(cam, []).append(_per_step(raw[e_path], num_steps, e_path))
+      ids.append(index)
+      lengths.append(num_steps)
+    lengths_arr = np.asarray(lengths, np.int64)
+    cat = lambda xs: np.concatenate(xs) if xs else None  # noqa: E731
+    return EpisodeBlock(
+        episode_ids=np.asarray(ids, np.int64),
+        starts=np.concatenate([[0], np.cumsum(lengths_arr)[:-1]]).astype(np.int64),
+        lengths=lengths_arr,
+        images={cam: cat(v) for cam, v in images.items()},
+        state=normalization.normalize(cat(cols["state"]), self.stats["state"]),
+        actions=normalization.normalize(cat(cols["action"]), self.stats["action"]),
+        instructions=cols["instructions"],
+        plans=cols["plans"] if "plan" in self.roles else None,
+        point_cloud=cat(cols["point_cloud"]),
+        depth={cam: cat(v) for cam, v in depth.items()} or None,
+        intrinsics={cam: cat(v).astype(np.float32) for cam, v in intrinsics.items()} or None,
+        extrinsics={cam: cat(v).astype(np.float32) for cam, v in extrinsics.items()} or None,
+    )
+
+  def block(self, b: int) -> EpisodeBlock:
+    """Block ``b``, decoded (waits for a prefetch in flight, or decodes it now)."""
+    with self._lock:
+      future = self._cache.get(b)
+      if future is None:
+        future = self._cache[b] = self._executor.submit(self._load, b)
+    return future.result()
+
+  def prefetch(self, keep: Sequence[int]) -> None:
+    """Starts decoding the blocks in ``keep`` and forgets all others."""
+    with self._lock:
+      for b in list(self._cache):
+        if b not in keep:
+          del self._cache[b]
+      for b in keep:
+        if b not in self._cache:
+          self._cache[b] = self._executor.submit(self._load, b)
+
+  def close(self):
+    self._executor.shutdown(wait=False, cancel_futures=True)
+
+  # -- order ---------------------------------------------------------------------------------
+
+  def block_order(self, seed: int, process: int, epoch: int) -> np.ndarray:
+    if len(self.blocks) == 1:
+      return np.zeros(1, np.int64)
+    return _rng(seed, _BLOCK_ORDER, self.index, process, epoch).permutation(len(self.blocks))
+
+  def window_order(self, seed: int, process: int, epoch: int, b: int) -> np.ndarray:
+    return _rng(seed, _WINDOW_ORDER, self.index, process, epoch, b).permutation(
+        self.block(b).num_steps)
+
+
+class TrainLoader:
+  """Iterator of host-local training batches; see the module docstring.
+
+  Attributes:
+    norm_stats: ``{dataset name: {"action": stats, "state": stats}}``, plain lists
+      (normalization.py); the trainer saves it in every checkpoint.
+    batch_size: the host-local batch size (``config.data.batch_size / process_count``).
+  """
+
+  def __init__(self, config, process_index: int = 0, process_count: int = 1, *,
+               prompt_fn: PromptFn | None = None, return_info: bool = False,
+               log: Callable[[str], None] = print):
+    data = config.data
+    entries = list(data.datasets)
+    if not entries:
+      raise ValueError("config.data.datasets is empty; expected at least one dataset")
+    names = [e["name"] for e in entries]
+    if len(set(names)) != len(names):
+      raise ValueError(f"config.data.datasets: dataset names must be unique; got {names}")
+    weights = np.asarray([float(e.get("weight", 1.0)) for e in entries])
+    if np.any(weights <= 0) or not np.all(np.isfinite(weights)):
+      raise ValueError(f"config.data.datasets: weights must be positive; got "
+                       f"{dict(zip(names, weights.tolist()))}")
+    if not 0 <= process_index < process_count:
+      raise ValueError(f"process_index {process_index} outside [0, {process_count})")
+    if data.batch_size % process_count:
+      raise ValueError(f"config.data.batch_size = {data.batch_size}: expected a multiple of "
+                       f"the process count {process_count}")
+    self.config = config
+    self.process_index, self.process_count = process_index, process_count
+    self.batch_size = data.batch_size // process_count
+    self.seed = int(data.shuffle_seed)
+    self.weights = weights / weights.sum()
+    self.return_info = return_info
+    self._prompt_fn = prompt_fn or make_prompt_fn(config.model)
+    self._augment = dict(_DEFAULT_AUGMENT)
+    for key in _DEFAULT_AUGMENT:
+      if f"augment_{key}" in data:
+        self._augment[key] = data[f"augment_{key}"]
+    self._datasets = [_Dataset(i, e, config, process_index, process_count, log)
+                      for i, e in enumerate(entries)]
+    self.norm_stats = {d.name: copy.deepcopy(d.stats) for d in self._datasets}
+    self._position = self._initial_position()
+    self._prefetch = max(0, int(data.get("prefetch", 2)))
+    self._thread: threading.Thread | None = None
+    self._queue: queue.Queue | None = None
+    self._stop = threading.Event()
+    for d in self._datasets:  # decode (and so validate) the first block of each now
+      d.block(int(d.block_order(self.seed, process_index, 0)[0]))
+
+  # -- position ------------------------------------------------------------------------------
+
+  def _initial_position(self) -> dict:
+    return {"batch": 0, "datasets": [{"epoch": 0, "block": 0, "window": 0}
+                                     for _ in self._datasets]}
+
+  def state(self) -> dict[str, Any]:
+    """The data position after the last batch returned (JSON-able)."""
+    return {"version": STATE_VERSION, "process_index": self.process_index,
+            "process_count": self.process_count, "seed": self.seed,
+            "datasets": [d.name for d in self._datasets],
+            "batch_size": self.config.data.batch_size,
+            "position": copy.deepcopy(self._position)}
+
+  def restore(self, state: Mapping[str, Any]) -> None:
+    """Continues from ``state`` (from :meth:`state`, possibly of another run of the same config).
+
+    Raises:
+      ValueError: if ``state`` was saved under another process layout, seed, batch size or
+        dataset list: the continuation would not be the one an unbroken run gives.
+    """
+    mine = self.state()
+    for key in ("version", "process_index", "process_count", "seed", "datasets", "batch_size"):
+      if state.get(key) != mine[key]:
+        raise ValueError(f"loader state: {key} is {state.get(key)!r}; this loader has "
+                         f"{mine[key]!r}, so the saved position does not apply")
+    self._stop_thread()
+    self._position = copy.deepcopy(dict(state["position"]))
+
+  # -- batches -------------------------------------------------------------------------------
+
+  def _take(self, d: _Dataset, pos: dict, count: int) -> list[tuple[int, np.ndarray]]:
+    """The next ``count`` windows of dataset ``d``: ``[(block, flat step ids)]``; advances pos."""
+    out = []
+    while count > 0:
+      order = d.block_order(self.seed, self.process_index, pos["epoch"])
+      b = int(order[pos["block"]])
+      perm = d.window_order(self.seed, self.process_index, pos["epoch"], b)
+      n = min(count, len(perm) - pos["window"])
+      out.append((b, perm[pos["window"]:pos["window"] + n]))
+      pos["window"] += n
+      count -= n
+      if pos["window"] == len(perm):
+        pos["window"] = 0
+        pos["block"] += 1
+        if pos["block"] == len(order):
+          pos["block"], pos["epoch"] = 0, pos["epoch"] + 1
+    order = d.block_order(self.seed, self.process_index, pos["epoch"])
+    current = int(order[pos["block"]])
+    following = (int(order[pos["block"] + 1]) if pos["block"] + 1 < len(order) else
+                 int(d.block_order(self.seed, self.process_index, pos["epoch"] + 1)[0]))
+    d.prefetch(sorted({current, following, *(b for b, _ in out)}))
+    return out
+
+  def _make_batch(self, position: dict) -> tuple[dict, dict]:
+    """The batch at ``position`` and the position after it (a pure function of both)."""
+    position = copy.deepcopy(position)
+    model = self.config.model
+    b = self.batch_size
+    rng = _rng(self.seed, _BATCH, self.process_index, position["batch"])
+    choice = (rng.choice(len(self._datasets), size=b, p=self.weights)
+              if len(self._datasets) > 1 else np.zeros(b, np.int64))
+    j = sample_offsets(rng, model.slow_fast_ratio, b)
+    want_cloud = validation.needs_point_cloud(model)
+    s2_cloud = "point_cloud" in tuple(model.system2_inputs)
+    num_points = int(model.pointcloud.num_points)
+    order, parts = [], []
+    for d in self._datasets:
+      slots = np.flatnonzero(choice == d.index)
+      if not slots.size:
+        continue
+      start = 0
+      for block_id, flat in self._take(d, position["datasets"][d.index], slots.size):
+        where = slots[start:start + flat.size]
+        start += flat.size
+        block = d.block(block_id)
+        w = block.windows(flat, j[where], model.action_chunk, self._prompt_fn, d.use_plan)
+        if want_cloud:
+          w["s1_cloud"] = self._clouds(rng, d, block, w["s1_flat"], num_points)
+          if s2_cloud:
+            w["s2_cloud"] = self._clouds(rng, d, block, w["s2_flat"], num_points)
+        w["info"]["dataset"] = np.full(flat.size, d.index, np.int64)
+        w["info"]["j"] = j[where]
+        order.append(where)
+        parts.append(w)
+    inverse = np.argsort(np.concatenate(order), kind="stable")
+    cat = lambda key: np.concatenate([p[key] for p in parts])[inverse]  # noqa: E731
+    cameras = tuple(model.cameras)
+    s1_images = np.stack([np.concatenate([p["s1_images"][c] for p in parts])[inverse]
+                          for c in cameras], axis=1)
+    s2_images = np.stack([np.concatenate([p["s2_images"][c] for p in parts])[inverse]
+                          for c in cameras], axis=1)
+    if self.config.data.augment:
+      aug = image_ops.sample_augmentation(rng, b, len(cameras), self._augment)
+      s1_images = image_ops.augment(s1_images, aug)
+      s2_images = image_ops.augment(s2_images, aug)
+    s2_obs = {"images": s2_images, "tokens": cat("tokens").astype(np.int32),
+              "token_mask": cat("token_mask").astype(bool),
+              "target_mask": cat("target_mask").astype(bool)}
+    s1_obs = {}
+    if "image" in tuple(model.system1_inputs):
+      s1_obs["images"] = s1_images
+    if "point_cloud" in tuple(model.system1_inputs):
+      s1_obs["point_cloud"] = cat("s1_cloud")
+    if "state" in tuple(model.system1_inputs):
+      s1_obs["state"] = cat("s1_state").astype(np.float32)
+    if s2_cloud:
+      s2_obs["point_cloud"] = cat("s2_cloud")
+    if "state" in tuple(model.system2_inputs):
+      s2_obs["state"] = cat("s2_state").astype(np.float32)
+    batch = {"s2_obs": s2_obs, "s1_obs": s1_obs,
+             "actions": cat("actions").astype(np.float32),
+             "action_mask": cat("action_mask").astype(bool)}
+    if self.return_info:
+      batch["info"] = {k: np.concatenate([p["info"][k] for p in parts])[inverse]
+                       for k in ("dataset", "episode", "t", "s2_step", "j")}
+    position["batch"] += 1
+    return batch, position
+
+  @staticmethod
+  def _clouds(rng, d: _Dataset, block: EpisodeBlock, flat: np.ndarray, num: int) -> np.ndarray:
+    if d.cloud_kind == "point_cloud":
+      return np.stack([points_lib.fit_cloud(rng, block.point_cloud[f], num) for f in flat])
+    cams = list(block.depth)
+    return np.stack([points_lib.cloud_from_depth(
+        rng, [block.depth[c][f] for c in cams], [block.intrinsics[c][f] for c in cams],
+        [block.extrinsics[c][f] if block.extrinsics and c in block.extrinsics else None
+         for c in cams], num) for f in flat])
+
+  # -- iteration -----------------------------------------------------------------------------
+
+  def _produce(self, position: dict, out: queue.Queue, stop: threading.Event) -> None:
+    try:
+      while not stop.is_set():
+        item = self._make_batch(position)
+        position = item[1]
+        while not stop.is_set():
+          try:
+            out.put(item, timeout=0.1)
+            break
+          except queue.Full:
+            continue
+    except BaseException as e:  # pylint: disable=broad-except
+      out.put(e)  # re-raised in the consumer
+
+  def _stop_thread(self) -> None:
+    if self._thread is not None:
+      self._stop.set()
+      self._thread.join()
+      self._thread, self._queue = None, None
+      self._stop = threading.Event()
+
+  def __iter__(self) -> "TrainLoader":
+    return self
+
+  def __next__(self) -> dict[str, Any]:
+    if self._prefetch == 0:
+      batch, self._position = self._make_batch(self._position)
+      return batch
+    if self._thread is None:
+      self._queue = queue.Queue(maxsize=self._prefetch)
+      self._thread = threading.Thread(
+          target=self._produce, args=(copy.deepcopy(self._position), self._queue, self._stop),
+          name="fisjax-data-batches", daemon=True)
+      self._thread.start()
+    item = self._queue.get()
+    if isinstance(item, BaseException):
+      self._stop_thread()
+      raise item
+    batch, self._position = item
+    return batch
+
+  def close(self) -> None:
+    """Stops the background threads."""
+    self._stop_thread()
+    for d in self._datasets:
+      d.close()
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
+
+
+def make_train_loader(config, process_index: int = 0, process_count: int = 1, *,
+                      prompt_fn: PromptFn | None = None, return_info: bool = False,
+                      log: Callable[[str], None] = print) -> TrainLoader:
+  """The training loader of ``config`` for one process (module docstring).
+
+  Args:
+    config: the full config (reads ``config.data`` and ``config.model``).
+    process_index, process_count: this host's ``jax.process_index()`` / ``jax.process_count()``.
+    prompt_fn: System 2's text builder; default: :func:`make_prompt_fn` (fisjax.tokenizers).
+    return_info: add ``batch["info"]`` = ``{"dataset", "episode", "t", "s2_step", "j"}``
+      [B] ints (debugging, tests).
+    log: where to say what it is doing (statistics computed, datasets found).
+
+  Returns:
+    A :class:`TrainLoader`. Building it validates every dataset against the config and
+    decodes the first block of each, so bad data fails here.
+  """
+  return TrainLoader(config, process_index, process_count, prompt_fn=prompt_fn,
+                     return_info=return_info, log=log)

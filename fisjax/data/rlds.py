@@ -1,0 +1,231 @@
+"""Reading RLDS episodes from a tensorflow-datasets data directory.
+
+A dataset lives in ``<data_dir>/<name>/<version>/`` (what ``tfds`` writes, what Open
+X-Embodiment and DROID ship). Two file formats:
+
+- ``array_record``: random access through ``builder.as_data_source`` (no TensorFlow).
+- ``tfrecord``: sequential reads through ``builder.as_dataset`` (needs TensorFlow, imported only
+  here, only then: it takes seconds to import). A range of episodes ``[a, b)`` is read as the
+  tfds sub-split ``train[a:b]``, which starts at the right file.
+
+Either way, episode ``i`` is the ``i``-th example of the split in file order, and an episode
+comes back as a flat dict ``{path: value}`` over the requested ``/``-separated paths:
+``steps/...`` values stacked over the steps (``[T, ...]`` arrays; text as a list of ``T``
+strings), ``episode_metadata/...`` values as they are (text as ``str``).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import tensorflow_datasets as tfds
+from etils import epath
+
+_VERSION_RE = re.compile(r"^\d+\.\d+\.\d+$")
+
+
+def find_version_dir(data_dir: epath.PathLike, name: str,
+                     version: str | None = None) -> epath.Path | None:
+  """``<data_dir>/<name>/<version>`` holding a dataset_info.json, or None.
+
+  Args:
+    data_dir: the tfds data directory (local path or any ``etils.epath`` URL such as ``gs://``).
+    name: the dataset's folder name; may include a builder config (``"droid/droid_100"``) or a
+      version (``"bridge/0.1.0"``).
+    version: ``"1.2.0"``; None or ``""`` takes the highest version present.
+  """
+  root = epath.Path(data_dir) / name
+  if (root / "dataset_info.json").exists():
+    return root
+  if version:
+    path = root / version
+    return path if (path / "dataset_info.json").exists() else None
+  if not root.is_dir():
+    return None
+  versions = [p for p in root.iterdir()
+              if _VERSION_RE.match(p.name) and (p / "dataset_info.json").exists()]
+  if not versions:
+    return None
+  return max(versions, key=lambda p: tuple(int(x) for x in p.name.split(".")))
+
+
+def _import_tf():
+  """TensorFlow, imported on first use, kept off any GPU (JAX owns the accelerators)."""
+  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  try:
+    tf.config.set_visible_devices([], "GPU")
+  except RuntimeError:  # already initialised by the user: leave it alone
+    pass
+  return tf
+
+
+def _lookup(tree: Any, parts: Sequence[str]) -> Any:
+  for part in parts:
+    tree = tree[part]
+  return tree
+
+
+def _text(value) -> str:
+  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def _is_text(feature) -> bool:
+  return isinstance(feature, tfds.features.Text)
+
+
+def _image_paths(features, prefix: str = "") -> list[str]:
+  """Paths of every Image feature (to skip decoding those we do not read)."""
+  out = []
+  if isinstance(features, tfds.features.Image):
+    return [prefix.rstrip("/")]
+  if isinstance(features, tfds.features.Sequence):
+    return _image_paths(features.feature, prefix)
+  if isinstance(features, tfds.features.FeaturesDict):
+    for key, sub in features.items():
+      out += _image_paths(sub, f"{prefix}{key}/")
+  return out
+
+
+def _nest(paths: Sequence[str], leaf) -> dict:
+  tree: dict = {}
+  for path in paths:
+    node = tree
+    parts = path.split("/")
+    for part in parts[:-1]:
+      node = node.setdefault(part, {})
+    node[parts[-1]] = leaf()
+  return tree
+
+
+class RldsSource:
+  """One split of one RLDS dataset, read episode by episode.
+
+  Attributes:
+    name: the dataset's name (for messages).
+    version_dir: its tfds folder.
+    builder: the ``tfds`` read-only builder.
+    features: its ``tfds.features.FeaturesDict``.
+    num_episodes: episodes in the split.
+    file_format: ``"array_record"`` or ``"tfrecord"``.
+  """
+
+  def __init__(self, name: str, data_dir: epath.PathLike, version: str | None = None,
+               split: str = "train"):
+    version_dir = find_version_dir(data_dir, name, version)
+    if version_dir is None:
+      root = epath.Path(data_dir)
+      present = sorted(p.name for p in root.iterdir()) if root.is_dir() else []
+      raise FileNotFoundError(
+          f"dataset {name!r}: no tfds dataset (a dataset_info.json) under "
+          f"{root / name}{'/' + version if version else '/<version>'}; {root} holds {present}")
+    self.name = name
+    self.version_dir = version_dir
+    self.builder = tfds.builder_from_directory(str(version_dir))
+    self.features = self.builder.info.features
+    if split not in self.builder.info.splits:
+      raise ValueError(f"dataset {name!r}: no split {split!r}; it has "
+                       f"{sorted(self.builder.info.splits)}")
+    self.split = split
+    self.num_episodes = int(self.builder.info.splits[split].num_examples)
+    self.file_format = self.builder.info.file_format.value
+    self._data_sources: dict = {}  # array_record readers, one per set of decoded paths
+
+  def feature(self, path: str):
+    """The tfds feature at ``path`` (``steps/observation/image``), or None if absent."""
+    node = self.features
+    for part in path.split("/"):
+      if isinstance(node, tfds.features.Sequence):
+        node = node.feature
+      if not isinstance(node, tfds.features.FeaturesDict) or part not in node:
+        return None
+      node = node[part]
+    return node
+
+  def feature_paths(self) -> list[str]:
+    """Every leaf feature path (for error messages)."""
+    out = []
+
+    def walk(node, prefix):
+      if isinstance(node, tfds.features.Sequence):
+        node = node.feature
+      if isinstance(node, tfds.features.FeaturesDict):
+        for key, sub in node.items():
+          walk(sub, f"{prefix}{key}/")
+      else:
+        out.append(prefix.rstrip("/"))
+
+    walk(self.features, "")
+    return sorted(out)
+
+  def _skip_decoders(self, paths: Sequence[str]) -> dict:
+    needed = set(paths)
+    return _nest([p for p in _image_paths(self.features) if p not in needed],
+                 tfds.decode.SkipDecoding)
+
+  def read(self, start: int, stop: int, paths: Sequence[str]) -> Iterator[dict[str, Any]]:
+    """Yields episodes ``start .. stop-1`` as flat ``{path: value}`` dicts (module docstring)."""
+    if not 0 <= start <= stop <= self.num_episodes:
+      raise ValueError(f"dataset {self.name!r}: episode range [{start}, {stop}) outside "
+                       f"[0, {self.num_episodes})")
+    if start == stop:
+      return iter(())
+    if self.file_format == "array_record":
+      return self._read_array_record(start, stop, paths)
+    return self._read_tf(start, stop, paths)
+
+  def _read_array_record(self, start, stop, paths):
+    key = tuple(sorted(paths))
+    if key not in self._data_sources:
+      self._data_sources[key] = self.builder.as_data_source(
+          self.split, decoders=self._skip_decoders(paths) or None)
+    source = self._data_sources[key]
+    step_paths = [p for p in paths if p.startswith("steps/")]
+    for i in range(start, stop):
+      episode = source[i]
+      steps = episode["steps"]
+      step_list = [steps[k] for k in range(len(steps))]
+      out = {}
+      for path in paths:
+        parts = path.split("/")
+        if path in step_paths:
+          values = [_lookup(step, parts[1:]) for step in step_list]
+          if _is_text(self.feature(path)):
+            out[path] = [_text(v) for v in values]
+          else:
+            out[path] = np.stack([np.asarray(v) for v in values]) if values else np.zeros(0)
+        else:
+          value = _lookup(episode, parts)
+          out[path] = _text(value) if _is_text(self.feature(path)) else np.asarray(value)
+      yield out
+
+  def _read_tf(self, start, stop, paths):
+    tf = _import_tf()
+    # One file at a time, in order: episode i of the sub-split is the i-th in file order.
+    read_config = tfds.ReadConfig(interleave_cycle_length=1, shuffle_seed=None)
+    ds = self.builder.as_dataset(split=f"{self.split}[{start}:{stop}]", shuffle_files=False,
+                                 decoders=self._skip_decoders(paths) or None,
+                                 read_config=read_config)
+    step_paths = [p for p in paths if p.startswith("steps/")]
+    meta_paths = [p for p in paths if not p.startswith("steps/")]
+
+    def select(episode):
+      steps = episode["steps"]
+      steps = steps.map(lambda s: {p: _lookup(s, p.split("/")[1:]) for p in step_paths})
+      batched = steps.batch(1 << 30).get_single_element() if step_paths else {}
+      out = dict(batched)
+      for p in meta_paths:
+        out[p] = _lookup(episode, p.split("/"))
+      return out
+
+    ds = ds.map(select, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+    for episode in tfds.as_numpy(ds):
+      out = {}
+      for path in paths:
+        value = episode[path]
+        if _is_text(self.feature(path)):
+          out[path] = [_text(v) for v in value] if path in step_paths else _text(value)
+        else:
+          out[path] = np.asarray(value)
+      yield out

@@ -1,0 +1,163 @@
+"""Checks that a dataset gives what the config asks for, before training starts.
+
+Two passes. :func:`validate_features` reads only the dataset's ``features.json`` (no data): every
+feature the mapping names must exist with the shapes the config expects. :func:`validate_episode`
+checks what only decoded data shows (variable-size images, the output of a state or action
+transform); the loader runs it on every decoded episode, and decodes its first episodes while it
+is built, so a mismatch stops ``make_train_loader``, not step 10,000.
+
+Every error is a ``ValueError`` that names the dataset, the feature path, what was expected and
+what came.
+
+Image size: a dataset's images must be ``config.model.image_size`` square unless its entry in
+``config.data.datasets`` declares its stored size, ``image_size=(H, W)``; then images of exactly
+that size are resized to the model's size. A size that matches neither is an error (a dataset
+written at the wrong resolution is caught, a deliberate resize is one config line).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from fisjax.data.mappings import FeatureMapping
+
+
+def expected_image_size(entry: Mapping[str, Any], model_config) -> tuple[int, int]:
+  """(H, W) of the images stored in the dataset of ``entry`` (see the module docstring)."""
+  size = entry.get("image_size", None)
+  if size is None:
+    return (int(model_config.image_size), int(model_config.image_size))
+  if isinstance(size, int):
+    return (size, size)
+  size = tuple(int(x) for x in size)
+  if len(size) != 2:
+    raise ValueError(f"dataset {entry['name']!r}: image_size {size}: expected (H, W)")
+  return size
+
+
+def _size_hint(entry, model_config) -> str:
+  return (f"the model takes {model_config.image_size}x{model_config.image_size} "
+          "(config.model.image_size); to resize this dataset's images, set "
+          f"image_size=(H, W) to their stored size in its config.data.datasets entry "
+          f"{entry['name']!r}")
+
+
+def needs_point_cloud(model_config) -> bool:
+  return ("point_cloud" in tuple(model_config.system1_inputs)
+          or "point_cloud" in tuple(model_config.system2_inputs))
+
+
+def point_cloud_source(source, mapping: FeatureMapping) -> str | None:
+  """``"point_cloud"`` or ``"depth"``: where this dataset's clouds come from (None: nowhere)."""
+  if mapping.point_cloud and source.feature(mapping.point_cloud) is not None:
+    return "point_cloud"
+  depth = mapping.depth or {}
+  if depth and all(source.feature(p) is not None for p in depth.values()) and all(
+      source.feature((mapping.intrinsics or {}).get(cam, "")) is not None for cam in depth):
+    return "depth"
+  return None
+
+
+def required_paths(source, mapping: FeatureMapping, model_config, use_plan: bool) -> dict:
+  """``{role: path}`` of the features the loader reads for ``model_config``."""
+  name = source.name
+  roles = {"state": mapping.state, "action": mapping.action, "language": mapping.language}
+  for camera in model_config.cameras:
+    if camera not in mapping.images:
+      raise ValueError(f"dataset {name!r}: camera {camera!r} (config.model.cameras = "
+                       f"{tuple(model_config.cameras)}) has no image key in its feature "
+                       f"mapping; expected one of the mapped cameras "
+                       f"{sorted(mapping.images)}, got {camera!r}")
+    roles[f"images/{camera}"] = mapping.images[camera]
+  if use_plan and mapping.plan:
+    roles["plan"] = mapping.plan
+  if needs_point_cloud(model_config):
+    kind = point_cloud_source(source, mapping)
+    if kind is None:
+      wanted = [p for p in [mapping.point_cloud, *(mapping.depth or {}).values()] if p]
+      raise ValueError(
+          f"dataset {name!r}: the model takes a point cloud (config.model.system1_inputs / "
+          f"system2_inputs), so the dataset needs a point cloud or depth + intrinsics; "
+          f"expected feature(s) {wanted or '(none mapped)'}, got none of them. Features "
+          f"present: {source.feature_paths()}. For a 2-D dataset, drop 'point_cloud' from "
+          "the model's inputs.")
+    if kind == "point_cloud":
+      roles["point_cloud"] = mapping.point_cloud
+    else:
+      for camera, path in mapping.depth.items():
+        roles[f"depth/{camera}"] = path
+        roles[f"intrinsics/{camera}"] = mapping.intrinsics[camera]
+        if mapping.extrinsics and camera in mapping.extrinsics:
+          roles[f"extrinsics/{camera}"] = mapping.extrinsics[camera]
+  return roles
+
+
+def _shape(feature) -> tuple:
+  return tuple(feature.shape)
+
+
+def validate_features(source, mapping: FeatureMapping, entry: Mapping[str, Any], model_config,
+                      roles: Mapping[str, str]) -> None:
+  """Checks the dataset's declared features (no data read). See the module docstring."""
+  name = source.name
+  for role, path in roles.items():
+    if source.feature(path) is None:
+      raise ValueError(
+          f"dataset {name!r}: feature {path!r} (the {role} of mapping "
+          f"{entry['mapping']!r}) is missing; expected a feature at {path!r}, got only: "
+          f"{source.feature_paths()}")
+  height, width = expected_image_size(entry, model_config)
+  for camera in model_config.cameras:
+    path = roles[f"images/{camera}"]
+    shape = _shape(source.feature(path))
+    if len(shape) != 3 or shape[-1] != 3:
+      raise ValueError(f"dataset {name!r}: {path!r} has shape {shape}; expected RGB images "
+                       f"(H, W, 3)")
+    for got, want in zip(shape[:2], (height, width)):
+      if got is not None and got != want:
+        raise ValueError(f"dataset {name!r}: images {path!r} are {shape}; expected "
+                         f"{(height, width, 3)}; {_size_hint(entry, model_config)}")
+  _check_vector(name, roles["action"], _shape(source.feature(roles["action"])),
+                mapping.action_transform, None, model_config.action_dim,
+                "config.model.action_dim")
+  _check_vector(name, roles["state"], _shape(source.feature(roles["state"])),
+                mapping.state_transform, mapping.state_indices, model_config.state_dim,
+                "config.model.state_dim")
+
+
+def _check_vector(name, path, shape, transform, indices, dim, field) -> None:
+  if len(shape) != 1:
+    raise ValueError(f"dataset {name!r}: {path!r} has shape {shape}; expected a vector per "
+                     f"step ({field} = {dim})")
+  raw = shape[0]
+  if indices is not None:
+    bad = [i for i in indices if raw is not None and not -raw <= i < raw]
+    if bad:
+      raise ValueError(f"dataset {name!r}: {path!r} has {raw} dimensions; the mapping's "
+                       f"indices {tuple(indices)} expected at most {raw}, got {bad}")
+    raw = len(indices)
+  if transform is None and raw is not None and raw != dim:
+    raise ValueError(f"dataset {name!r}: {path!r} gives {raw}-dimensional vectors; expected "
+                     f"{dim} ({field} = {dim}), got shape {shape}")
+
+
+def validate_episode(name: str, entry: Mapping[str, Any], model_config,
+                     roles: Mapping[str, str], images: Mapping[str, np.ndarray],
+                     state: np.ndarray, action: np.ndarray, episode_index: int) -> None:
+  """Checks one decoded, mapped episode (shapes only decoded data shows)."""
+  height, width = expected_image_size(entry, model_config)
+  for camera, array in images.items():
+    if array.shape[1:] != (height, width, 3):
+      raise ValueError(f"dataset {name!r}, episode {episode_index}: images "
+                       f"{roles[f'images/{camera}']!r} are {tuple(array.shape[1:])}; expected "
+                       f"{(height, width, 3)}; {_size_hint(entry, model_config)}")
+  for key, array, dim, field in ((roles["action"], action, model_config.action_dim,
+                                  "config.model.action_dim"),
+                                 (roles["state"], state, model_config.state_dim,
+                                  "config.model.state_dim")):
+    if array.ndim != 2 or array.shape[1] != dim:
+      raise ValueError(f"dataset {name!r}, episode {episode_index}: {key!r} (after the "
+                       f"mapping's transform) has shape {tuple(array.shape)}; expected "
+                       f"[T, {dim}] ({field} = {dim})")
