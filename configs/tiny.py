@@ -86,13 +86,26 @@ def get_config():
           data_dir="data",  # tfds data directory holding <name>/<version>/
           weight=1.0,
           mapping="fisjax_sim",  # feature-name mapping (fisjax/data/mappings.py)
+          version="",  # tfds version folder to read; "" = the highest present
+          split="train",  # tfds split name
+          # Stored image size (H, W) when it differs from model.image_size: such images are
+          # resized to the model's size. None: images must already be model.image_size.
+          image_size=None,
       )),
   )
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
-  data.batch_size = 32
-  data.shuffle_seed = 0
-  data.augment = False
+  data.batch_size = 32  # global batch; each of P processes gets batch_size / P samples
+  data.shuffle_seed = 0  # seeds shuffling, System 2 offsets j, mixture draws, augmentation
+  # Episodes decoded into memory at once per dataset and host: a smaller shard stays in memory
+  # for the whole run; a larger one streams through blocks of this many episodes.
+  data.cache_episodes = 2000
+  data.prefetch = 2  # batches prepared ahead by a background thread (0: none)
+  data.augment = False  # random shift + colour jitter of the training images
+  data.augment_shift = 4  # pixels, max shift each way (edge-padded)
+  data.augment_brightness = 0.2  # factors uniform in [1 - x, 1 + x]
+  data.augment_contrast = 0.2
+  data.augment_saturation = 0.2
 
   # ----------------------------------------------------------------------------------------------
   # Training (fisjax/training).
