@@ -203,20 +203,19 @@ class RldsSource:
   def _read_tf(self, start, stop, paths):
     tf = _import_tf()
     # One file at a time, in order: episode i of the sub-split is the i-th in file order.
-    read_config = tfds.ReadConfig(interleave_cycle_length=1, shuffle_seed=None)
+    read_config = tfds.ReadConfig(interleave_cycle_length=1)
+    # The steps stay serialised (one tensor per feature, [T, ...]); only the features we read
+    # are decoded, all steps at once.
     ds = self.builder.as_dataset(split=f"{self.split}[{start}:{stop}]", shuffle_files=False,
-                                 decoders=self._skip_decoders(paths) or None,
+                                 decoders={"steps": tfds.decode.SkipDecoding()},
                                  read_config=read_config)
-    step_paths = [p for p in paths if p.startswith("steps/")]
-    meta_paths = [p for p in paths if not p.startswith("steps/")]
+    features = {p: self.feature(p) for p in paths}
 
     def select(episode):
-      steps = episode["steps"]
-      steps = steps.map(lambda s: {p: _lookup(s, p.split("/")[1:]) for p in step_paths})
-      batched = steps.batch(1 << 30).get_single_element() if step_paths else {}
-      out = dict(batched)
-      for p in meta_paths:
-        out[p] = _lookup(episode, p.split("/"))
+      out = {}
+      for p in paths:
+        value = _lookup(episode, p.split("/"))
+        out[p] = features[p].decode_batch_example(value) if p.startswith("steps/") else value
       return out
 
     ds = ds.map(select, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
@@ -224,8 +223,8 @@ class RldsSource:
       out = {}
       for path in paths:
         value = episode[path]
-        if _is_text(self.feature(path)):
-          out[path] = [_text(v) for v in value] if path in step_paths else _text(value)
+        if _is_text(features[path]):
+          out[path] = [_text(v) for v in value] if path.startswith("steps/") else _text(value)
         else:
           out[path] = np.asarray(value)
       yield out
