@@ -43,13 +43,35 @@ def test_colour_jitter_closed_form():
   np.testing.assert_array_equal(images.augment(im, aug), im)  # factors 1: identity
   aug["brightness"] = np.full((2, 2), 1.5, np.float32)
   np.testing.assert_array_equal(images.augment(im, aug),
-                                np.clip(np.rint(im * 1.5), 0, 255).astype(np.uint8))
+                                np.floor(np.clip(im * 1.5, 0, 255) + 0.5).astype(np.uint8))
   aug = _identity_colour(zero, zero)
   aug["saturation"] = np.zeros((2, 2), np.float32)  # saturation 0: grey
   grey = images.augment(im, aug).astype(int)
   want = np.rint(im.astype(np.float64) @ [0.299, 0.587, 0.114])
   np.testing.assert_allclose(grey[..., 0], want, atol=1)
   assert np.all(grey[..., 0] == grey[..., 1]) and np.all(grey[..., 1] == grey[..., 2])
+
+
+def test_colour_jitter_matches_sequential_float64_reference():
+  im = _gradient().astype(np.float64)
+  rng = np.random.default_rng(1)
+  zero = np.zeros((2, 2), int)
+  aug = {"dy": zero, "dx": zero}
+  for key in ("brightness", "contrast", "saturation"):
+    aug[key] = rng.uniform(0.6, 1.4, (2, 2)).astype(np.float32)
+  luma = np.array([0.299, 0.587, 0.114])
+  want = np.empty_like(im)
+  for b in range(2):
+    for v in range(2):
+      x = im[b, v] * aug["brightness"][b, v]  # one step at a time, as the docstring says
+      m = (x @ luma).mean()
+      x = (x - m) * aug["contrast"][b, v] + m
+      g = (x @ luma)[..., None]
+      want[b, v] = (x - g) * aug["saturation"][b, v] + g
+  want = np.floor(np.clip(want, 0, 255) + 0.5)
+  got = images.augment(_gradient(), aug).astype(np.float64)
+  assert np.abs(got - want).max() <= 1  # float32 vs float64 at rounding boundaries
+  assert np.mean(got == want) > 0.95
 
 
 def test_sampled_augmentation_ranges():

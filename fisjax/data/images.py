@@ -20,6 +20,9 @@ import numpy as np
 from PIL import Image
 
 
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+
 def resize(images: np.ndarray, size: int) -> np.ndarray:
   """[..., h, w, 3] uint8 -> [..., size, size, 3] uint8 (bilinear, antialiased; no-op if equal)."""
   if images.shape[-3:-1] == (size, size):
@@ -52,21 +55,36 @@ def sample_augmentation(rng: np.random.Generator, batch: int, views: int,
 
 
 def augment(images: np.ndarray, aug: Mapping[str, np.ndarray]) -> np.ndarray:
-  """Applies :func:`sample_augmentation`'s draw to ``images`` [B, V, H, W, 3] uint8."""
+  """Applies :func:`sample_augmentation`'s draw to ``images`` [B, V, H, W, 3] uint8.
+
+  Shift: ``out[y, x] = in[clip(y + dy), clip(x + dx)]``. Colour, per image, in this order:
+  brightness ``x *= b``; contrast ``x = (x - m) c + m`` with ``m`` the mean grey level;
+  saturation ``x = (x - g) s + g`` with ``g`` the pixel's grey level (ITU-R 601 luma). All
+  three are affine in ``x`` and its grey level, so they are applied as one
+  ``A x + B grey(x) + C``; the result is rounded half up and clipped to [0, 255].
+  """
   b, v, h, w, _ = images.shape
-  pad = int(max(np.abs(aug["dy"]).max(initial=0), np.abs(aug["dx"]).max(initial=0)))
+  dy, dx = np.asarray(aug["dy"]), np.asarray(aug["dx"])
+  pad = int(max(np.abs(dy).max(initial=0), np.abs(dx).max(initial=0)))
   if pad:
     padded = np.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
-    rows = (np.arange(h)[None, None, :] + pad + aug["dy"][..., None])  # [B, V, H]
-    cols = (np.arange(w)[None, None, :] + pad + aug["dx"][..., None])  # [B, V, W]
-    bi = np.arange(b)[:, None, None, None]
-    vi = np.arange(v)[None, :, None, None]
-    images = padded[bi, vi, rows[..., :, None], cols[..., None, :]]
+    shifted = np.empty_like(images)
+    for i in range(b):  # B x V slices: far cheaper than one fancy-indexed gather
+      for c in range(v):
+        y0, x0 = pad + dy[i, c], pad + dx[i, c]
+        shifted[i, c] = padded[i, c, y0:y0 + h, x0:x0 + w]
+    images = shifted
   x = images.astype(np.float32)
-  x = x * aug["brightness"][..., None, None, None]
-  gray = x @ np.array([0.299, 0.587, 0.114], np.float32)  # [B, V, H, W]
-  mean = gray.mean(axis=(-1, -2), keepdims=True)[..., None]
-  x = (x - mean) * aug["contrast"][..., None, None, None] + mean
-  gray = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
-  x = (x - gray) * aug["saturation"][..., None, None, None] + gray
-  return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+  grey = x @ _LUMA  # [B, V, H, W]
+  mean = grey.mean(axis=(-1, -2))  # [B, V]
+  bright = np.asarray(aug["brightness"], np.float32)
+  contrast = np.asarray(aug["contrast"], np.float32)
+  saturation = np.asarray(aug["saturation"], np.float32)
+  scale = (saturation * contrast * bright)[..., None, None, None]
+  grey_weight = ((1 - saturation) * contrast * bright)[..., None, None]
+  offset = ((1 - contrast) * bright * mean)[..., None, None]
+  x *= scale
+  x += (grey * grey_weight + offset)[..., None]
+  np.clip(x, 0, 255, out=x)
+  x += 0.5
+  return x.astype(np.uint8)
