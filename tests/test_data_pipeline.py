@@ -132,9 +132,21 @@ def test_batch_contract_and_every_value_by_hand(sim_dir):
   loader.close()
 
 
-def test_one_epoch_takes_every_window_once(sim_dir):
+def test_system2_offsets_uniform(sim_dir):
+  config = fx.tiny_config(sim_dir)
+  loader = make_train_loader(config, return_info=True, log=lambda _: None)
+  j = np.concatenate([b["info"]["j"] for b in _batches(loader, 200)])  # 1600 draws
+  freq = np.bincount(j, minlength=5) / len(j)
+  assert freq[4] == 0
+  np.testing.assert_allclose(freq[:4], 0.25, atol=0.04)  # std 0.011
+  loader.close()
+
+
+@pytest.mark.parametrize("cache_episodes", [2000, 5])
+def test_one_epoch_takes_every_window_once(sim_dir, cache_episodes):
   config = fx.tiny_config(sim_dir)
   config.data.prefetch = 0
+  config.data.cache_episodes = cache_episodes  # 5: blocks dealt from a shuffled episode order
   loader = make_train_loader(config, return_info=True, log=lambda _: None)
   num_windows = sum(fx.episode_length(i) for i in range(SIM_EPISODES))
   batches = _batches(loader, -(-num_windows // config.data.batch_size))
@@ -167,6 +179,37 @@ def test_resume_reproduces_the_uninterrupted_sequence(sim_dir, cache_episodes, a
   # Restoring a running loader (its prefetch thread ahead) rewinds it exactly too.
   resumed.restore(saved)
   _assert_batches_equal(next(resumed), straight[5])
+  resumed.close()
+
+
+def _bridge_config(data_dir, **entry):
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  config = fx.tiny_config(data_dir)
+  config.model.system1_inputs = ("image", "state")  # bridge has no depth
+  fields = dict(name="bridge", data_dir=str(data_dir), weight=1.0, mapping="bridge",
+                image_size=(24, 24))  # stored at 24x24, resized to the model's 16x16
+  fields.update(entry)
+  config.data.datasets = (ml_collections.ConfigDict(fields),)
+  return config
+
+
+def test_resume_streaming_tfrecord_blocks(mix_dir):
+  config = _bridge_config(mix_dir)
+  config.data.cache_episodes = 4  # 9 episodes: 3 contiguous blocks, read as train[a:b]
+  reference = make_train_loader(config, return_info=True, log=lambda _: None)
+  straight = _batches(reference, 12)
+  reference.close()
+  pairs = [(int(e), int(t)) for b in straight for e, t in zip(b["info"]["episode"], b["info"]["t"])]
+  num_windows = sum(fx.episode_length(i) for i in range(9))
+  assert len(set(pairs[:num_windows])) == num_windows  # one epoch: each window once
+  first = make_train_loader(config, return_info=True, log=lambda _: None)
+  _batches(first, 4)
+  saved = json.loads(json.dumps(first.state()))
+  first.close()
+  resumed = make_train_loader(config, return_info=True, log=lambda _: None)
+  resumed.restore(saved)
+  for a, b in zip(_batches(resumed, 8), straight[4:]):
+    _assert_batches_equal(a, b)
   resumed.close()
 
 
@@ -210,12 +253,9 @@ def test_mixture_weights_respected(mix_dir):
 
 def test_tfrecord_bridge_mixed_with_array_record_sim(mix_dir):
   import ml_collections  # pylint: disable=g-import-not-at-top
-  config = fx.tiny_config(mix_dir)
-  config.model.system1_inputs = ("image", "state")  # bridge has no depth
-  sim = dict(config.data.datasets[0], name="sim_a")
-  bridge = dict(name="bridge", data_dir=str(mix_dir), weight=1.0, mapping="bridge",
-                image_size=(24, 24))  # stored at 24x24, resized to the model's 16x16
-  config.data.datasets = (ml_collections.ConfigDict(sim), ml_collections.ConfigDict(bridge))
+  config = _bridge_config(mix_dir)
+  sim = dict(fx.tiny_config(mix_dir).data.datasets[0], name="sim_a")
+  config.data.datasets = (ml_collections.ConfigDict(sim), config.data.datasets[0])
   loader = make_train_loader(config, return_info=True, log=lambda _: None)
   assert set(loader.norm_stats) == {"sim_a", "bridge"}
   batches = _batches(loader, 6)

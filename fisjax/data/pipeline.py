@@ -12,10 +12,12 @@ How data flows:
 - A shard is read in blocks of at most ``config.data.cache_episodes`` episodes, decoded once
   into memory (images resized to the model's size, actions and states normalised). A small
   dataset (the sim suite) is one block that stays in memory for the whole run. A large one
-  streams: every epoch visits its blocks in a fresh random order, and the next block is decoded
-  by a background thread while the current one is used; memory holds about two blocks per
-  dataset. array_record reads a block by random access, tfrecord reads it as the sub-split
-  ``train[a:b]`` (from the right file on; no pass over earlier data).
+  streams: the next block is decoded by a background thread while the current one is used, so
+  memory holds about two blocks per dataset (size ``cache_episodes`` to that: e.g. a few hundred
+  DROID episodes at 224 px). array_record (random access) deals the shard's episodes into blocks
+  anew every epoch, so a block is a random sample of episodes; tfrecord (sequential reads) keeps
+  fixed contiguous blocks, visits them in a new order every epoch, and reads each as the
+  sub-split ``train[a:b]`` (from the right file on; no pass over earlier data).
 - Within a block, every step of every episode is one window start ``t``; an epoch of a block
   takes them all in a random permutation. Windows (System 2 at ``t-j``, System 1 at ``t``,
   the action chunk) are built by NumPy indexing (fisjax/data/windows.py).
@@ -49,7 +51,7 @@ from fisjax.data.windows import EpisodeBlock, PromptFn, sample_offsets
 
 STATE_VERSION = 1
 # Separate random streams for separate purposes (entropy prefixes of np.random.SeedSequence).
-_BLOCK_ORDER, _WINDOW_ORDER, _BATCH = 1, 2, 3
+_BLOCK_ORDER, _WINDOW_ORDER, _BATCH, _EPISODE_ORDER = 1, 2, 3, 4
 _DEFAULT_AUGMENT = {"shift": 4, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2}
 
 
@@ -83,9 +85,10 @@ def _per_step(value, num_steps: int, path: str, kind: str = "array"):
 class _Dataset:
   """One dataset of the mixture: its source, mapping, stats, shard and decoded blocks."""
 
-  def __init__(self, index: int, entry, config, process_index: int, process_count: int,
-               log: Callable[[str], None]):
+  def __init__(self, index: int, entry, config, seed: int, process_index: int,
+               process_count: int, log: Callable[[str], None]):
     self.index = index
+    self.seed, self.process = seed, process_index
     self.entry = entry
     self.name = entry["name"]
     self.model_config = config.model
@@ -114,10 +117,12 @@ class _Dataset:
                        f"process (process_count = {process_count})")
     self.lo, self.hi = n * process_index // process_count, n * (process_index + 1) // process_count
     size = max(1, int(config.data.get("cache_episodes", 2000)))
-    num_blocks = math.ceil((self.hi - self.lo) / size)
-    edges = [self.lo + (self.hi - self.lo) * b // num_blocks for b in range(num_blocks + 1)]
-    self.blocks = list(zip(edges[:-1], edges[1:]))
-    self._cache: dict[int, concurrent.futures.Future] = {}
+    self.num_blocks = math.ceil((self.hi - self.lo) / size)
+    # Random access (array_record): every epoch deals the shard's episodes into blocks anew.
+    # Sequential (tfrecord): blocks are fixed contiguous ranges, visited in a new order.
+    self.shuffle_episodes = self.num_blocks > 1 and self.source.random_access
+    self._cache: dict[tuple, concurrent.futures.Future] = {}
+    self._orders: dict[tuple, np.ndarray] = {}
     self._lock = threading.Lock()
     self._executor = concurrent.futures.ThreadPoolExecutor(1, f"fisjax-data-{self.name}")
 
@@ -147,8 +152,8 @@ class _Dataset:
                                   state, action, i)
       yield action, state
 
-  def _load(self, block: int) -> EpisodeBlock:
-    lo, hi = self.blocks[block]
+  def _load(self, key: tuple[int, int]) -> EpisodeBlock:
+    episodes = self.block_episodes(key)
     size = int(self.model_config.image_size)
     paths = sorted(set(self.roles.values()))
     ids, lengths = [], []
@@ -158,8 +163,7 @@ class _Dataset:
     depth: dict[str, list] = {}
     intrinsics: dict[str, list] = {}
     extrinsics: dict[str, list] = {}
-    for offset, raw in enumerate(self.source.read(lo, hi, paths)):
-      index = lo + offset
+    for index, raw in zip(episodes, self.source.read_indices(episodes, paths)):
       action, state = self._mapped_vectors(raw, index)
       num_steps = action.shape[0]
       ep_images = {cam: np.asarray(raw[self.roles[f"images/{cam}"]])
@@ -208,37 +212,60 @@ class _Dataset:
         extrinsics={cam: cat(v).astype(np.float32) for cam, v in extrinsics.items()} or None,
     )
 
-  def block(self, b: int) -> EpisodeBlock:
-    """Block ``b``, decoded (waits for a prefetch in flight, or decodes it now)."""
+  def block(self, key: tuple[int, int]) -> EpisodeBlock:
+    """The block ``key`` (from :meth:`block_key`), decoded (waits for a prefetch in flight)."""
     with self._lock:
-      future = self._cache.get(b)
+      future = self._cache.get(key)
       if future is None:
-        future = self._cache[b] = self._executor.submit(self._load, b)
+        future = self._cache[key] = self._executor.submit(self._load, key)
     return future.result()
 
-  def prefetch(self, keep: Sequence[int]) -> None:
+  def prefetch(self, keep: Sequence[tuple[int, int]]) -> None:
     """Starts decoding the blocks in ``keep`` and forgets all others."""
     with self._lock:
-      for b in list(self._cache):
-        if b not in keep:
-          del self._cache[b]
-      for b in keep:
-        if b not in self._cache:
-          self._cache[b] = self._executor.submit(self._load, b)
+      for key in list(self._cache):
+        if key not in keep:
+          del self._cache[key]
+      for key in keep:
+        if key not in self._cache:
+          self._cache[key] = self._executor.submit(self._load, key)
 
   def close(self):
     self._executor.shutdown(wait=False, cancel_futures=True)
 
   # -- order ---------------------------------------------------------------------------------
 
-  def block_order(self, seed: int, process: int, epoch: int) -> np.ndarray:
-    if len(self.blocks) == 1:
-      return np.zeros(1, np.int64)
-    return _rng(seed, _BLOCK_ORDER, self.index, process, epoch).permutation(len(self.blocks))
+  def block_key(self, epoch: int, position: int) -> tuple[int, int]:
+    """The block visited ``position``-th in ``epoch``: ``(deal, block)``, the cache key."""
+    if self.shuffle_episodes:
+      return (epoch, position)
+    if self.num_blocks == 1:
+      return (0, 0)
+    order = _rng(self.seed, _BLOCK_ORDER, self.index, self.process, epoch).permutation(
+        self.num_blocks)
+    return (0, int(order[position]))
 
-  def window_order(self, seed: int, process: int, epoch: int, b: int) -> np.ndarray:
-    return _rng(seed, _WINDOW_ORDER, self.index, process, epoch, b).permutation(
-        self.block(b).num_steps)
+  def block_episodes(self, key: tuple[int, int]) -> np.ndarray:
+    """Dataset episode indices of block ``key``."""
+    deal, b = key
+    episodes = np.arange(self.lo, self.hi)
+    if self.shuffle_episodes:
+      episodes = _rng(self.seed, _EPISODE_ORDER, self.index, self.process, deal).permutation(
+          episodes)
+    n = self.hi - self.lo
+    return episodes[n * b // self.num_blocks:n * (b + 1) // self.num_blocks]
+
+  def window_order(self, epoch: int, key: tuple[int, int]) -> np.ndarray:
+    """The permutation of block ``key``'s windows (flat step ids) in ``epoch``."""
+    cache_key = (epoch, *key)
+    order = self._orders.get(cache_key)
+    if order is None:
+      order = _rng(self.seed, _WINDOW_ORDER, self.index, self.process, epoch, *key).permutation(
+          self.block(key).num_steps)
+      self._orders[cache_key] = order
+      while len(self._orders) > 4:  # current and next blocks' orders, nothing older
+        del self._orders[next(iter(self._orders))]
+    return order
 
 
 class TrainLoader:
@@ -280,7 +307,7 @@ class TrainLoader:
     for key in _DEFAULT_AUGMENT:
       if f"augment_{key}" in data:
         self._augment[key] = data[f"augment_{key}"]
-    self._datasets = [_Dataset(i, e, config, process_index, process_count, log)
+    self._datasets = [_Dataset(i, e, config, self.seed, process_index, process_count, log)
                       for i, e in enumerate(entries)]
     self.norm_stats = {d.name: copy.deepcopy(d.stats) for d in self._datasets}
     self._position = self._initial_position()
@@ -289,7 +316,7 @@ class TrainLoader:
     self._queue: queue.Queue | None = None
     self._stop = threading.Event()
     for d in self._datasets:  # decode (and so validate) the first block of each now
-      d.block(int(d.block_order(self.seed, process_index, 0)[0]))
+      d.block(d.block_key(0, 0))
 
   # -- position ------------------------------------------------------------------------------
 
@@ -322,27 +349,25 @@ class TrainLoader:
 
   # -- batches -------------------------------------------------------------------------------
 
-  def _take(self, d: _Dataset, pos: dict, count: int) -> list[tuple[int, np.ndarray]]:
-    """The next ``count`` windows of dataset ``d``: ``[(block, flat step ids)]``; advances pos."""
+  def _take(self, d: _Dataset, pos: dict, count: int) -> list[tuple[tuple, np.ndarray]]:
+    """The next ``count`` windows of dataset ``d``: ``[(block key, flat step ids)]``; advances pos."""
     out = []
     while count > 0:
-      order = d.block_order(self.seed, self.process_index, pos["epoch"])
-      b = int(order[pos["block"]])
-      perm = d.window_order(self.seed, self.process_index, pos["epoch"], b)
+      key = d.block_key(pos["epoch"], pos["block"])
+      perm = d.window_order(pos["epoch"], key)
       n = min(count, len(perm) - pos["window"])
-      out.append((b, perm[pos["window"]:pos["window"] + n]))
+      out.append((key, perm[pos["window"]:pos["window"] + n]))
       pos["window"] += n
       count -= n
       if pos["window"] == len(perm):
         pos["window"] = 0
         pos["block"] += 1
-        if pos["block"] == len(order):
+        if pos["block"] == d.num_blocks:
           pos["block"], pos["epoch"] = 0, pos["epoch"] + 1
-    order = d.block_order(self.seed, self.process_index, pos["epoch"])
-    current = int(order[pos["block"]])
-    following = (int(order[pos["block"] + 1]) if pos["block"] + 1 < len(order) else
-                 int(d.block_order(self.seed, self.process_index, pos["epoch"] + 1)[0]))
-    d.prefetch(sorted({current, following, *(b for b, _ in out)}))
+    current = d.block_key(pos["epoch"], pos["block"])
+    following = (d.block_key(pos["epoch"], pos["block"] + 1) if pos["block"] + 1 < d.num_blocks
+                 else d.block_key(pos["epoch"] + 1, 0))
+    d.prefetch([current, following, *(key for key, _ in out)])
     return out
 
   def _make_batch(self, position: dict) -> tuple[dict, dict]:
@@ -363,10 +388,10 @@ class TrainLoader:
       if not slots.size:
         continue
       start = 0
-      for block_id, flat in self._take(d, position["datasets"][d.index], slots.size):
+      for key, flat in self._take(d, position["datasets"][d.index], slots.size):
         where = slots[start:start + flat.size]
         start += flat.size
-        block = d.block(block_id)
+        block = d.block(key)
         w = block.windows(flat, j[where], model.action_chunk, self._prompt_fn, d.use_plan)
         if want_cloud:
           w["s1_cloud"] = self._clouds(rng, d, block, w["s1_flat"], num_points)

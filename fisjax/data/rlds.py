@@ -164,25 +164,41 @@ class RldsSource:
     return _nest([p for p in _image_paths(self.features) if p not in needed],
                  tfds.decode.SkipDecoding)
 
+  @property
+  def random_access(self) -> bool:
+    """True where any episode is read without reading those before it (array_record)."""
+    return self.file_format == "array_record"
+
   def read(self, start: int, stop: int, paths: Sequence[str]) -> Iterator[dict[str, Any]]:
     """Yields episodes ``start .. stop-1`` as flat ``{path: value}`` dicts (module docstring)."""
-    if not 0 <= start <= stop <= self.num_episodes:
-      raise ValueError(f"dataset {self.name!r}: episode range [{start}, {stop}) outside "
-                       f"[0, {self.num_episodes})")
-    if start == stop:
-      return iter(())
-    if self.file_format == "array_record":
-      return self._read_array_record(start, stop, paths)
-    return self._read_tf(start, stop, paths)
+    return self.read_indices(range(start, stop), paths)
 
-  def _read_array_record(self, start, stop, paths):
+  def read_indices(self, indices: Sequence[int], paths: Sequence[str]) -> Iterator[dict]:
+    """Yields the episodes ``indices``, in that order (tfrecord: one read per contiguous run)."""
+    indices = [int(i) for i in indices]
+    bad = [i for i in indices if not 0 <= i < self.num_episodes]
+    if bad:
+      raise ValueError(f"dataset {self.name!r}: episodes {bad[:5]} outside "
+                       f"[0, {self.num_episodes})")
+    if self.random_access:
+      return self._read_array_record(indices, paths)
+    return self._read_runs(indices, paths)
+
+  def _read_runs(self, indices, paths):
+    run_start = 0
+    for k in range(1, len(indices) + 1):
+      if k == len(indices) or indices[k] != indices[k - 1] + 1:
+        yield from self._read_tf(indices[run_start], indices[k - 1] + 1, paths)
+        run_start = k
+
+  def _read_array_record(self, indices, paths):
     key = tuple(sorted(paths))
     if key not in self._data_sources:
       self._data_sources[key] = self.builder.as_data_source(
           self.split, decoders=self._skip_decoders(paths) or None)
     source = self._data_sources[key]
     step_paths = [p for p in paths if p.startswith("steps/")]
-    for i in range(start, stop):
+    for i in indices:
       episode = source[i]
       steps = episode["steps"]
       step_list = [steps[k] for k in range(len(steps))]
