@@ -1,4 +1,4 @@
-"""The training loader end to end: contract, values, epochs, exact resume, shards, mixtures, errors."""
+"""The training loader end to end: contract, values, epochs, resume, shards, mixtures, errors."""
 
 import dataclasses
 import json

@@ -350,7 +350,7 @@ class TrainLoader:
   # -- batches -------------------------------------------------------------------------------
 
   def _take(self, d: _Dataset, pos: dict, count: int) -> list[tuple[tuple, np.ndarray]]:
-    """The next ``count`` windows of dataset ``d``: ``[(block key, flat step ids)]``; advances pos."""
+    """The next ``count`` windows of ``d``: ``[(block key, flat step ids)]``; advances pos."""
     out = []
     while count > 0:
       key = d.block_key(pos["epoch"], pos["block"])
