@@ -103,13 +103,16 @@ class _Dataset:
     self.cloud_kind = (validation.point_cloud_source(self.source, self.mapping)
                        if validation.needs_point_cloud(config.model) else None)
 
-    action_dim, state_dim = config.model.action_dim, config.model.state_dim
+    try:
+      action_mask = mappings_lib.action_norm_mask(self.mapping, config.model.action_dim)
+      state_mask = mappings_lib.state_norm_mask(self.mapping, config.model.state_dim)
+    except ValueError as e:
+      raise ValueError(f"dataset {self.name!r}, mapping {self.mapping_name!r}: {e}") from None
     self.stats = normalization.load_or_compute_stats(
         dataset=self.name, version_dir=self.source.version_dir, mapping_name=self.mapping_name,
         fingerprint=self.mapping.fingerprint(), num_episodes=self.source.num_episodes,
-        read_action_state=self._read_action_state,
-        action_mask=mappings_lib.action_norm_mask(self.mapping, action_dim),
-        state_mask=mappings_lib.state_norm_mask(self.mapping, state_dim), log=log)
+        read_action_state=self._read_action_state, action_mask=action_mask,
+        state_mask=state_mask, log=log)
 
     n = self.source.num_episodes
     if n < process_count:
@@ -152,7 +155,7 @@ class _Dataset:
                                   state, action, i)
       yield action, state
 
-  def _load(self, key: tuple[int, int]) -> EpisodeBlock:
+  def _load(self, key: tuple[int, int], progress: bool = False) -> EpisodeBlock:
     episodes = self.block_episodes(key)
     size = int(self.model_config.image_size)
     paths = sorted(set(self.roles.values()))
@@ -163,7 +166,12 @@ class _Dataset:
     depth: dict[str, list] = {}
     intrinsics: dict[str, list] = {}
     extrinsics: dict[str, list] = {}
-    for index, raw in zip(episodes, self.source.read_indices(episodes, paths)):
+    raws = self.source.read_indices(episodes, paths)
+    if progress:  # the first block, while the loader is built (later ones load in the background)
+      from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
+      raws = tqdm(raws, total=len(episodes), desc=f"decode {self.name}", unit="episode",
+                  leave=False)
+    for index, raw in zip(episodes, raws):
       action, state = self._mapped_vectors(raw, index)
       num_steps = action.shape[0]
       ep_images = {cam: np.asarray(raw[self.roles[f"images/{cam}"]])
@@ -212,12 +220,12 @@ class _Dataset:
         extrinsics={cam: cat(v).astype(np.float32) for cam, v in extrinsics.items()} or None,
     )
 
-  def block(self, key: tuple[int, int]) -> EpisodeBlock:
+  def block(self, key: tuple[int, int], progress: bool = False) -> EpisodeBlock:
     """The block ``key`` (from :meth:`block_key`), decoded (waits for a prefetch in flight)."""
     with self._lock:
       future = self._cache.get(key)
       if future is None:
-        future = self._cache[key] = self._executor.submit(self._load, key)
+        future = self._cache[key] = self._executor.submit(self._load, key, progress)
     return future.result()
 
   def prefetch(self, keep: Sequence[tuple[int, int]]) -> None:
@@ -316,7 +324,7 @@ class TrainLoader:
     self._queue: queue.Queue | None = None
     self._stop = threading.Event()
     for d in self._datasets:  # decode (and so validate) the first block of each now
-      d.block(d.block_key(0, 0))
+      d.block(d.block_key(0, 0), progress=True)
 
   # -- position ------------------------------------------------------------------------------
 
