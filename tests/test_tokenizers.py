@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -165,9 +167,17 @@ def test_sentencepiece_matches_processor(sp_model):
   np.testing.assert_array_equal(out["tokens"][:n], prompt + act.encode(np.zeros(2)).tolist() + [2])
 
 
-def test_sentencepiece_matches_transformers_llama(sp_model):
+def test_sentencepiece_matches_transformers_llama(sp_model, tmp_path):
   transformers = pytest.importorskip("transformers")
-  ref = transformers.LlamaTokenizer(vocab_file=sp_model, legacy=True)
+  if int(transformers.__version__.split(".")[0]) >= 5:
+    # transformers 5 builds LlamaTokenizer from a checkpoint folder's `tokenizer.model`; passing
+    # `vocab_file=` alone gives an empty vocabulary there.
+    folder = tmp_path / "llama_tokenizer"
+    folder.mkdir()
+    shutil.copy(sp_model, folder / "tokenizer.model")
+    ref = transformers.LlamaTokenizer.from_pretrained(str(folder), legacy=True, add_bos_token=True)
+  else:
+    ref = transformers.LlamaTokenizer(vocab_file=sp_model, legacy=True)
   tok = tk.SentencePieceTokenizer(sp_model)
   for s in SENTENCES:
     assert tok.encode(s) == ref(s)["input_ids"]
