@@ -97,17 +97,26 @@ def get_config():
   # ----------------------------------------------------------------------------------------------
   # Training (fisjax/training).
   train = config.train = ml_collections.ConfigDict()
-  train.steps = 2000
-  train.learning_rate = 3e-4
-  train.warmup_steps = 100
-  train.weight_decay = 0.0
-  train.grad_clip = 1.0
-  train.grad_accum_steps = 1
-  train.ema_decay = 0.0  # 0 disables the EMA of params
-  train.log_every = 20
-  train.checkpoint_every = 500
-  train.keep_checkpoints = 3
+  train.steps = 2000  # optimizer updates (each of data.batch_size samples, the global batch)
+  train.learning_rate = 3e-4  # peak of the schedule: linear warmup, then cosine decay
+  train.warmup_steps = 100  # linear warmup from 0 over this many steps
+  train.end_learning_rate = 0.0  # the cosine reaches this at train.steps
+  train.adam_b1 = 0.9  # AdamW betas and epsilon (the optax / PyTorch defaults, as OpenVLA)
+  train.adam_b2 = 0.999
+  train.adam_eps = 1e-8
+  train.weight_decay = 0.0  # AdamW decoupled decay; never on biases, norms, embeddings, tokens
+  train.grad_clip = 1.0  # clip the global gradient norm to this; <= 0 disables clipping
+  train.grad_accum_steps = 1  # micro-batches per step (data.batch_size must be a multiple)
+  train.ema_decay = 0.0  # 0 disables the EMA of params; e.g. 0.999 keeps ema_params in the state
+  train.log_every = 20  # steps between metrics.jsonl / TensorBoard records (window means)
+  train.tensorboard = True  # also write TensorBoard event files (imports TensorFlow, ~10 s)
+  train.checkpoint_every = 500  # steps between checkpoints (and one at the end)
+  train.keep_checkpoints = 3  # most recent checkpoints kept on disk
+  # Device mesh: "data" replicates params, "fsdp" shards them (and both split the batch).
   train.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))  # -1: all remaining devices
+  # Params (and their optimizer moments) of at least this many elements are sharded over "fsdp"
+  # on their largest dimension that the fsdp size divides; smaller ones are replicated.
+  train.fsdp_min_size = 2**14
 
   # ----------------------------------------------------------------------------------------------
   # Simulation suite (fisjax/sim) and evaluation (fisjax/eval).
