@@ -1,0 +1,104 @@
+"""Metrics of a run: ``metrics.jsonl``, TensorBoard event files and the learning-curve PNG.
+
+Only process 0 writes (the trainer builds a :class:`MetricsLogger` there and nowhere else).
+One JSONL record per logging interval::
+
+    {"step": 40, "loss": 0.61, "l_fast": 0.42, "l_slow": 0.19, "grad_norm": 1.3, "lr": 0.0003,
+     "steps_per_sec": 2.1, "wall_time": 35.2}
+
+Loss-like values are means over the steps of the interval; ``lr`` is the last step's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Mapping
+
+METRICS_FILE = "metrics.jsonl"
+CURVE_FILE = "learning_curve.png"
+
+
+def read_metrics(workdir: str) -> list[dict]:
+  """The records of ``<workdir>/metrics.jsonl``, in file order (empty when there is none)."""
+  path = os.path.join(workdir, METRICS_FILE)
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+class MetricsLogger:
+  """Appends records to ``metrics.jsonl`` and, if asked, to TensorBoard event files."""
+
+  def __init__(self, workdir: str, tensorboard: bool, resume_step: int = 0):
+    """
+    Args:
+      workdir: the run's directory.
+      tensorboard: write event files through ``tf.summary`` (imports TensorFlow, ~10 s).
+      resume_step: records after this step (written by a run that died before its next
+        checkpoint, and about to be redone) are dropped, so the file has one record per step.
+    """
+    self.path = os.path.join(workdir, METRICS_FILE)
+    kept = [r for r in read_metrics(workdir) if r.get("step", 0) <= resume_step]
+    with open(self.path, "w") as f:
+      f.writelines(json.dumps(r) + "\n" for r in kept)
+    self._tb = None
+    if tensorboard:
+      import tensorflow as tf  # lazily: a heavy import that only logging needs
+      try:  # tensorflow (not -cpu) would otherwise reserve GPU memory that JAX needs
+        tf.config.set_visible_devices([], "GPU")
+      except (RuntimeError, ValueError):
+        pass
+      self._tf = tf
+      self._tb = tf.summary.create_file_writer(workdir)
+
+  def write(self, step: int, record: Mapping[str, float]) -> None:
+    record = {"step": int(step), **{k: float(v) for k, v in record.items()}}
+    with open(self.path, "a") as f:
+      f.write(json.dumps(record) + "\n")
+    if self._tb is not None:
+      with self._tb.as_default(step=int(step)):
+        for key, value in record.items():
+          if key != "step":
+            self._tf.summary.scalar(f"train/{key}", value)
+
+  def close(self) -> None:
+    if self._tb is not None:
+      self._tb.flush()
+      self._tb.close()
+
+
+def plot_learning_curve(workdir: str) -> str | None:
+  """Writes ``<workdir>/learning_curve.png`` (loss, l_fast, l_slow against step); returns its
+  path, or None when there are no records."""
+  records = read_metrics(workdir)
+  if not records:
+    return None
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  by_step = {r["step"]: r for r in records}  # the last record of a step wins
+  steps = sorted(by_step)
+  fig, (ax_loss, ax_lr) = plt.subplots(1, 2, figsize=(10, 3.8))
+  for key in ("loss", "l_fast", "l_slow"):
+    if any(key in by_step[s] for s in steps):
+      xs = [s for s in steps if key in by_step[s]]
+      ax_loss.plot(xs, [by_step[s][key] for s in xs], label=key)
+  ax_loss.set_xlabel("step")
+  ax_loss.set_ylabel("loss")
+  if all(v > 0 for line in ax_loss.get_lines() for v in line.get_ydata()):
+    ax_loss.set_yscale("log")
+  ax_loss.legend()
+  ax_loss.grid(alpha=0.3)
+  ax_lr.plot(steps, [by_step[s].get("lr", float("nan")) for s in steps])
+  ax_lr.set_xlabel("step")
+  ax_lr.set_ylabel("learning rate")
+  ax_lr.grid(alpha=0.3)
+  fig.suptitle(os.path.basename(os.path.abspath(workdir)))
+  fig.tight_layout()
+  path = os.path.join(workdir, CURVE_FILE)
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+  return path

@@ -1,0 +1,275 @@
+"""The training loop: data -> sharded train step -> metrics and checkpoints, resuming where a
+previous run of the same workdir stopped.
+
+    summary = fisjax.training.train(config, "runs/tiny")
+
+Every process of a multi-host job runs this same function (after
+``fisjax.training.distributed.maybe_initialize``); each reads its own shard of the data, all take
+part in every checkpoint, and only process 0 writes logs, the progress bar and the plot.
+"""
+
+from __future__ import annotations
+
+import functools
+import glob
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Iterator
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from fisjax.training import checkpoint as checkpoint_lib
+from fisjax.training import logger as logger_lib
+from fisjax.training import optimizer as optimizer_lib
+from fisjax.training import sharding as sharding_lib
+from fisjax.training import train_step as train_step_lib
+
+
+class NonFiniteError(FloatingPointError):
+  """The loss or the gradients became NaN/Inf; training stopped without checkpointing."""
+
+
+# ------------------------------------------------------------------------------------------------
+# The dataset.
+
+SIM_DATASET = "fisjax_sim"
+
+
+def _dataset_present(data_dir: str, name: str) -> bool:
+  # A tfds dataset directory: <data_dir>/<name>/<version>/dataset_info.json.
+  return bool(glob.glob(os.path.join(data_dir, name, "*", "dataset_info.json")))
+
+
+def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
+  """Builds the built-in sim dataset first if it is configured, missing and
+  ``config.data.build_if_missing``. Other datasets are the user's; the loader reports them."""
+  for ds in config.data.datasets:
+    if ds.name != SIM_DATASET or _dataset_present(ds.data_dir, ds.name):
+      continue
+    if not config.data.build_if_missing:
+      raise FileNotFoundError(
+          f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r} and "
+          "config.data.build_if_missing is False; build it with `python -m fisjax.sim.collect "
+          f"--tasks all --episodes {config.data.episodes_per_task} --out {ds.data_dir}`")
+    if jax.process_index() == 0:
+      try:
+        from fisjax.sim import collect as collect_lib  # noqa: PLC0415
+        collect_fn = getattr(collect_lib, "collect")
+      except (ImportError, AttributeError) as e:
+        raise RuntimeError(
+            f"dataset {ds.name!r} is missing under data_dir={ds.data_dir!r}, and building it needs "
+            "`fisjax.sim.collect`, which is not available yet (issue 3: the sim suite). No "
+            f"stand-in data is made. ({type(e).__name__}: {e})") from e
+      log(f"dataset {ds.name!r} not found under {ds.data_dir!r}: building it first "
+          f"({config.data.episodes_per_task} episodes per task, tasks={config.sim.tasks!r}) ...")
+      t0 = time.time()
+      collect_fn(tasks=config.sim.tasks, episodes=int(config.data.episodes_per_task),
+                 out=ds.data_dir)
+      log(f"dataset {ds.name!r} built in {time.time() - t0:.0f} s")
+    if jax.process_count() > 1:
+      from jax.experimental import multihost_utils  # noqa: PLC0415
+      multihost_utils.sync_global_devices(f"fisjax_dataset_{ds.name}")
+
+
+def make_loader(config: ml_collections.ConfigDict, log=print):
+  ensure_dataset(config, log)
+  from fisjax import data as data_lib  # noqa: PLC0415
+  if not hasattr(data_lib, "make_train_loader"):
+    raise RuntimeError("fisjax.data.make_train_loader is not available yet (issue 4: the data "
+                       "pipeline)")
+  return data_lib.make_train_loader(config, jax.process_index(), jax.process_count())
+
+
+def _default_model():
+  from fisjax import losses  # noqa: PLC0415
+  from fisjax.models import fis  # noqa: PLC0415
+  return fis.init_params, losses.fis_loss
+
+
+# ------------------------------------------------------------------------------------------------
+# Helpers.
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+  if isinstance(d, dict):
+    out = {}
+    for k, v in d.items():
+      out.update(_flatten(v, f"{prefix}{k}."))
+    return out
+  return {prefix[:-1]: d}
+
+
+def _config_changes(saved: dict, current: dict) -> list[str]:
+  a, b = _flatten(saved), _flatten(current)
+  return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
+          if a.get(k) != b.get(k)]
+
+
+@jax.jit
+def _all_finite(tree) -> jax.Array:
+  leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+            if jnp.issubdtype(x.dtype, jnp.inexact)]
+  return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _print0(*args, **kwargs):
+  if jax.process_index() == 0:
+    print(*args, **kwargs, flush=True)
+
+
+# ------------------------------------------------------------------------------------------------
+
+def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss_fn=None,
+          loader: Iterator | None = None, until_step: int | None = None,
+          progress: bool = True) -> dict:
+  """Trains ``config`` in ``workdir``, resuming from its latest checkpoint.
+
+  Args:
+    config: the full config (``configs/tiny.py``); ``config.train`` drives this loop.
+    workdir: checkpoints, ``metrics.jsonl``, TensorBoard events and the learning curve go here.
+    init_fn: ``init_fn(config, rng) -> params``; defaults to ``fisjax.init_params``.
+    loss_fn: ``loss_fn(params, model_config, batch, rng) -> (loss, metrics)``; defaults to
+      ``fisjax.losses.fis_loss``.
+    loader: an iterator of host-local NumPy batches with ``norm_stats``, ``state()`` and
+      ``restore(state)``; defaults to ``fisjax.data.make_train_loader`` (building the sim
+      dataset first if it is missing).
+    until_step: stop (with a checkpoint) after this many steps instead of ``config.train.steps``;
+      the schedule still spans ``config.train.steps``. For staged runs and resume tests.
+    progress: show the tqdm progress bar (process 0 only).
+
+  Returns:
+    ``{"start_step", "step", "wall_time", "final_loss", "workdir", "state"}`` (``state`` the final
+    train state, sharded over the mesh).
+
+  Raises:
+    NonFiniteError: the loss or gradients of some step were NaN/Inf. The message names the step
+      and the metrics; no checkpoint of that state (or any later one) is written.
+  """
+  t_start = time.time()
+  tc = config.train
+  workdir = os.path.abspath(workdir)
+  os.makedirs(workdir, exist_ok=True)
+  if init_fn is None or loss_fn is None:
+    default_init, default_loss = _default_model()
+    init_fn, loss_fn = init_fn or default_init, loss_fn or default_loss
+
+  mesh = sharding_lib.make_mesh(tc.mesh)
+  divisor = math.lcm(sharding_lib.batch_divisor(mesh), jax.process_count())
+  if int(config.data.batch_size) % divisor:
+    raise ValueError(
+        f"config.data.batch_size={config.data.batch_size} (the global batch) must be a multiple "
+        f"of {divisor}: the mesh {dict(mesh.shape)} splits the batch over "
+        f"{sharding_lib.batch_divisor(mesh)} devices and {jax.process_count()} processes")
+  if loader is None:
+    loader = make_loader(config, _print0)
+
+  optimizer = optimizer_lib.make_optimizer(tc)
+  init = functools.partial(train_step_lib.init_train_state, config, init_fn, optimizer)
+  rng = jax.random.PRNGKey(int(config.seed))
+  abstract = jax.eval_shape(init, rng)
+  shardings = sharding_lib.state_shardings(abstract, mesh, int(tc.fsdp_min_size))
+  abstract = jax.tree.map(
+      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+
+  config_json = json.loads(config.to_json_best_effort())
+  ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
+  restored = ckpt.restore_latest(abstract)
+  if restored is not None:
+    state = restored["state"]
+    if restored["data_position"] is not None:
+      loader.restore(restored["data_position"])
+    changes = _config_changes(restored["config"], config_json)
+    _print0(f"resuming from {ckpt.step_dir(restored['step'])}"
+            + (f"; config changes since: {changes}" if changes else ""))
+  else:
+    state = jax.jit(init, out_shardings=shardings)(rng)
+  start = int(jax.device_get(state["step"]))
+  end = int(tc.steps if until_step is None else min(until_step, tc.steps))
+
+  step_fn = train_step_lib.jit_train_step(
+      train_step_lib.make_train_step(config, loss_fn, optimizer, mesh), shardings, mesh)
+
+  is_main = jax.process_index() == 0
+  log = logger_lib.MetricsLogger(workdir, bool(tc.tensorboard), resume_step=start) \
+      if is_main else None
+  bar = None
+  if is_main and progress and end > start:
+    from tqdm.auto import tqdm  # noqa: PLC0415
+    bar = tqdm(total=end, initial=start, unit="step", dynamic_ncols=True, file=sys.stdout)
+
+  pending: list[tuple[int, dict]] = []  # device metrics not yet looked at (keeps dispatch async)
+  last_flush = (time.time(), start)
+  final_loss = float("nan")
+
+  def flush(step: int) -> None:
+    nonlocal last_flush, final_loss
+    values = [(s, jax.device_get(m)) for s, m in pending]
+    pending.clear()
+    for s, m in values:
+      if m["finite"] < 1.0:
+        bad = {k: float(v) for k, v in m.items() if k != "finite" and not math.isfinite(float(v))}
+        latest = ckpt.latest_step()
+        raise NonFiniteError(
+            f"training stopped at step {s}: non-finite {sorted(bad) or 'values'} ({bad}); "
+            f"metrics of that step: { {k: float(v) for k, v in m.items()} }. No checkpoint was "
+            f"written for step {s} or later; the last checkpoint is "
+            f"{ckpt.step_dir(latest) if latest is not None else 'none'}.")
+    if not values:
+      return
+    now = time.time()
+    record = {k: float(np.mean([m[k] for _, m in values])) for k in values[-1][1]
+              if k not in ("finite", "lr")}
+    record["lr"] = float(values[-1][1]["lr"])
+    record["steps_per_sec"] = (step - last_flush[1]) / max(now - last_flush[0], 1e-9)
+    record["wall_time"] = now - t_start
+    last_flush = (now, step)
+    final_loss = float(values[-1][1]["loss"])
+    if log is not None:
+      log.write(step, record)
+    if bar is not None:
+      bar.set_postfix(loss=f"{record['loss']:.4f}", refresh=False)
+
+  def save(step: int) -> None:
+    if not bool(jax.device_get(_all_finite(state["params"]))):
+      raise NonFiniteError(f"training stopped at step {step}: the parameters hold NaN/Inf although "
+                           "the loss and gradients were finite; no checkpoint was written.")
+    ckpt.save(step, state, loader.state(), getattr(loader, "norm_stats", None), config_json)
+
+  step = start
+  try:
+    while step < end:
+      try:
+        local_batch = next(loader)
+      except StopIteration:
+        raise RuntimeError(f"the data loader ran out at step {step} of {end}") from None
+      batch = sharding_lib.make_global_batch(local_batch, mesh)
+      state, metrics = step_fn(state, batch)
+      step += 1
+      pending.append((step, metrics))
+      checkpoint_now = step % int(tc.checkpoint_every) == 0 or step == end
+      if step % int(tc.log_every) == 0 or checkpoint_now:
+        flush(step)
+      if checkpoint_now:
+        save(step)
+      if bar is not None:
+        bar.update(1)
+    flush(step)
+  finally:
+    if bar is not None:
+      bar.close()
+    ckpt.close()  # waits for a background save: a finished run's last checkpoint is on disk
+    if log is not None:
+      log.close()
+
+  wall = time.time() - t_start
+  if is_main and end > start:
+    logger_lib.plot_learning_curve(workdir)
+  _print0(f"fisjax train: step {step}/{tc.steps} ({step - start} this run) in {wall:.1f} s wall, "
+          f"final loss {final_loss:.5f}, workdir {workdir}")
+  return {"start_step": start, "step": step, "wall_time": wall, "final_loss": final_loss,
+          "workdir": workdir, "state": state}
