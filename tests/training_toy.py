@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
@@ -29,6 +30,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 IN, HIDDEN, OUT = 8, 64, 4
+#: One persistent compilation cache for every toy run of the test session and its subprocesses,
+#: so that each distinct train step compiles once (the toy's steps take 2-5 s to compile here).
+XLA_CACHE = os.path.join(tempfile.gettempdir(), f"fisjax_test_xla_cache_{os.getuid()}")
 
 
 def toy_config(**train_overrides):
@@ -37,7 +41,7 @@ def toy_config(**train_overrides):
   config.data.batch_size = 16
   train = {"steps": 4, "warmup_steps": 1, "learning_rate": 1e-2, "weight_decay": 0.01,
            "log_every": 1, "checkpoint_every": 2, "keep_checkpoints": 3, "tensorboard": False,
-           "fsdp_min_size": 64, "ema_decay": 0.9}
+           "fsdp_min_size": 64, "ema_decay": 0.9, "compilation_cache_dir": XLA_CACHE}
   train.update(train_overrides)
   for k, v in train.items():
     config.train[k] = v
@@ -135,7 +139,8 @@ def _kill_during_save(step):
   def save_fn(self, item, directory):
     result = original(self, item, directory)
     path = str(directory)
-    if f"/{step}.orbax-checkpoint-tmp" in path and path.rstrip("/").endswith("data"):
+    # e.g. W/checkpoints/4.orbax-checkpoint-tmp/data.orbax-checkpoint-tmp
+    if f"/{step}.orbax-checkpoint-tmp" in path and os.path.basename(path).startswith("data"):
       print(f"KILLING during save of step {step} ({path})", flush=True)
       os.kill(os.getpid(), signal.SIGKILL)
     return result

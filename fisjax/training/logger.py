@@ -35,7 +35,9 @@ class MetricsLogger:
     """
     Args:
       workdir: the run's directory.
-      tensorboard: write event files through ``tf.summary`` (imports TensorFlow, ~10 s).
+      tensorboard: also write TensorBoard event files (through tensorboardX: ``tf.summary``
+        needs the separate ``tensorboard`` package, which TensorFlow 2.21 no longer pulls in,
+        and a 10 s TensorFlow import; tensorboardX imports in under a second).
       resume_step: records after this step (written by a run that died before its next
         checkpoint, and about to be redone) are dropped, so the file has one record per step.
     """
@@ -45,23 +47,17 @@ class MetricsLogger:
       f.writelines(json.dumps(r) + "\n" for r in kept)
     self._tb = None
     if tensorboard:
-      import tensorflow as tf  # lazily: a heavy import that only logging needs
-      try:  # tensorflow (not -cpu) would otherwise reserve GPU memory that JAX needs
-        tf.config.set_visible_devices([], "GPU")
-      except (RuntimeError, ValueError):
-        pass
-      self._tf = tf
-      self._tb = tf.summary.create_file_writer(workdir)
+      import tensorboardX  # noqa: PLC0415  (only logging needs it)
+      self._tb = tensorboardX.SummaryWriter(logdir=workdir)
 
   def write(self, step: int, record: Mapping[str, float]) -> None:
     record = {"step": int(step), **{k: float(v) for k, v in record.items()}}
     with open(self.path, "a") as f:
       f.write(json.dumps(record) + "\n")
     if self._tb is not None:
-      with self._tb.as_default(step=int(step)):
-        for key, value in record.items():
-          if key != "step":
-            self._tf.summary.scalar(f"train/{key}", value)
+      for key, value in record.items():
+        if key != "step":
+          self._tb.add_scalar(f"train/{key}", value, global_step=int(step))
 
   def close(self) -> None:
     if self._tb is not None:

@@ -104,7 +104,7 @@ def make_train_step(config: ml_collections.ConfigDict, loss_fn: LossFn,
       total, _ = jax.lax.scan(body, zeros, (jnp.arange(accum), micro))
       loss, metrics, grads = jax.tree.map(lambda x: x / accum, total)
 
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     updates, opt_state = optimizer.update(grads, state["opt_state"], params)
     new_params = optax.apply_updates(params, updates)
     new_state = dict(state, step=state["step"] + 1, params=new_params, opt_state=opt_state)

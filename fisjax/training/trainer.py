@@ -117,6 +117,17 @@ def _all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def use_compilation_cache(path: str) -> None:
+  """Points JAX's persistent compilation cache at ``path`` (also mid-process): a restarted run
+  then loads its compiled train step instead of compiling it again. The cache runs code it
+  finds, so it must be a directory only you write to."""
+  from jax.experimental.compilation_cache import compilation_cache as cc  # noqa: PLC0415
+  path = os.path.abspath(os.path.expanduser(path))
+  if jax.config.jax_compilation_cache_dir != path:
+    cc.set_cache_dir(path)
+    cc.reset_cache()
+
+
 def _print0(*args, **kwargs):
   if jax.process_index() == 0:
     print(*args, **kwargs, flush=True)
@@ -154,6 +165,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   tc = config.train
   workdir = os.path.abspath(workdir)
   os.makedirs(workdir, exist_ok=True)
+  if tc.compilation_cache_dir:
+    use_compilation_cache(tc.compilation_cache_dir.format(workdir=workdir))
   if init_fn is None or loss_fn is None:
     default_init, default_loss = _default_model()
     init_fn, loss_fn = init_fn or default_init, loss_fn or default_loss

@@ -1,0 +1,84 @@
+"""Exact resume through the real trainer, checkpoint manager and data position; the NaN guard;
+the run's logs (metrics.jsonl, TensorBoard events, learning curve)."""
+
+import glob
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import fisjax  # noqa: F401  (XLA flags)
+import training_toy as toy
+from fisjax.training import checkpoint, trainer
+
+
+def _max_abs_diff(a, b):
+  diffs = [float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+           for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))]
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  return max(diffs)
+
+
+def _train(config, workdir, loader=None, **kwargs):
+  loader = loader or toy.ToyLoader(config.data.batch_size)
+  return trainer.train(config, str(workdir), init_fn=toy.init_fn, loss_fn=toy.loss_fn,
+                       loader=loader, progress=False, **kwargs)
+
+
+class _ForgetfulLoader(toy.ToyLoader):
+  def restore(self, state):  # a loader that loses its position: resume must then differ
+    del state
+
+
+def test_resume_is_exact(tmp_path):
+  config = toy.toy_config(steps=4, tensorboard=True)
+  straight = _train(config, tmp_path / "straight")
+
+  first = _train(config, tmp_path / "resumed", until_step=2)
+  assert first["step"] == 2
+  assert checkpoint.Checkpointer(tmp_path / "resumed", keep=3).all_steps() == [2]
+  loader = toy.ToyLoader(config.data.batch_size)
+  resumed = _train(config, tmp_path / "resumed", loader=loader)
+  assert resumed["start_step"] == 2 and resumed["step"] == 4
+  assert loader.position == 4  # the data position came back from the checkpoint
+
+  # Everything in the state: params, Adam moments, EMA, step and rng.
+  assert _max_abs_diff(straight["state"], resumed["state"]) <= 1e-6
+  # The checkpoints on disk agree too, and hold the stats and the data position.
+  ckpt = checkpoint.load_for_inference(tmp_path / "resumed")
+  assert ckpt["step"] == 4
+  assert _max_abs_diff(ckpt["params"], straight["state"]["params"]) <= 1e-6
+  ema = checkpoint.load_for_inference(tmp_path / "resumed", ema=True)["params"]
+  assert _max_abs_diff(ema, straight["state"]["ema_params"]) <= 1e-6
+  assert _max_abs_diff(ema, ckpt["params"]) > 1e-4  # the EMA is not the params
+  np.testing.assert_array_equal(ckpt["norm_stats"]["toy"]["action"]["q99"], np.ones(4))
+  assert ckpt["config"]["train"]["steps"] == 4
+
+  # Negative control: without the data position the resumed run sees other batches.
+  _train(config, tmp_path / "forgetful", until_step=2)
+  forgetful = _train(config, tmp_path / "forgetful",
+                     loader=_ForgetfulLoader(config.data.batch_size))
+  assert _max_abs_diff(straight["state"]["params"], forgetful["state"]["params"]) > 1e-4
+
+  # Logs: one metrics record per step even across the restart, a plot, TensorBoard events.
+  records = [json.loads(line) for line in open(tmp_path / "resumed" / "metrics.jsonl")]
+  assert [r["step"] for r in records] == [1, 2, 3, 4]
+  straight_records = [json.loads(line) for line in open(tmp_path / "straight" / "metrics.jsonl")]
+  np.testing.assert_allclose([r["loss"] for r in records], [r["loss"] for r in straight_records],
+                             rtol=1e-6)
+  assert {"loss", "l_fast", "l_slow", "grad_norm", "lr", "steps_per_sec"} <= set(records[-1])
+  assert os.path.getsize(tmp_path / "resumed" / "learning_curve.png") > 1000
+  assert glob.glob(str(tmp_path / "straight" / "events.out.tfevents.*"))
+
+
+def test_nan_guard_names_the_step_and_writes_no_checkpoint(tmp_path):
+  # Batch 2 (0-based) holds a NaN: step 3 fails. Metrics are only looked at every 5 steps or at
+  # a checkpoint (step 4), so the guard must still name step 3 and must not save step 4.
+  config = toy.toy_config(steps=6, log_every=5, checkpoint_every=2)
+  loader = toy.ToyLoader(config.data.batch_size, nan_at=2)
+  with pytest.raises(trainer.NonFiniteError, match=r"step 3: non-finite \['grad_norm', 'l_fast'"):
+    _train(config, tmp_path, loader=loader)
+  assert checkpoint.Checkpointer(tmp_path, keep=3).all_steps() == [2]
+  assert not glob.glob(str(tmp_path / "checkpoints" / "4*"))

@@ -1,0 +1,142 @@
+"""Mesh resolution, sharding rules, the optimizer against a float64 NumPy AdamW, JSON encoding."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+import fisjax  # noqa: F401  (XLA flags)
+from fisjax.training import checkpoint, optimizer, sharding
+import training_toy
+
+
+def test_mesh_shape_resolves_minus_one_and_rejects_bad_sizes():
+  assert sharding.mesh_shape({"data": -1, "fsdp": 2}, 8) == {"data": 4, "fsdp": 2}
+  assert sharding.mesh_shape({"data": 2, "fsdp": -1}, 8) == {"data": 2, "fsdp": 4}
+  with pytest.raises(ValueError, match="needs 6 devices"):
+    sharding.mesh_shape({"data": 3, "fsdp": 2}, 8)
+  with pytest.raises(ValueError, match="at most one axis"):
+    sharding.mesh_shape({"data": -1, "fsdp": -1}, 8)
+  with pytest.raises(ValueError, match="unknown axes.*tensor"):
+    sharding.mesh_shape({"data": -1, "tensor": 2}, 8)
+  with pytest.raises(ValueError, match="do not divide"):
+    sharding.mesh_shape({"data": -1, "fsdp": 3}, 8)
+
+
+def test_make_mesh_on_this_host():
+  mesh = sharding.make_mesh({"data": -1, "fsdp": 1})
+  assert mesh.axis_names == ("data", "fsdp")
+  assert mesh.devices.size == jax.device_count()
+
+
+@pytest.mark.parametrize("shape, fsdp, min_size, expected", [
+    ((4096, 11008), 8, 1024, P(None, "fsdp")),   # largest divisible dim
+    ((11008, 4096), 8, 1024, P("fsdp", None)),
+    ((32000, 4096), 3, 1024, P()),               # 3 divides neither dimension
+    ((30, 4096), 3, 1024, P("fsdp", None)),      # only the divisible one, even if smaller
+    ((4096,), 8, 1 << 14, P()),                  # below the size threshold: replicated
+    ((), 8, 0, P()),                             # scalars (Adam's count) replicated
+    ((64, 64), 1, 0, P()),                       # no fsdp axis
+    ((8, 8), 2, 0, P("fsdp", None)),             # tie: the first dimension
+])
+def test_param_partition_spec(shape, fsdp, min_size, expected):
+  assert sharding.param_partition_spec(shape, fsdp, min_size) == expected
+
+
+def test_optimizer_state_follows_params():
+  mesh = sharding.make_mesh({"data": 1, "fsdp": 1}, devices=jax.devices()[:1])
+  params = training_toy.init_fn(None, jax.random.PRNGKey(0))
+  opt = optimizer.make_optimizer(training_toy.toy_config().train)
+  state = {"params": params, "opt_state": opt.init(params)}
+  shardings = sharding.state_shardings(state, mesh, 64)
+  adam = [s for s in jax.tree.leaves(state["opt_state"], is_leaf=lambda x: hasattr(x, "mu"))
+          if hasattr(s, "mu")][0]
+  adam_sh = [s for s in jax.tree.leaves(shardings["opt_state"],
+                                        is_leaf=lambda x: hasattr(x, "mu")) if hasattr(s, "mu")][0]
+  assert jax.tree.structure(adam.mu) == jax.tree.structure(params)
+  assert jax.tree.leaves(adam_sh.mu) == jax.tree.leaves(shardings["params"])
+
+
+def test_weight_decay_mask():
+  params = {
+      "llm": {"embed": {"embedding": jnp.zeros((10, 4))}, "final_norm": {"scale": jnp.zeros(4)},
+              "block_0": {"attn": {"q": {"kernel": jnp.zeros((4, 4))}},
+                          "mlp": {"bias": jnp.zeros(4)}},
+              "lm_head": {"kernel": jnp.zeros((4, 10))}},
+      "vision": {"pos_embedding": jnp.zeros((1, 16, 4)), "registers": jnp.zeros((1, 4, 4)),
+                 "cls_token": jnp.zeros((1, 1, 4)), "ls1": {"scale": jnp.zeros(4)}},
+      "action_embed": {"Dense_0": {"kernel": jnp.zeros((7, 4))}},
+  }
+  mask = optimizer.weight_decay_mask(params)
+  decayed = sorted(jax.tree_util.keystr(k) for k, v in
+                   jax.tree_util.tree_flatten_with_path(mask)[0] if v)
+  assert decayed == ["['action_embed']['Dense_0']['kernel']",
+                     "['llm']['block_0']['attn']['q']['kernel']", "['llm']['lm_head']['kernel']"]
+
+
+def test_schedule_matches_closed_form():
+  train = training_toy.toy_config(steps=50, warmup_steps=10, learning_rate=1e-3,
+                                  end_learning_rate=1e-5).train
+  schedule = optimizer.learning_rate_schedule(train)
+  for s in [0, 3, 10, 11, 30, 49, 50]:
+    if s < 10:
+      expected = 1e-3 * s / 10
+    else:
+      expected = 1e-5 + (1e-3 - 1e-5) * 0.5 * (1 + math.cos(math.pi * (s - 10) / 40))
+    np.testing.assert_allclose(float(schedule(s)), expected, rtol=1e-5, atol=1e-9)
+  with pytest.raises(ValueError, match="warmup_steps"):
+    optimizer.learning_rate_schedule(training_toy.toy_config(steps=5, warmup_steps=5).train)
+
+
+def test_optimizer_matches_numpy_adamw_with_clipping_and_mask():
+  train = training_toy.toy_config(steps=10, warmup_steps=2, learning_rate=1e-2,
+                                  weight_decay=0.1, grad_clip=0.5).train
+  opt = optimizer.make_optimizer(train)
+  rng = np.random.default_rng(0)
+  params = {"w": {"kernel": rng.normal(size=(3, 4))}, "b": {"bias": rng.normal(size=(4,))}}
+  params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+  ref = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
+  m = jax.tree.map(np.zeros_like, ref)
+  v = jax.tree.map(np.zeros_like, ref)
+  state = opt.init(params)
+  decay = {"w": {"kernel": True}, "b": {"bias": False}}
+  for t in range(1, 5):
+    grads = {"w": {"kernel": rng.normal(size=(3, 4))}, "b": {"bias": rng.normal(size=(4,))}}
+    # float64 reference: clip by global norm, Adam moments with bias correction, decoupled decay.
+    gnorm = math.sqrt(sum(float(np.sum(g ** 2)) for g in jax.tree.leaves(grads)))
+    g64 = jax.tree.map(lambda g: g * min(1.0, 0.5 / gnorm), grads)
+    lr = 1e-2 * (t - 1) / 2 if t - 1 < 2 else \
+        0.5 * 1e-2 * (1 + math.cos(math.pi * (t - 1 - 2) / 8))
+    m = jax.tree.map(lambda a, g: 0.9 * a + 0.1 * g, m, g64)
+    v = jax.tree.map(lambda a, g: 0.999 * a + 0.001 * g * g, v, g64)
+    ref = jax.tree.map(
+        lambda p, a, b, d: p - lr * (a / (1 - 0.9 ** t) / (np.sqrt(b / (1 - 0.999 ** t)) + 1e-8)
+                                     + (0.1 * p if d else 0.0)),
+        ref, m, v, decay)
+    updates, state = opt.update(jax.tree.map(lambda g: jnp.asarray(g, jnp.float32), grads),
+                                state, params)
+    params = jax.tree.map(lambda p, u: p + u, params, updates)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ref)):
+      np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-6)
+
+
+def test_json_encoding_round_trips_arrays():
+  stats = {"fisjax_sim": {"action": {"q01": np.arange(7, dtype=np.float32) / 3,
+                                     "mask": np.array([True] * 6 + [False])},
+                          "num_transitions": np.int64(12), "name": "x"}}
+  back = checkpoint.from_jsonable(checkpoint.to_jsonable(stats))
+  np.testing.assert_array_equal(back["fisjax_sim"]["action"]["q01"], stats["fisjax_sim"]["action"]["q01"])
+  assert back["fisjax_sim"]["action"]["q01"].dtype == np.float32
+  assert back["fisjax_sim"]["action"]["mask"].dtype == np.bool_
+  assert back["fisjax_sim"]["num_transitions"] == 12 and back["fisjax_sim"]["name"] == "x"
+
+
+def test_global_batch_error_names_the_key():
+  mesh = sharding.make_mesh({"data": -1, "fsdp": 1})
+  out = sharding.make_global_batch({"a": np.zeros((4, 2), np.float32)}, mesh)
+  assert out["a"].shape == (4, 2) and isinstance(out["a"], jax.Array)
+  with pytest.raises(ValueError, match=r"batch\['s1_obs'\]\['state'\].*shape \(\)"):
+    sharding.make_global_batch({"s1_obs": {"state": np.float32(1.0)}}, mesh)
