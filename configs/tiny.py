@@ -109,7 +109,7 @@ def get_config():
   train.grad_accum_steps = 1  # micro-batches per step (data.batch_size must be a multiple)
   train.ema_decay = 0.0  # 0 disables the EMA of params; e.g. 0.999 keeps ema_params in the state
   train.log_every = 20  # steps between metrics.jsonl / TensorBoard records (window means)
-  train.tensorboard = True  # also write TensorBoard event files (imports TensorFlow, ~10 s)
+  train.tensorboard = True  # also write TensorBoard event files into the workdir
   train.checkpoint_every = 500  # steps between checkpoints (and one at the end)
   train.keep_checkpoints = 3  # most recent checkpoints kept on disk
   # Device mesh: "data" replicates params, "fsdp" shards them (and both split the batch).
@@ -117,6 +117,9 @@ def get_config():
   # Params (and their optimizer moments) of at least this many elements are sharded over "fsdp"
   # on their largest dimension that the fsdp size divides; smaller ones are replicated.
   train.fsdp_min_size = 2**14
+  # JAX's persistent compilation cache, so that a resumed run does not compile its train step
+  # again; "{workdir}" is replaced by the run's workdir, "" disables it.
+  train.compilation_cache_dir = "{workdir}/xla_cache"
 
   # ----------------------------------------------------------------------------------------------
   # Simulation suite (fisjax/sim) and evaluation (fisjax/eval).
