@@ -62,9 +62,11 @@ def init_fn(config, rng):
 
 def loss_fn(params, model_config, batch, rng):
   """MSE (``l_fast``) of a noisy-input MLP plus a small output penalty (``l_slow``): uses the rng,
-  so that a wrong per-step key breaks exact resume."""
+  so that a wrong per-step key breaks exact resume (``rng=None``: no noise)."""
   dtype = jnp.dtype(model_config.dtype)
-  x = batch["x"] + 0.05 * jax.random.normal(rng, batch["x"].shape)
+  x = batch["x"]
+  if rng is not None:
+    x = x + 0.05 * jax.random.normal(rng, x.shape)
   p = jax.tree.map(lambda w: w.astype(dtype), params)
   h = jnp.tanh(x.astype(dtype) @ p["dense_0"]["kernel"] + p["dense_0"]["bias"]) * p["norm"]["scale"]
   pred = (h @ p["dense_1"]["kernel"] + p["dense_1"]["bias"]).astype(jnp.float32)
