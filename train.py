@@ -1,9 +1,50 @@
-"""Trains FiS-VLA: `python train.py --config configs/tiny.py --workdir runs/tiny`.
+"""Trains FiS-VLA.
 
-Not implemented yet: issue 4 (training) brings it. Exits with an error instead of pretending.
+    python train.py --config configs/tiny.py --workdir runs/tiny
+    python train.py --config configs/tiny.py --workdir runs/tiny --config.train.steps=500 \
+        --config.train.mesh.fsdp=2
+
+Runs again on the same workdir resume from its latest checkpoint. The workdir receives
+``checkpoints/``, ``metrics.jsonl``, TensorBoard event files and ``learning_curve.png``.
+
+Several hosts: start the same command on every host with the coordinator's address, the number
+of processes and this process's id (flags below, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
+JAX_PROCESS_ID; under SLURM or mpirun nothing is needed); the workdir must be on a shared file
+system. See fisjax/training/distributed.py.
 """
+
+from __future__ import annotations
+
+import fisjax  # noqa: F401  isort: skip  (sets XLA flags before JAX starts)
 
 import sys
 
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Checkpoints, logs and plots go here.")
+_COORDINATOR = flags.DEFINE_string("coordinator_address", None,
+                                   "host:port of process 0, for multi-host training.")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Processes of a multi-host job.")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's index in the job.")
+
+
+def main(argv):
+  del argv
+  if not flags.FLAGS["verbosity"].present:  # orbax and JAX log much at INFO, under the progress bar
+    logging.set_verbosity(logging.WARNING)
+  from fisjax.training import distributed, trainer  # noqa: PLC0415
+  distributed.maybe_initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+  try:
+    trainer.train(_CONFIG.value, _WORKDIR.value)
+  except (trainer.NonFiniteError, trainer.UnavailableError) as e:
+    # Errors the user acts on: said plainly, without a traceback through the trainer.
+    print(f"train.py: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+    return 1
+  return 0
+
+
 if __name__ == "__main__":
-  sys.exit("train.py is not implemented yet (issue 4: the train step, data and checkpoints).")
+  app.run(main)

@@ -13,26 +13,21 @@ import pytest
 import training_toy as toy
 
 CHILD = r"""
-import functools, json, os, sys
+import json, os, sys
 sys.path[:0] = [sys.argv[1], os.path.join(sys.argv[1], "tests")]
 import training_toy as toy  # imports fisjax first: it appends its XLA flag to ours
 import jax, numpy as np
-from fisjax.training import optimizer, sharding, train_step, trainer
+from fisjax.training import sharding, train_step, trainer
 
 assert jax.device_count() == 8, jax.devices()
 out = {"xla_flags": os.environ["XLA_FLAGS"]}
 
 def run(config, mesh, batches, loss_fn=toy.loss_fn):
-  opt = optimizer.make_optimizer(config.train)
-  init = functools.partial(train_step.init_train_state, config, toy.init_fn, opt)
-  abstract = jax.eval_shape(init, jax.random.PRNGKey(0))
-  shardings = sharding.state_shardings(abstract, mesh, config.train.fsdp_min_size)
-  state = jax.jit(init, out_shardings=shardings)(jax.random.PRNGKey(0))
-  step = train_step.jit_train_step(
-      train_step.make_train_step(config, loss_fn, opt, mesh), shardings, mesh)
+  training = train_step.make_training(config, toy.init_fn, loss_fn, mesh)
+  state = training.init(jax.random.PRNGKey(0))
   losses = []
   for b in batches:
-    state, metrics = step(state, sharding.make_global_batch(b, mesh))
+    state, metrics = training.step(state, sharding.make_global_batch(b, mesh))
     losses.append(float(metrics["loss"]))
   return state, losses
 

@@ -140,3 +140,17 @@ def test_global_batch_error_names_the_key():
   assert out["a"].shape == (4, 2) and isinstance(out["a"], jax.Array)
   with pytest.raises(ValueError, match=r"batch\['s1_obs'\]\['state'\].*shape \(\)"):
     sharding.make_global_batch({"s1_obs": {"state": np.float32(1.0)}}, mesh)
+
+
+def test_missing_sim_dataset_is_reported_not_faked(tmp_path, monkeypatch):
+  from fisjax.training import trainer  # noqa: PLC0415
+  config = training_toy.toy_config()
+  config.data.datasets[0].data_dir = str(tmp_path / "nowhere")
+  config.data.build_if_missing = False
+  with pytest.raises(trainer.UnavailableError, match=r"'fisjax_sim' not found.*fisjax\.sim\.collect"):
+    trainer.ensure_dataset(config, log=lambda *_: None)
+  config.data.build_if_missing = True
+  monkeypatch.setitem(__import__("sys").modules, "fisjax.sim.collect", None)  # import fails
+  with pytest.raises(trainer.UnavailableError, match=r"fisjax\.sim\.collect`, which is not available"):
+    trainer.ensure_dataset(config, log=lambda *_: None)
+  assert not (tmp_path / "nowhere").exists()  # nothing was made up

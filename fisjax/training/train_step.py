@@ -15,6 +15,8 @@ orbax saves and restores it as an ordinary pytree::
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -24,7 +26,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from fisjax.training import sharding as sharding_lib
-from fisjax.training.optimizer import learning_rate_schedule
+from fisjax.training.optimizer import learning_rate_schedule, make_optimizer
 
 #: ``loss_fn(params, model_config, batch, rng) -> (loss, metrics)``; fisjax.losses.fis_loss.
 LossFn = Callable[[Any, ml_collections.ConfigDict, Any, jax.Array], tuple[jax.Array, dict]]
@@ -130,3 +132,28 @@ def jit_train_step(step: Callable, state_shardings: Any, mesh: Mesh) -> Callable
       in_shardings=(state_shardings, sharding_lib.batch_sharding(mesh)),
       out_shardings=(state_shardings, sharding_lib.replicated(mesh)),
       donate_argnums=(0,))
+
+
+@dataclasses.dataclass(frozen=True)
+class Training:
+  """Everything :func:`make_training` derives from a config, a model and a mesh."""
+  mesh: Mesh
+  optimizer: optax.GradientTransformation
+  abstract_state: Any  # jax.ShapeDtypeStruct leaves carrying their target sharding
+  shardings: Any  # NamedSharding per state leaf (fisjax/training/sharding.py rules)
+  init: Callable[[jax.Array], dict]  # jitted: rng -> state, created directly sharded
+  step: Callable[[dict, Any], tuple[dict, dict]]  # jitted train step, state donated
+
+
+def make_training(config: ml_collections.ConfigDict, init_fn: InitFn, loss_fn: LossFn,
+                  mesh: Mesh) -> Training:
+  """The optimizer, the state's shardings, and the jitted init and train step over ``mesh``."""
+  optimizer = make_optimizer(config.train)
+  init = functools.partial(init_train_state, config, init_fn, optimizer)
+  abstract = jax.eval_shape(init, jax.random.PRNGKey(0))
+  shardings = sharding_lib.state_shardings(abstract, mesh, int(config.train.fsdp_min_size))
+  abstract = jax.tree.map(
+      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+  step = jit_train_step(make_train_step(config, loss_fn, optimizer, mesh), shardings, mesh)
+  return Training(mesh=mesh, optimizer=optimizer, abstract_state=abstract, shardings=shardings,
+                  init=jax.jit(init, out_shardings=shardings), step=step)

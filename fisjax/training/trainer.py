@@ -10,8 +10,6 @@ part in every checkpoint, and only process 0 writes logs, the progress bar and t
 
 from __future__ import annotations
 
-import functools
-import glob
 import json
 import math
 import os
@@ -26,7 +24,6 @@ import numpy as np
 
 from fisjax.training import checkpoint as checkpoint_lib
 from fisjax.training import logger as logger_lib
-from fisjax.training import optimizer as optimizer_lib
 from fisjax.training import sharding as sharding_lib
 from fisjax.training import train_step as train_step_lib
 
@@ -35,25 +32,29 @@ class NonFiniteError(FloatingPointError):
   """The loss or the gradients became NaN/Inf; training stopped without checkpointing."""
 
 
+class UnavailableError(RuntimeError):
+  """Something this run needs (the dataset, a part of fisjax) is missing and cannot be made here."""
+
+
 # ------------------------------------------------------------------------------------------------
 # The dataset.
 
 SIM_DATASET = "fisjax_sim"
 
 
-def _dataset_present(data_dir: str, name: str) -> bool:
-  # A tfds dataset directory: <data_dir>/<name>/<version>/dataset_info.json.
-  return bool(glob.glob(os.path.join(data_dir, name, "*", "dataset_info.json")))
+def _dataset_present(ds) -> bool:
+  from fisjax.data import rlds  # noqa: PLC0415
+  return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None) is not None
 
 
 def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
   """Builds the built-in sim dataset first if it is configured, missing and
   ``config.data.build_if_missing``. Other datasets are the user's; the loader reports them."""
   for ds in config.data.datasets:
-    if ds.name != SIM_DATASET or _dataset_present(ds.data_dir, ds.name):
+    if ds.name != SIM_DATASET or _dataset_present(ds):
       continue
     if not config.data.build_if_missing:
-      raise FileNotFoundError(
+      raise UnavailableError(
           f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r} and "
           "config.data.build_if_missing is False; build it with `python -m fisjax.sim.collect "
           f"--tasks all --episodes {config.data.episodes_per_task} --out {ds.data_dir}`")
@@ -62,7 +63,7 @@ def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
         from fisjax.sim import collect as collect_lib  # noqa: PLC0415
         collect_fn = getattr(collect_lib, "collect")
       except (ImportError, AttributeError) as e:
-        raise RuntimeError(
+        raise UnavailableError(
             f"dataset {ds.name!r} is missing under data_dir={ds.data_dir!r}, and building it needs "
             "`fisjax.sim.collect`, which is not available yet (issue 3: the sim suite). No "
             f"stand-in data is made. ({type(e).__name__}: {e})") from e
@@ -80,16 +81,17 @@ def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
 def make_loader(config: ml_collections.ConfigDict, log=print):
   ensure_dataset(config, log)
   from fisjax import data as data_lib  # noqa: PLC0415
-  if not hasattr(data_lib, "make_train_loader"):
-    raise RuntimeError("fisjax.data.make_train_loader is not available yet (issue 4: the data "
-                       "pipeline)")
-  return data_lib.make_train_loader(config, jax.process_index(), jax.process_count())
+  return data_lib.make_train_loader(config, jax.process_index(), jax.process_count(), log=log)
 
 
 def _default_model():
-  from fisjax import losses  # noqa: PLC0415
-  from fisjax.models import fis  # noqa: PLC0415
-  return fis.init_params, losses.fis_loss
+  try:
+    from fisjax import losses  # noqa: PLC0415
+    from fisjax.models import fis  # noqa: PLC0415
+    return fis.init_params, losses.fis_loss
+  except (ImportError, AttributeError) as e:
+    raise UnavailableError("the FiS model (fisjax.models.fis.init_params, fisjax.losses.fis_loss) "
+                           f"is not available yet (issue 2): {type(e).__name__}: {e}") from e
 
 
 # ------------------------------------------------------------------------------------------------
@@ -178,20 +180,14 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
         f"config.data.batch_size={config.data.batch_size} (the global batch) must be a multiple "
         f"of {divisor}: the mesh {dict(mesh.shape)} splits the batch over "
         f"{sharding_lib.batch_divisor(mesh)} devices and {jax.process_count()} processes")
-  if loader is None:
+  own_loader = loader is None
+  if own_loader:
     loader = make_loader(config, _print0)
 
-  optimizer = optimizer_lib.make_optimizer(tc)
-  init = functools.partial(train_step_lib.init_train_state, config, init_fn, optimizer)
-  rng = jax.random.PRNGKey(int(config.seed))
-  abstract = jax.eval_shape(init, rng)
-  shardings = sharding_lib.state_shardings(abstract, mesh, int(tc.fsdp_min_size))
-  abstract = jax.tree.map(
-      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
-
+  training = train_step_lib.make_training(config, init_fn, loss_fn, mesh)
   config_json = json.loads(config.to_json_best_effort())
   ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
-  restored = ckpt.restore_latest(abstract)
+  restored = ckpt.restore_latest(training.abstract_state)
   if restored is not None:
     state = restored["state"]
     if restored["data_position"] is not None:
@@ -200,13 +196,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     _print0(f"resuming from {ckpt.step_dir(restored['step'])}"
             + (f"; config changes since: {changes}" if changes else ""))
   else:
-    state = jax.jit(init, out_shardings=shardings)(rng)
+    state = training.init(jax.random.PRNGKey(int(config.seed)))
   start = int(jax.device_get(state["step"]))
   end = int(tc.steps if until_step is None else min(until_step, tc.steps))
 
-  step_fn = train_step_lib.jit_train_step(
-      train_step_lib.make_train_step(config, loss_fn, optimizer, mesh), shardings, mesh)
-
+  step_fn = training.step
   is_main = jax.process_index() == 0
   log = logger_lib.MetricsLogger(workdir, bool(tc.tensorboard), resume_step=start) \
       if is_main else None
@@ -276,6 +270,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     if bar is not None:
       bar.close()
     ckpt.close()  # waits for a background save: a finished run's last checkpoint is on disk
+    if own_loader and hasattr(loader, "close"):
+      loader.close()
     if log is not None:
       log.close()
 
