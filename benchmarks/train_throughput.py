@@ -1,0 +1,142 @@
+"""Train-step throughput of FiS-VLA: samples/s and LLM tokens/s of the jitted, sharded step.
+
+    python benchmarks/train_throughput.py --config configs/tiny.py
+    python benchmarks/train_throughput.py --config configs/tiny.py --config.data.batch_size=8 \
+        --config.model.dtype=bfloat16 --steps 20
+
+What is timed: the train step of fisjax/training (forward + backward of L_fast + L_slow,
+clipping, AdamW, EMA if on) on one fixed batch of the docs/design.md training-batch shapes with
+random contents, already on the devices. Not timed: compilation (reported apart), data loading
+and host-to-device copies. Steps run back to back and the clock stops when the last one is done.
+
+Tokens are LLM positions per sample: System 2's sequence (image patches of every view + the text
+length) plus ``repeated_diffusion_steps`` times System 1's sequence (the latent, fresh image
+patches, point tokens, one state token, one timestep token and ``action_chunk`` action tokens),
+counted from the config as the model builds them.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+
+import datetime  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from absl import app, flags, logging  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
+_STEPS = flags.DEFINE_integer("steps", 10, "Timed steps.")
+_WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed steps after compilation.")
+_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions; the best and median are shown.")
+
+
+def sequence_lengths(model) -> dict[str, int]:
+  """LLM positions per sample of System 2 and of one System 1 pass (config arithmetic)."""
+  patches = (model.image_size // model.vision.patch_size) ** 2
+  views = len(model.cameras)
+  s2_vision = views * patches if "image" in model.system2_inputs else 0
+  s2 = s2_vision + model.text.max_len
+  s1 = s2 + 1 + 1 + model.action_chunk  # latent (S2 positions) + state + timestep + actions
+  if "image" in model.system1_inputs:
+    s1 += views * patches
+  if "point_cloud" in model.system1_inputs:
+    s1 += model.pointcloud.num_groups[-1]
+  return {"system2": s2, "system1": s1,
+          "per_sample": s2 + model.diffusion.repeated_diffusion_steps * s1}
+
+
+def synthetic_batch(config, batch_size: int, seed: int = 0) -> dict:
+  """A host-local batch of the docs/design.md training-batch shapes and dtypes."""
+  m = config.model
+  rng = np.random.default_rng(seed)
+  views, size, length = len(m.cameras), m.image_size, m.text.max_len
+  images = lambda: rng.integers(0, 256, (batch_size, views, size, size, 3), dtype=np.uint8)  # noqa: E731
+  token_mask = np.arange(length)[None] < rng.integers(length // 2, length + 1, (batch_size, 1))
+  target_mask = token_mask & (np.arange(length)[None] >= length // 3)
+  return {
+      "s2_obs": {
+          "images": images(),
+          "tokens": rng.integers(0, m.llm.vocab_size, (batch_size, length), dtype=np.int32),
+          "token_mask": token_mask,
+          "target_mask": target_mask,
+      },
+      "s1_obs": {
+          "images": images(),
+          "point_cloud": rng.normal(size=(batch_size, m.pointcloud.num_points, 3)).astype(
+              np.float32),
+          "state": rng.uniform(-1, 1, (batch_size, m.state_dim)).astype(np.float32),
+      },
+      "actions": rng.uniform(-1, 1, (batch_size, m.action_chunk, m.action_dim)).astype(
+          np.float32),
+      "action_mask": np.ones((batch_size, m.action_chunk), bool),
+  }
+
+
+def main(argv):
+  del argv
+  logging.set_verbosity(logging.WARNING)
+  from fisjax import losses  # noqa: PLC0415
+  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax.training import sharding, train_step  # noqa: PLC0415
+
+  config = _CONFIG.value
+  mesh = sharding.make_mesh(config.train.mesh)
+  batch_size = int(config.data.batch_size)
+  training = train_step.make_training(config, fis.init_params, losses.fis_loss, mesh)
+  state = training.init(jax.random.PRNGKey(0))
+  batch = sharding.make_global_batch(
+      synthetic_batch(config, batch_size // jax.process_count(), jax.process_index()), mesh)
+
+  t0 = time.perf_counter()
+  compiled = training.step.lower(state, batch).compile()
+  compile_s = time.perf_counter() - t0
+  for _ in range(_WARMUP.value):
+    state, metrics = compiled(state, batch)
+  jax.block_until_ready(state)
+  times = []
+  for _ in range(_REPEATS.value):
+    t0 = time.perf_counter()
+    for _ in range(_STEPS.value):
+      state, metrics = compiled(state, batch)
+    jax.block_until_ready((state, metrics))
+    times.append((time.perf_counter() - t0) / _STEPS.value)
+  best, median = min(times), float(np.median(times))
+  tokens = sequence_lengths(config.model)
+  result = {
+      "date": datetime.date.today().isoformat(),
+      "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
+                 f"{os.cpu_count()} CPUs",
+      "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+      "jax": jax.__version__,
+      "command": " ".join(sys.argv),
+      "mesh": dict(mesh.shape),
+      "batch_size": batch_size,
+      "dtype": config.model.dtype,
+      "params": fisjax.count_params(state["params"]),
+      "compile_s": round(compile_s, 2),
+      "step_ms_best": round(best * 1e3, 2),
+      "step_ms_median": round(median * 1e3, 2),
+      "samples_per_s": round(batch_size / median, 2),
+      "tokens_per_sample": tokens,
+      "tokens_per_s": round(batch_size * tokens["per_sample"] / median, 1),
+      "loss": float(metrics["loss"]),
+  }
+  if jax.process_index() == 0:
+    print(json.dumps(result, indent=1))
+    print(f"| {result['date']} | {result['devices']} | {batch_size} | {config.model.dtype} | "
+          f"{result['step_ms_median']} | {result['samples_per_s']} | {result['tokens_per_s']} | "
+          f"{result['compile_s']} |")
+
+
+if __name__ == "__main__":
+  app.run(main)
