@@ -15,6 +15,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from typing import Any, Iterator
 
 import jax
@@ -192,6 +193,12 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     state = restored["state"]
     if restored["data_position"] is not None:
       loader.restore(restored["data_position"])
+    stats = getattr(loader, "norm_stats", None)
+    if stats is not None and checkpoint_lib.to_jsonable(restored["norm_stats"]) != \
+        checkpoint_lib.to_jsonable(stats):
+      warnings.warn(f"the data's normalisation statistics differ from those saved in "
+                    f"{ckpt.step_dir(restored['step'])}: the dataset changed since; training goes "
+                    "on with the data's, which the next checkpoints store", stacklevel=2)
     changes = _config_changes(restored["config"], config_json)
     _print0(f"resuming from {ckpt.step_dir(restored['step'])}"
             + (f"; config changes since: {changes}" if changes else ""))
