@@ -27,11 +27,17 @@ def get_config():
   model.slow_fast_ratio = 4
   model.vision.patch_size = 14
   # SigLIP So400m/14 (timm vit_so400m_patch14_siglip_224): 1152 wide, 27 blocks, MLP 4304.
+  # Exact GELU as timm runs it (the Prismatic / FiS-VLA checkpoints); HF's SiglipVisionModel
+  # uses "gelu_tanh".
   model.vision.siglip = ml_collections.ConfigDict(dict(width=1152, depth=27, heads=16,
-                                                       mlp_dim=4304))
+                                                       mlp_dim=4304, act="gelu"))
   # DINOv2 ViT-L/14 with 4 registers (timm vit_large_patch14_reg4_dinov2).
   model.vision.dino = ml_collections.ConfigDict(dict(width=1024, depth=24, heads=16, mlp_dim=4096,
-                                                     num_registers=4, layer_scale_init=1e-5))
+                                                     num_registers=4, layer_scale_init=1e-5,
+                                                     act="gelu"))
+  # CogACT's DiT-B head, for the "separate_head" baseline.
+  model.separate_head = ml_collections.ConfigDict(dict(width=768, depth=12, heads=12,
+                                                       mlp_dim=3072))
   model.pointcloud.num_points = 1024
   model.pointcloud.num_groups = (256, 128, 64)
   model.pointcloud.group_size = (32, 32, 32)

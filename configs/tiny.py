@@ -34,10 +34,18 @@ def get_config():
 
   model.vision = ml_collections.ConfigDict()
   model.vision.patch_size = 8
-  model.vision.siglip = ml_collections.ConfigDict(dict(width=96, depth=3, heads=4, mlp_dim=384))
+  # act: MLP activation, "gelu" (exact) or "gelu_tanh". SigLIP: HF uses gelu_tanh, timm (and so
+  # Prismatic / OpenVLA / FiS-VLA checkpoints) exact gelu; DINOv2: exact gelu everywhere.
+  model.vision.siglip = ml_collections.ConfigDict(
+      dict(width=96, depth=3, heads=4, mlp_dim=384, act="gelu_tanh"))
   model.vision.dino = ml_collections.ConfigDict(
-      dict(width=96, depth=3, heads=4, mlp_dim=384, num_registers=4, layer_scale_init=1.0))
-  model.vision.feature_layer = -2  # patch features from the second-to-last block (official code)
+      dict(width=96, depth=3, heads=4, mlp_dim=384, num_registers=4, layer_scale_init=1.0,
+           act="gelu"))
+  # Features: HF hidden_states index (0 = embeddings, i = output of block i-1, negative from the
+  # end): -2 = output of the second-to-last block, as Prismatic / the official code take them.
+  # Only the blocks up to it are built.
+  model.vision.feature_layer = -2
+  model.vision.norm_eps = 1e-6  # LayerNorm epsilon of both towers (SigLIP and DINOv2: 1e-6)
 
   model.pointcloud = ml_collections.ConfigDict()
   model.pointcloud.num_points = 256  # points per cloud fed to the tokenizer
@@ -71,6 +79,9 @@ def get_config():
   model.diffusion.sampler = "ddim"  # or "ddpm"
   model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
   model.diffusion.ddim_eta = 0.0
+
+  # The "separate_head" baseline's diffusion transformer (CogACT-like; unused by other variants).
+  model.separate_head = ml_collections.ConfigDict(dict(width=128, depth=2, heads=4, mlp_dim=512))
 
   model.loss = ml_collections.ConfigDict()
   model.loss.use_slow = True  # L = L_fast + slow_weight * L_slow; False drops L_slow
