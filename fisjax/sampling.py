@@ -1,0 +1,162 @@
+"""Action sampling: System 2 once per n steps, System 1 every step, prefix-cached denoising.
+
+Three pure functions (jit them with the config closed over, e.g.
+``jax.jit(functools.partial(system1_fn, model_config=config.model))``):
+
+- :func:`system2_fn` ``(params, model_config, obs, rng=None) -> aux``: the slow VLM pass;
+  ``aux = {"latent", "latent_mask", "cognition"}`` is what System 1 needs, to be cached by the
+  runner for ``slow_fast_ratio`` control steps.
+- :func:`system1_fn` ``(params, model_config, rng, obs, aux) -> actions [B, H, A]``: System 1's
+  prefix ``[latent | image | points | state]`` runs once through the k shared blocks into a KV
+  cache; each of the diffusion steps (``diffusion.sampler``, ``diffusion.sample_timesteps``, 4
+  DDIM steps by default) then runs only the k blocks on the ``1 + H`` changing tokens.
+- :func:`sample_actions` ``(params, model_config, rng, obs, latent=None) -> (actions, aux)``:
+  both; pass a previous ``aux`` as ``latent`` to skip System 2.
+
+Actions are normalised (``[-1, 1]`` for the BOUNDS_Q99 dims, as trained); un-normalising,
+clipping and binarising the gripper is the policy's job (docs/design.md). No clipping happens
+inside the denoising loop (the official code samples with ``clip_denoised=False``).
+
+``variant="autoregressive"``: :func:`system1_fn` is not used; :func:`sample_actions` greedily
+decodes ``H * A`` action tokens from System 2 with its KV cache (argmax restricted to the
+action-token ids) and maps them back to bin centres. ``variant="separate_head"``: System 1 is the
+CogACT-like head on ``aux["cognition"]``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fisjax import diffusion
+from fisjax.models.fis import FiSVLA
+
+AUX_KEYS = ("latent", "latent_mask", "cognition")
+
+
+def sampling_schedule(model_config) -> diffusion.Schedule:
+  """The schedule System 1 samples on: the training schedule respaced by ``sample_timesteps``
+  (IDDPM ``space_timesteps``; "" keeps all ``num_timesteps`` steps)."""
+  d = model_config.diffusion
+  schedule = diffusion.make_schedule(d.schedule, d.num_timesteps)
+  if d.sample_timesteps:
+    schedule = diffusion.respace(schedule, d.sample_timesteps)
+  return schedule
+
+
+def system2_fn(params, model_config, obs, rng=None) -> dict:
+  """System 2 on ``obs`` (its ``system2_inputs`` keys, prompt tokens) -> aux for System 1.
+
+  Args:
+    params: model params.
+    model_config: ``config.model``.
+    obs: ``images`` [B, V, S, S, 3] uint8, ``tokens`` [B, L] int32 (the prompt, right-padded),
+      ``token_mask`` [B, L] bool, and ``point_cloud`` / ``state`` if ``system2_inputs`` lists
+      them.
+    rng: PRNG key, needed only for ``pointcloud.random_centres``.
+
+  Returns:
+    ``{"latent": [B, T2, D], "latent_mask": [B, T2] bool, "cognition": [B, D]}``.
+  """
+  rngs = {"points": rng} if rng is not None else {}
+  s2 = FiSVLA(model_config).apply({"params": params}, obs, method=FiSVLA.system2, rngs=rngs)
+  return {"latent": s2.latent, "latent_mask": s2.latent_mask, "cognition": s2.cognition}
+
+
+def system1_fn(params, model_config, rng, obs, aux) -> jax.Array:
+  """System 1: prefix-cached denoising of an action chunk.
+
+  Args:
+    params: model params.
+    model_config: ``config.model``.
+    rng: PRNG key (initial noise, DDPM / eta > 0 step noise, random point centres).
+    obs: System 1's keys (``images``, ``point_cloud``, ``state`` as ``system1_inputs``).
+    aux: from :func:`system2_fn` (possibly several control steps old).
+
+  Returns:
+    [B, H, A] float32 normalised actions.
+  """
+  c = model_config
+  model = FiSVLA(c)
+  variables = {"params": params}
+  k_noise, k_pts = jax.random.split(rng)
+  h, a = c.action_chunk, c.action_dim
+  b = aux["latent_mask"].shape[0]
+  if c.variant == "fis":
+    prefix = model.apply(variables, aux["latent"], aux["latent_mask"], obs, 1 + h,
+                         method=FiSVLA.system1_prefix, rngs={"points": k_pts})
+
+    def eps_fn(x_t, model_t):
+      return model.apply(variables, prefix, model_t, x_t, method=FiSVLA.system1_denoise)
+  elif c.variant == "separate_head":
+    def eps_fn(x_t, model_t):
+      return model.apply(variables, aux["cognition"], model_t, x_t,
+                         method=FiSVLA.separate_head)
+  else:
+    raise ValueError("system1_fn: variant 'autoregressive' has no System 1; use "
+                     "sample_actions, which decodes System 2's action tokens")
+  schedule = sampling_schedule(c)
+  return diffusion.sample(schedule, eps_fn, k_noise, (b, h, a), sampler=c.diffusion.sampler,
+                          eta=c.diffusion.ddim_eta, unroll=schedule.num_timesteps <= 10)
+
+
+def autoregressive_actions(params, model_config, obs, rng=None) -> jax.Array:
+  """Greedy decoding of ``H * A`` action tokens from System 2 (the OpenVLA-like baseline).
+
+  The argmax is restricted to the action-token ids (the last ``n_bins`` of the vocabulary), so
+  every decoded token maps to an action bin. Runs one prefill and ``H * A - 1`` one-token steps
+  on a fixed-size KV cache (a ``lax.scan``).
+
+  Returns:
+    [B, H, A] float32 normalised actions (bin centres).
+  """
+  from fisjax.tokenizers import ActionTokenizer  # pylint: disable=g-import-not-at-top
+
+  c = model_config
+  model = FiSVLA(c)
+  variables = {"params": params}
+  n = c.action_chunk * c.action_dim
+  vocab, bins = c.llm.vocab_size, c.action_tokens.n_bins
+  rngs = {"points": rng} if rng is not None else {}
+  cache, logits, position = model.apply(variables, obs, n, method=FiSVLA.s2_prefill, rngs=rngs)
+
+  def greedy(logits):
+    return (vocab - bins + jnp.argmax(logits[:, vocab - bins:], axis=-1)).astype(jnp.int32)
+
+  def step(carry, _):
+    cache, token, position = carry
+    logits, cache = model.apply(variables, cache, token, position,
+                                method=FiSVLA.s2_decode_step)
+    nxt = greedy(logits)
+    return (cache, nxt, position + 1), nxt
+
+  first = greedy(logits)
+  _, rest = jax.lax.scan(step, (cache, first, position), None, length=n - 1)
+  tokens = jnp.concatenate([first[:, None], rest.T], axis=1)  # [B, H * A]
+  tokenizer = ActionTokenizer(vocab, bins, c.action_tokens.low, c.action_tokens.high)
+  actions = jnp.asarray(tokenizer.decode(tokens), jnp.float32)
+  return actions.reshape(tokens.shape[0], c.action_chunk, c.action_dim)
+
+
+def sample_actions(params, model_config, rng, obs, latent=None):
+  """Actions for one control step.
+
+  Args:
+    params: model params.
+    model_config: ``config.model``.
+    rng: PRNG key.
+    obs: one observation with the keys of both systems (docs/design.md).
+    latent: None to run System 2 now, or the ``aux`` of an earlier call to reuse its latent.
+
+  Returns:
+    (actions [B, H, A] float32 normalised, aux ``{"latent", "latent_mask", "cognition"}``).
+  """
+  k2, k1 = jax.random.split(rng)
+  if model_config.variant == "autoregressive":
+    return autoregressive_actions(params, model_config, obs, k2), {}
+  aux = system2_fn(params, model_config, obs, k2) if latent is None else latent
+  missing = [k for k in AUX_KEYS if k not in aux]
+  if missing:
+    raise ValueError(f"sample_actions: latent is missing {missing}; pass the aux dict that "
+                     "system2_fn / sample_actions returned")
+  return system1_fn(params, model_config, k1, obs, aux), aux

@@ -1,0 +1,82 @@
+"""Shared helpers for the model tests: a very small config and random observations/batches.
+
+The "micro" config keeps every structural feature of the tiny one (two towers with class and
+register tokens, point tokens through both, grouped-query attention, several blocks) at sizes
+that compile in a few seconds on two shared cores.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+import fisjax
+
+
+def micro_config(**overrides):
+  """configs/tiny.py shrunk; ``overrides`` as fisjax.load_config takes them (model.* keys)."""
+  base = {
+      "model.image_size": 16,
+      "model.action_chunk": 2,
+      "model.vision.patch_size": 8,
+      "model.vision.siglip": {"width": 24, "depth": 3, "heads": 2, "mlp_dim": 48},
+      "model.vision.dino": {"width": 16, "depth": 3, "heads": 2, "mlp_dim": 32,
+                            "layer_scale_init": 0.5},
+      "model.pointcloud.num_points": 32,
+      "model.pointcloud.num_groups": (16, 8, 4),
+      "model.pointcloud.group_size": (4, 4, 4),
+      "model.llm": {"width": 32, "depth": 3, "heads": 4, "kv_heads": 2, "mlp_dim": 48,
+                    "max_seq_len": 64},
+      "model.text.max_len": 12,
+      "model.separate_head": {"width": 16, "depth": 1, "heads": 2, "mlp_dim": 32},
+      "model.diffusion.repeated_diffusion_steps": 3,
+  }
+  base.update({k if k.startswith("model.") else f"model.{k}": v for k, v in overrides.items()})
+  return fisjax.load_config("tiny", base)
+
+
+def random_obs(model_config, batch: int, seed: int = 0, lengths=None, targets=None) -> dict:
+  """Random observations of the contract's shapes.
+
+  Args:
+    lengths: per example, the number of real text tokens (default: all but 2 for the first,
+      all but 4 for the others).
+    targets: per example, how many of the last real tokens are targets (default 3).
+  """
+  c = model_config
+  rng = np.random.default_rng(seed)
+  length = c.text.max_len
+  lengths = lengths or [length - 2] + [length - 4] * (batch - 1)
+  targets = targets or [3] * batch
+  token_mask = np.zeros((batch, length), bool)
+  target_mask = np.zeros((batch, length), bool)
+  for i, (n, k) in enumerate(zip(lengths, targets)):
+    token_mask[i, :n] = True
+    target_mask[i, n - k:n] = True
+  s = c.image_size
+  tokens = rng.integers(0, c.llm.vocab_size, (batch, length))
+  return {
+      "images": jnp.asarray(rng.integers(0, 256, (batch, len(c.cameras), s, s, 3), np.uint8)),
+      "point_cloud": jnp.asarray(rng.uniform(-0.5, 0.5, (batch, c.pointcloud.num_points, 3)),
+                                 jnp.float32),
+      "state": jnp.asarray(rng.normal(size=(batch, c.state_dim)), jnp.float32),
+      "tokens": jnp.asarray(np.where(token_mask, tokens, 0), jnp.int32),
+      "token_mask": jnp.asarray(token_mask),
+      "target_mask": jnp.asarray(target_mask),
+  }
+
+
+def random_batch(model_config, batch: int, seed: int = 0) -> dict:
+  """A training batch as docs/design.md specifies (host NumPy arrays)."""
+  c = model_config
+  s2 = random_obs(c, batch, seed)
+  s1 = random_obs(c, batch, seed + 1)
+  rng = np.random.default_rng(seed + 2)
+  action_mask = np.ones((batch, c.action_chunk), bool)
+  action_mask[-1, -1] = False
+  return {
+      "s2_obs": {k: np.asarray(v) for k, v in s2.items()},
+      "s1_obs": {k: np.asarray(s1[k]) for k in ("images", "point_cloud", "state")},
+      "actions": rng.uniform(-1, 1, (batch, c.action_chunk, c.action_dim)).astype(np.float32),
+      "action_mask": action_mask,
+  }
