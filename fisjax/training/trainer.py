@@ -89,7 +89,7 @@ def _default_model():
   try:
     from fisjax import losses  # noqa: PLC0415
     from fisjax.models import fis  # noqa: PLC0415
-    return fis.init_params, losses.fis_loss
+    return fis.init_params, losses.fis_loss, losses.validate_batch
   except (ImportError, AttributeError) as e:
     raise UnavailableError("the FiS model (fisjax.models.fis.init_params, fisjax.losses.fis_loss) "
                            f"is not available yet (issue 2): {type(e).__name__}: {e}") from e
@@ -170,8 +170,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   os.makedirs(workdir, exist_ok=True)
   if tc.compilation_cache_dir:
     use_compilation_cache(tc.compilation_cache_dir.format(workdir=workdir))
+  validate_batch = None
   if init_fn is None or loss_fn is None:
-    default_init, default_loss = _default_model()
+    default_init, default_loss, default_validate = _default_model()
+    if loss_fn is None:
+      validate_batch = default_validate  # shapes and dtypes, outside jit, before compiling
     init_fn, loss_fn = init_fn or default_init, loss_fn or default_loss
 
   mesh = sharding_lib.make_mesh(tc.mesh)
@@ -261,6 +264,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
         local_batch = next(loader)
       except StopIteration:
         raise RuntimeError(f"the data loader ran out at step {step} of {end}") from None
+      if validate_batch is not None and step == start:
+        validate_batch(local_batch, config.model)
       batch = sharding_lib.make_global_batch(local_batch, mesh)
       state, metrics = step_fn(state, batch)
       step += 1
