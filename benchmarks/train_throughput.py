@@ -9,10 +9,11 @@ clipping, AdamW, EMA if on) on one fixed batch of the docs/design.md training-ba
 random contents, already on the devices. Not timed: compilation (reported apart), data loading
 and host-to-device copies. Steps run back to back and the clock stops when the last one is done.
 
-Tokens are LLM positions per sample: System 2's sequence (image patches of every view + the text
-length) plus ``repeated_diffusion_steps`` times System 1's sequence (the latent, fresh image
-patches, point tokens, one state token, one timestep token and ``action_chunk`` action tokens),
-counted from the config as the model builds them.
+Tokens are LLM positions per sample, counted from the config as fisjax.losses builds them:
+System 2's sequence (image patches of every view + the text length; all LLM blocks), System 1's
+prefix once (the latent = System 2's positions, fresh image patches, point tokens, one state
+token; the last ``s1_blocks`` blocks, cached) and ``repeated_diffusion_steps`` suffixes of one
+timestep and ``action_chunk`` action tokens each (the same ``s1_blocks`` blocks).
 """
 
 from __future__ import annotations
@@ -41,18 +42,18 @@ _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions; the best and m
 
 
 def sequence_lengths(model) -> dict[str, int]:
-  """LLM positions per sample of System 2 and of one System 1 pass (config arithmetic)."""
+  """LLM positions per sample: System 2, System 1's prefix and its R suffixes together."""
   patches = (model.image_size // model.vision.patch_size) ** 2
   views = len(model.cameras)
-  s2_vision = views * patches if "image" in model.system2_inputs else 0
-  s2 = s2_vision + model.text.max_len
-  s1 = s2 + 1 + 1 + model.action_chunk  # latent (S2 positions) + state + timestep + actions
+  s2 = (views * patches if "image" in model.system2_inputs else 0) + model.text.max_len
+  prefix = s2 + int("state" in model.system1_inputs)  # latent (System 2's positions) + state
   if "image" in model.system1_inputs:
-    s1 += views * patches
+    prefix += views * patches
   if "point_cloud" in model.system1_inputs:
-    s1 += model.pointcloud.num_groups[-1]
-  return {"system2": s2, "system1": s1,
-          "per_sample": s2 + model.diffusion.repeated_diffusion_steps * s1}
+    prefix += model.pointcloud.num_groups[-1]
+  suffixes = model.diffusion.repeated_diffusion_steps * (1 + model.action_chunk)
+  return {"system2": s2, "system1_prefix": prefix, "system1_suffixes": suffixes,
+          "per_sample": s2 + prefix + suffixes}
 
 
 def synthetic_batch(config, batch_size: int, seed: int = 0) -> dict:

@@ -8,8 +8,9 @@ Layout of ``<workdir>/checkpoints/<step>/`` (one orbax step directory)::
     norm_stats/   JSON: the normalisation statistics, arrays tagged with dtype and shape
     config/       JSON: the full config of the run
 
-Atomicity is orbax's: a step is written into ``<step>.orbax-checkpoint-tmp-*`` and renamed to
-``<step>`` only once every item of every process is on disk, so a kill during a save leaves a
+Atomicity is orbax's: a step is written into ``<step>.orbax-checkpoint-tmp`` and renamed to
+``<step>`` only once every item of every process is on disk (on a local or NFS file system; on
+object stores orbax marks completion with ``commit_success.txt``), so a kill during a save leaves a
 temporary directory that :meth:`Checkpointer.latest_step` never reports (and that the next
 manager removes, ``cleanup_tmp_directories``). A step directory that is complete but damaged
 afterwards (a deleted or truncated file) fails to restore; :meth:`Checkpointer.restore_latest`
