@@ -154,3 +154,14 @@ def test_missing_sim_dataset_is_reported_not_faked(tmp_path, monkeypatch):
   with pytest.raises(trainer.UnavailableError, match=r"fisjax\.sim\.collect`, which is not available"):
     trainer.ensure_dataset(config, log=lambda *_: None)
   assert not (tmp_path / "nowhere").exists()  # nothing was made up
+
+
+def test_distributed_needs_all_three_settings(monkeypatch):
+  from fisjax.training import distributed  # noqa: PLC0415
+  for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "SLURM_NTASKS",
+              "OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "FISJAX_DISTRIBUTED"):
+    monkeypatch.delenv(var, raising=False)
+  assert distributed.maybe_initialize() is False  # a plain single-process run
+  monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:1234")
+  with pytest.raises(ValueError, match=r"num_processes=None, process_id=None"):
+    distributed.maybe_initialize()

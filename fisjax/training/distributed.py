@@ -3,7 +3,8 @@
 Launch one process per host (or per GPU group) with the same command; each calls
 :func:`maybe_initialize` before touching any device. Two ways to say where the coordinator is:
 
-1. Explicitly, by flags of ``train.py`` or the environment variables JAX itself reads::
+1. Explicitly, by flags of ``train.py`` or by environment variables (``JAX_COORDINATOR_ADDRESS``,
+   which JAX reads too, and ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``, which fisjax reads)::
 
        # host 0                                     # host 1
        JAX_COORDINATOR_ADDRESS=host0:1234 \\          JAX_COORDINATOR_ADDRESS=host0:1234 \\
@@ -13,9 +14,10 @@ Launch one process per host (or per GPU group) with the same command; each calls
    (or ``--coordinator_address=host0:1234 --num_processes=2 --process_id=0``). The workdir must
    be on a file system that every host sees (orbax writes one checkpoint from all of them).
 
-2. Under a cluster scheduler that JAX detects (SLURM with more than one task, Open MPI's
-   ``mpirun``, Kubernetes, Cloud TPU): nothing to pass, ``jax.distributed.initialize()`` reads
-   the scheduler's environment.
+2. Under SLURM (``srun`` with more than one task) or Open MPI's ``mpirun``: nothing to pass;
+   ``jax.distributed.initialize()`` reads the scheduler's environment. Under the other
+   environments JAX detects (Kubernetes jobs, Cloud TPU pods) set ``FISJAX_DISTRIBUTED=1``
+   (they cannot be told from a single-process job by their environment alone).
 
 On CPU the processes exchange collectives through gloo (``jax_cpu_collectives_implementation``),
 which :func:`maybe_initialize` selects.
@@ -29,7 +31,9 @@ import jax
 
 
 def _scheduler_detected() -> bool:
-  # The environments jax.distributed.initialize() auto-detects, with more than one process.
+  # Environments jax.distributed.initialize() auto-detects, with more than one process.
+  if os.environ.get("FISJAX_DISTRIBUTED", "") not in ("", "0"):
+    return True
   for var in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE"):
     if int(os.environ.get(var, "1") or 1) > 1:
       return True
