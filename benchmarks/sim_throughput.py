@@ -95,7 +95,10 @@ class PandaLikeScene:
 
 
 class TaskScene:
-  """A ``fisjax.sim.make`` task: the env's own jitted ``step`` (physics + its observation)."""
+  """A ``fisjax.sim.make`` task in dense mode: one env step = IK + the controller's physics
+  substeps + the observation (front RGB-D and point cloud); physics only = the same env without
+  cameras. The C-MuJoCo loop steps the same MjModel from the same reset state, holding the
+  servo targets (no IK)."""
 
   camera = "front"
 
@@ -104,28 +107,35 @@ class TaskScene:
 
     self.name = name
     self.make = fisjax.sim.make
-    probe = self.make(name)
-    self.mj_model = probe.mj_model
-    self.substeps = probe.n_substeps
+    self.blind = self.make(name, mode="dense", cameras=())
+    self.mj_model = self.blind.mj_model
+    self.substeps = self.blind.controller.substeps
+
+  @staticmethod
+  def _action(t):
+    # A slow side-to-side sweep of the end effector, gripper open.
+    return jnp.array([0.0, 0.01, 0.0, 0.0, 0.0, 0.0, 1.0]) * jnp.array(
+        [1.0, jnp.sin(0.1 * t), 1.0, 1.0, 1.0, 1.0, 1.0])
 
   def mjx_setup(self, res):
-    env = self.make(self.name, image_size=res)
-    action = jnp.zeros((7,), jnp.float32).at[6].set(1.0)  # stay put, gripper open
+    env = self.make(self.name, mode="dense", image_size=res)
 
     def step(state, t):
-      del t
-      state = env.step(state, action)
+      state = env.step(state, self._action(t))
       return state, (state.obs["image"], state.obs["depth"])
 
-    def init(batch):
-      return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
+    def physics(state, t):
+      return self.blind.step(state, self._action(t))
 
-    return dict(physics=None, step=step, init=init, model=None, cam=None)
+    def init(batch, e=env):
+      return jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.key(0), batch))
+
+    # The physics-only step runs on states without image observations.
+    return dict(physics=physics, step=step, init=init, init_physics=lambda b: init(b, self.blind))
 
   def c_setup(self):
-    d = mujoco.MjData(self.mj_model)
-    mujoco.mj_resetData(self.mj_model, d)
-    mujoco.mj_forward(self.mj_model, d)
+    state = jax.jit(self.blind.reset)(jax.random.key(0))
+    d = mjx.get_data(self.mj_model, state.data)
     ctrl = d.ctrl.copy()
 
     def physics(t):
@@ -158,7 +168,8 @@ def time_mjx(setup, batch, fn_name, seconds, repeats):
   if fn_name == "physics":
     fn = lambda d, t, f=setup["physics"]: (f(d, t), ())
   step = jax.jit(jax.vmap(fn, in_axes=(0, None)))
-  state = setup["init"](batch)
+  init = setup.get("init_physics", setup["init"]) if fn_name == "physics" else setup["init"]
+  state = init(batch)
   t = jnp.float32(0.0)
   for _ in range(2):  # compile, then a possible second compile on fed-back outputs
     state, out = step(state, t)
@@ -217,10 +228,7 @@ def time_c(scene, res, seconds, repeats):
 def render_table(scene, resolutions, batches, repeats):
   """ms per image of the camera alone (no physics) on the scene's home state."""
   mx = mjx.put_model(scene.mj_model)
-  d = mujoco.MjData(scene.mj_model)
-  mujoco.mj_resetData(scene.mj_model, d)
-  if scene.mj_model.nkey:
-    mujoco.mj_resetDataKeyframe(scene.mj_model, d, 0)
+  _, d, _ = scene.c_setup()  # the scene's start state
   mujoco.mj_forward(scene.mj_model, d)
   d0 = mjx.put_data(scene.mj_model, d)
   rows = []
