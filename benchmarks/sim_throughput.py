@@ -253,6 +253,38 @@ def render_table(scene, resolutions, batches, repeats):
   return rows
 
 
+def geom_cost_table(res, counts, repeats, batch=16):
+  """ms per image (batch ``batch``) for scenes of n geoms of one type in front of the camera."""
+  rows = []
+  for name, size in (("sphere", "0.05"), ("capsule", "0.03 0.06"), ("ellipsoid", "0.04 0.05 0.06"),
+                     ("box", "0.05 0.04 0.03"), ("plane", "0.2 0.2 0.1")):
+    row = [name]
+    for n in counts:
+      geoms = "".join(
+          f'<geom type="{name}" size="{size}" pos="{0.6 * np.cos(k):.3f} {0.6 * np.sin(k):.3f} '
+          f'{0.1 * (k % 5):.2f}" euler="{20 * k} {35 * k} 0" contype="0" conaffinity="0"/>'
+          for k in range(n))
+      xml = (f'<mujoco><worldbody><camera name="front" pos="0 -2 1.5" xyaxes="1 0 0 0 0.6 0.8"/>'
+             f'{geoms}</worldbody></mujoco>')
+      m = mujoco.MjModel.from_xml_string(xml)
+      d = mujoco.MjData(m)
+      mujoco.mj_forward(m, d)
+      mx, d0 = mjx.put_model(m), mjx.put_data(m, d)
+      cam = Camera(m, "front", res, res)
+      data = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), d0)
+      render = jax.jit(jax.vmap(cam.render, in_axes=(None, 0)))
+      jax.block_until_ready(render(mx, data))
+
+      def run_once(render=render, data=data, mx=mx):
+        for _ in range(4):
+          out = render(mx, data)
+        jax.block_until_ready(out)
+
+      row.append(f"{1e3 / _best_rate(run_once, 4 * batch, repeats):.2f}")
+    rows.append(row)
+  return rows
+
+
 def _table(header, rows):
   widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
   line = lambda r: "| " + " | ".join(str(x).rjust(w) for x, w in zip(r, widths)) + " |"
@@ -273,6 +305,9 @@ def main():
   parser.add_argument("--repeats", type=int, default=3, help="timed runs per number (best kept)")
   parser.add_argument("--render-table", action="store_true",
                       help="also time the camera alone at 32/64/96 pixels, batch 1 and 64")
+  parser.add_argument("--geom-cost", action="store_true",
+                      help="also time the camera on scenes of 1, 10, 40 geoms of each type")
+  parser.add_argument("--skip-sim", action="store_true", help="only the camera tables")
   args = parser.parse_args()
 
   name = args.scene
@@ -290,25 +325,32 @@ def main():
         f"timestep={m.opt.timestep} res={args.res}x{args.res}  XLA_FLAGS={os.environ.get('XLA_FLAGS')}"
         f"  MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
 
-  c = time_c(scene, args.res, args.seconds, args.repeats)
-  setup = scene.mjx_setup(args.res)
-  rows = [["C MuJoCo + OpenGL (loop)", "1", f"{c['physics']:.0f}", f"{c['rgb']:.1f}",
-           f"{c['rgbd']:.1f}", "1.00"]]
-  mjx_rgbd = {}
-  for batch in batches:
-    phys = time_mjx(setup, batch, "physics", args.seconds, args.repeats)
-    full = time_mjx(setup, batch, "step", args.seconds, args.repeats)
-    mjx_rgbd[batch] = full
-    rows.append([f"MJX + ray-cast (vmap)", str(batch), f"{phys:.0f}", "-", f"{full:.1f}",
-                 f"{full / c['rgbd']:.2f}"])
-    print(f"  ... batch {batch}: physics {phys:.0f}/s, with RGB-D {full:.1f}/s", flush=True)
-  print()
-  print(_table(["path", "batch", "physics only", "+ RGB", "+ RGB-D", "RGB-D ratio"], rows))
-  top = max(batches)
-  print(f"\nenv-steps/s (one step = {scene.substeps} physics steps + one {args.res}x{args.res} "
-        f"front-camera image)")
-  print(f"ratio MJX(batch {top}) / C-MuJoCo+OpenGL: {mjx_rgbd[top] / c['rgbd']:.2f}x (RGB-D), "
-        f"{mjx_rgbd[top] / c['rgb']:.2f}x (vs RGB only)")
+  if not args.skip_sim:
+    c = time_c(scene, args.res, args.seconds, args.repeats)
+    setup = scene.mjx_setup(args.res)
+    rows = [["C MuJoCo + OpenGL (loop)", "1", f"{c['physics']:.0f}", f"{c['rgb']:.1f}",
+             f"{c['rgbd']:.1f}", "1.00"]]
+    mjx_rgbd = {}
+    for batch in batches:
+      phys = time_mjx(setup, batch, "physics", args.seconds, args.repeats)
+      full = time_mjx(setup, batch, "step", args.seconds, args.repeats)
+      mjx_rgbd[batch] = full
+      rows.append([f"MJX + ray-cast (vmap)", str(batch), f"{phys:.0f}", "-", f"{full:.1f}",
+                   f"{full / c['rgbd']:.2f}"])
+      print(f"  ... batch {batch}: physics {phys:.0f}/s, with RGB-D {full:.1f}/s", flush=True)
+    print()
+    print(_table(["path", "batch", "physics only", "+ RGB", "+ RGB-D", "RGB-D ratio"], rows))
+    top = max(batches)
+    print(f"\nenv-steps/s (one step = {scene.substeps} physics steps + one {args.res}x{args.res} "
+          f"front-camera image)")
+    print(f"ratio MJX(batch {top}) / C-MuJoCo+OpenGL: {mjx_rgbd[top] / c['rgbd']:.2f}x (RGB-D), "
+          f"{mjx_rgbd[top] / c['rgb']:.2f}x (vs RGB only)")
+
+  if args.geom_cost:
+    counts = (1, 10, 40)
+    rows = geom_cost_table(args.res, counts, args.repeats)
+    print(f"\nray-cast camera, ms per {args.res}x{args.res} image (batch 16), n geoms of one type")
+    print(_table(["type", *[f"n={n}" for n in counts]], rows))
 
   if args.render_table:
     rows = render_table(scene, [32, 64, 96], [1, 64], args.repeats)

@@ -328,3 +328,32 @@ def test_bad_inputs(scene):
   other = mjx.put_model(mujoco.MjModel.from_xml_string(PRIMITIVES_SCENE))
   with pytest.raises(ValueError, match="geoms"):
     scene["cam"].render(other, scene["dx"])
+
+
+def test_capsule_hit_along_its_axis_and_from_the_side():
+  """Rays parallel to a capsule's axis enter through the cap; rays square to it, the side."""
+  from fisjax.sim import raycast  # pylint: disable=import-outside-toplevel
+
+  radius, half = 0.1, 0.2
+  groups = ((raycast.CAPSULE, np.array([0], np.int32)),)
+  args = (jnp.zeros((1, 3)), jnp.eye(3)[None], jnp.array([[radius, half, 0.0]]), jnp.ones(1))
+  cast = jax.jit(lambda origin, rays: raycast.cast(groups, *args, origin, rays, chunk=8))
+
+  # Down the axis from z = 1, shifted sideways by each offset (origins differ: cast one by one).
+  for x in (-0.15, -0.08, -0.03, 0.0, 0.04, 0.09, 0.13):  # inside and outside the radius
+    dist, gid = cast(jnp.array([x, 0.0, 1.0]), jnp.array([[0.0, 0.0, -1.0]]))
+    if abs(x) < radius:
+      np.testing.assert_allclose(dist[0], 1.0 - half - np.sqrt(radius ** 2 - x ** 2), rtol=1e-5)
+      assert gid[0] == 0
+    else:
+      assert dist[0] == -1.0 and gid[0] == -1
+  # From the side at y = -1 along +y, at heights over the side and the caps.
+  for z in (-0.35, -0.25, -0.15, -0.05, 0.05, 0.15, 0.25, 0.35):
+    dist, _ = cast(jnp.array([0.0, -1.0, z]), jnp.array([[0.0, 1.0, 0.0]]))
+    if abs(z) <= half:
+      expected = 1.0 - radius
+    elif abs(z) - half < radius:
+      expected = 1.0 - np.sqrt(radius ** 2 - (abs(z) - half) ** 2)
+    else:
+      expected = -1.0
+    np.testing.assert_allclose(dist[0], expected, rtol=1e-5)

@@ -78,14 +78,22 @@ def _distance(geom_type: int, size, org, vec):
     return _first_root(ex * ex + ey * ey + ez * ez, ex * qx + ey * qy + ez * qz,
                        qx * qx + qy * qy + qz * qz - 1.0)
   if geom_type == CAPSULE:
+    # The infinite cylinder's entry point; if it lies past an end, the ray can only enter through
+    # that end's cap sphere (two square roots instead of three). A ray parallel to the axis
+    # enters through the cap facing it.
     radius, half = size[:, 0], size[:, 1]
-    t = _first_root(vx * vx + vy * vy, vx * ox + vy * oy, ox * ox + oy * oy - radius ** 2)
-    t = jnp.where(jnp.abs(oz + t * vz) <= half, t, jnp.inf)
-    for sign in (1.0, -1.0):  # the two end caps, each only on its outer hemisphere
-      cz = oz - sign * half
-      tc = _first_root(1.0, vx * ox + vy * oy + vz * cz, ox * ox + oy * oy + cz * cz - radius ** 2)
-      t = jnp.minimum(t, jnp.where(sign * (oz + tc * vz) >= half, tc, jnp.inf))
-    return t
+    a = vx * vx + vy * vy
+    b = vx * ox + vy * oy
+    c = ox * ox + oy * oy - radius ** 2
+    disc = b * b - a * c
+    parallel = a < 1e-12
+    t_side = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.where(parallel, 1.0, a)
+    z = jnp.where(parallel, -jnp.sign(vz) * jnp.inf, oz + t_side * vz)
+    side_ok = ~parallel & (disc >= 0) & (t_side >= 0) & (jnp.abs(z) <= half)
+    cz = oz - jnp.where(z > 0, half, -half)  # origin relative to the chosen cap's centre
+    t_cap = _first_root(1.0, b + vz * cz, ox * ox + oy * oy + cz * cz - radius ** 2)
+    cap_ok = jnp.where(parallel, c <= 0, disc >= 0) & ~side_ok
+    return jnp.where(side_ok, t_side, jnp.where(cap_ok, t_cap, jnp.inf))
   if geom_type == BOX:
     # Slab method: the ray is inside the box for t in [near, far].
     near, far = -jnp.inf, jnp.inf
