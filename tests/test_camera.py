@@ -90,7 +90,8 @@ def _project(cam, ext, point):
 def scene():
   m, d = _host(SCENE)
   mx, dx = mjx.put_model(m), mjx.put_data(m, d)
-  cam = Camera(m, "front", W, H, ambient=AMBIENT, diffuse=DIFFUSE, light_dir=(0.0, 0.0, -1.0))
+  cam = Camera(m, "front", W, H, ambient=AMBIENT, diffuse=DIFFUSE, headlight=0.0,
+               light_dir=(0.0, 0.0, -1.0))
   render = jax.jit(cam.render)
   rgb, depth = render(mx, dx)
   return dict(m=m, d=d, mx=mx, dx=dx, cam=cam, render=render, rgb=np.asarray(rgb),
@@ -202,7 +203,8 @@ def test_point_cloud_of_empty_depth_is_origin(scene, point_cloud_fn):
 def test_colours_and_lambert_shading():
   m, d = _host(SCENE)
   mx, dx = mjx.put_model(m), mjx.put_data(m, d)
-  cam = Camera(m, "above", W, H, ambient=AMBIENT, diffuse=DIFFUSE, light_dir=(0.0, 0.0, -1.0))
+  cam = Camera(m, "above", W, H, ambient=AMBIENT, diffuse=DIFFUSE, headlight=0.0,
+               light_dir=(0.0, 0.0, -1.0))
   render = jax.jit(cam.render)
   ext = np.asarray(cam.extrinsics(dx))
   top = _project(cam, ext, BOX_POS + [0, 0, BOX_HALF])[:2]
@@ -226,6 +228,18 @@ def test_colours_and_lambert_shading():
   # The camera's default light is the one it was built with.
   rgb_default, _ = jax.jit(cam.render)(mx, dx)
   np.testing.assert_array_equal(at(rgb_default, top), [round(255 * (AMBIENT + DIFFUSE)), 0, 0])
+
+  # A headlight adds Lambert's cosine between the normal and the pixel's ray.
+  head = Camera(m, "above", W, H, ambient=AMBIENT, diffuse=DIFFUSE, headlight=0.5,
+                light_dir=(0.0, 0.0, -1.0))
+  rgb_head, _ = jax.jit(head.render)(mx, dx)
+  cam_pos = ext[:3, 3]
+  for uv, point, n in ((front, BOX_POS - [BOX_HALF, 0, 0], [-1, 0, 0]),
+                       (top, BOX_POS + [0, 0, BOX_HALF], [0, 0, 1])):
+    ray = (point - cam_pos) / np.linalg.norm(point - cam_pos)
+    lit = DIFFUSE if n[2] else 0.0
+    expected = 255 * min(1.0, AMBIENT + lit + 0.5 * -np.dot(n, ray))
+    assert abs(at(rgb_head, uv)[0] - expected) <= 3  # the pixel's ray is within a pixel of `ray`
 
 
 def test_sphere_is_brighter_towards_the_light(scene):
@@ -282,7 +296,7 @@ def test_matches_mujoco_ray_caster(caster):
   """Distances, hit geoms and normals agree with C MuJoCo's mj_multiRay on every primitive."""
   m, d = _host(PRIMITIVES_SCENE)
   cam = Camera(m, "cam", 48, 36, caster=caster, light_dir=(0.0, 0.0, -1.0), ambient=0.0,
-               diffuse=1.0)
+               diffuse=1.0, headlight=0.0)
   mx, dx = mjx.put_model(m), mjx.put_data(m, d)
   rgb, depth = jax.jit(cam.render)(mx, dx)
   rgb, depth = np.asarray(rgb), np.asarray(depth).reshape(-1)

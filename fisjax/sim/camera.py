@@ -68,8 +68,11 @@ class Camera:
       Default: the direction of the model's first light in its default state, or
       ``(0.3, 0.4, -1)`` normalised if the model has none.
     ambient: light reaching every surface, as a fraction of its colour.
-    diffuse: weight of the Lambert term ``max(0, -n . light_dir)``; a surface facing the light
-      gets ``min(1, ambient + diffuse)`` of its colour.
+    diffuse: weight of the Lambert term ``max(0, -n . light_dir)``.
+    headlight: weight of a second Lambert term for a light travelling along each pixel's ray
+      (MuJoCo's headlight), which keeps faces turned to the camera but away from the light
+      readable. A pixel gets ``min(1, ambient + diffuse max(0, -n . light_dir) + headlight
+      max(0, -n . ray))`` of its geom's colour.
     background: RGB in [0, 1] of pixels whose ray hits nothing.
     caster: "fisjax" (:mod:`fisjax.sim.raycast`, the fast default) or "mjx" (``mjx.ray`` per
       pixel; about 3x slower at batch 64, but also hits meshes).
@@ -83,7 +86,7 @@ class Camera:
   def __init__(self, mj_model: mujoco.MjModel, camera: str = "front", width: int = 64,
                height: int = 64, *, geomgroup: Sequence[int] = VISIBLE_GROUPS,
                bodyexclude: Sequence[int | str] = (), light_dir: Sequence[float] | None = None,
-               ambient: float = 0.35, diffuse: float = 0.65,
+               ambient: float = 0.3, diffuse: float = 0.6, headlight: float = 0.3,
                background: Sequence[float] = (0.62, 0.68, 0.75), caster: str = "fisjax",
                rays_per_chunk: int = 256):
     if not isinstance(mj_model, mujoco.MjModel):
@@ -136,7 +139,7 @@ class Camera:
     if light_dir is None:
       light_dir = self._model_light_dir(mj_model)
     self._light_dir = self._check_light(light_dir)
-    self._ambient, self._diffuse = float(ambient), float(diffuse)
+    self._ambient, self._diffuse, self._headlight = float(ambient), float(diffuse), float(headlight)
     background = np.asarray(background, np.float32)
     if background.shape != (3,):
       raise ValueError(f"background: expected RGB [3] in [0, 1], got shape {background.shape}")
@@ -235,7 +238,8 @@ class Camera:
     normal = jnp.where((jnp.asarray(self._geom_type)[jnp.maximum(gid, 0)] == _MESH)[:, None],
                        -rays, normal)
     lambert = jnp.maximum(0.0, -normal @ light)
-    shade = jnp.clip(self._ambient + self._diffuse * lambert, 0.0, 1.0)
+    facing = jnp.maximum(0.0, -jnp.sum(normal * rays, axis=-1))
+    shade = jnp.clip(self._ambient + self._diffuse * lambert + self._headlight * facing, 0.0, 1.0)
     colour = rgba[jnp.maximum(gid, 0), :3] * shade[:, None]
     rgb = jnp.where(hit[:, None], colour, jnp.asarray(self._background))
     rgb = jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)

@@ -97,3 +97,32 @@ def save_gif(frames: Iterable, path, fps: float = 10.0, scale: int = 1) -> None:
   images = [Image.fromarray(f) for f in frames]
   images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)),
                  loop=0)
+
+
+def main(argv=None):
+  """``python -m fisjax.sim.media --task close_box --out docs``: a task's front RGB | depth PNG."""
+  import argparse  # pylint: disable=import-outside-toplevel
+
+  parser = argparse.ArgumentParser(description=main.__doc__)
+  parser.add_argument("--task", required=True, help="a name of fisjax.sim.TASKS")
+  parser.add_argument("--out", default="docs", help="folder for <task>_<camera>.png")
+  parser.add_argument("--size", type=int, default=64, help="image side, pixels")
+  parser.add_argument("--scale", type=int, default=4, help="pixel repetition in the PNG")
+  parser.add_argument("--camera", default="front")
+  parser.add_argument("--seed", type=int, default=0, help="reset rng seed")
+  args = parser.parse_args(argv)
+
+  import fisjax  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+  import jax  # pylint: disable=import-outside-toplevel
+  from fisjax import sim  # pylint: disable=import-outside-toplevel
+
+  env = sim.make(args.task, image_size=args.size, cameras=(args.camera,))
+  state = jax.jit(env.reset)(jax.random.key(args.seed))
+  path = os.path.join(args.out, f"{args.task}_{args.camera}.png")
+  save_png(rgbd_strip(np.asarray(state.obs["image"]), np.asarray(state.obs["depth"])), path,
+           scale=args.scale)
+  print(path)
+
+
+if __name__ == "__main__":
+  main()
