@@ -54,8 +54,9 @@ class State:
       ``env.task.instructions``), ``phase`` (the expert's plan phase at this step),
       ``invalid_action`` (the last action had NaN/inf and was replaced by a hold),
       ``clipped_action`` (the last action was out of range and clipped), ``truncated`` (done by
-      the horizon without success); ``geom_rgba`` [ngeom, 4] and ``light_dir`` [3] when colours /
-      lighting are randomised.
+      the horizon without success), ``body_pos`` [nbody, 3] / ``body_quat`` [nbody, 4] (the
+      episode's fixture poses, see :meth:`Env.model_for`); ``geom_rgba`` [ngeom, 4] and
+      ``light_dir`` [3] when colours / lighting are randomised.
   """
   data: mjx.Data
   obs: dict
@@ -132,9 +133,8 @@ class Env:
     self._recolour = np.array([self.task.geom(g) for g in self.task.recolourable]
                               + [self.mj_model.geom(f"distractor{i}").id
                                  for i in range(distractors)], np.int32)
-    self._distractor_mocap = np.array(
-        [self.mj_model.body_mocapid[self.mj_model.body(f"distractor{i}").id]
-         for i in range(distractors)], np.int32)
+    self._distractor_body = np.array(
+        [self.mj_model.body(f"distractor{i}").id for i in range(distractors)], np.int32)
     self._regions = base.np_region(self.task.distractor_regions)
     self._distractor_half_z = np.array([self._half_height(i) for i in range(distractors)],
                                        np.float32)
@@ -155,22 +155,26 @@ class Env:
   def reset(self, rng: jax.Array) -> State:
     """A new episode: random object poses (the task's documented ranges), home robot pose."""
     keys = jax.random.split(rng, 7)
-    data = self.task.randomise(self._data0, keys[0])
+    layout = base.Layout(jnp.asarray(self.mj_model.body_pos, jnp.float32),
+                         jnp.asarray(self.mj_model.body_quat, jnp.float32))
+    data, layout = self.task.randomise(self._data0, layout, keys[0])
+    layout = self._place_distractors(layout, keys[3])
     info = {
         "step": jnp.int32(0), "rng": keys[1],
         "instruction": jax.random.randint(keys[2], (), 0, len(self.task.instructions)),
         "phase": jnp.int32(self.task.waypoint_phases[0]),
         "invalid_action": jnp.bool_(False), "clipped_action": jnp.bool_(False),
         "truncated": jnp.bool_(False),
+        "body_pos": layout.body_pos, "body_quat": layout.body_quat,
     }
-    data = self._place_distractors(data, keys[3])
     if self.colours:
       info["geom_rgba"] = self._random_colours(keys[4])
     if self.lighting:
       info["light_dir"] = self._random_light(keys[5])
-    data = mjx.forward(self.model, data)
+    model = self.model_for(info)
+    data = mjx.forward(model, data)
     success = self.task.success(data).astype(jnp.float32)
-    return State(data=data, obs=self._observe(data, info, keys[6]), reward=jnp.float32(0.0),
+    return State(data=data, obs=self._observe(model, data, info, keys[6]), reward=jnp.float32(0.0),
                  done=jnp.float32(0.0), metrics={"success": success}, info=info)
 
   def step(self, state: State, action: jax.Array) -> State:
@@ -180,15 +184,16 @@ class Env:
       raise ValueError(f"action must have shape ({self.action_dim},) for control="
                        f"{self.control!r} (one environment; vmap for a batch), got {action.shape}")
     action, invalid, clipped = self._sanitise(state.data, action.astype(jnp.float32))
-    data = self._apply(state.data, action)
-    data = mjx.kinematics(self.model, data)  # poses of the final physics state, for obs/success
+    model = self.model_for(state.info)
+    data = self._apply(model, state.data, action)
+    data = mjx.kinematics(model, data)  # poses of the final physics state, for obs/success
     success = self.task.success(data)
     step = state.info["step"] + 1
     done = success | (step >= self.horizon)
     rng, k_obs = jax.random.split(state.info["rng"])
     info = dict(state.info, step=step, rng=rng, invalid_action=invalid, clipped_action=clipped,
                 phase=self._phase(step), truncated=done & ~success)
-    new = State(data=data, obs=self._observe(data, info, k_obs),
+    new = State(data=data, obs=self._observe(model, data, info, k_obs),
                 reward=success.astype(jnp.float32), done=done.astype(jnp.float32),
                 metrics={"success": success.astype(jnp.float32)}, info=info)
     frozen = state.done > 0
@@ -216,6 +221,10 @@ class Env:
     drot = mat_to_euler(rotvec_to_mat(rotvec))
     action = jnp.concatenate([dpos, drot, wp.grip[k][None]]).astype(jnp.float32)
     return action, jnp.asarray(self.task.waypoint_phases, jnp.int32)[k]
+
+  def model_for(self, info: dict) -> mjx.Model:
+    """The ``mjx.Model`` of one episode: the scene with its fixtures where ``reset`` put them."""
+    return self.model.replace(body_pos=info["body_pos"], body_quat=info["body_quat"])
 
   def instruction(self, state: State) -> str:
     """The episode's language instruction (host side; one unbatched state)."""
@@ -245,25 +254,25 @@ class Env:
     clipped = jnp.any(clipped_action != action)
     return clipped_action, invalid, clipped
 
-  def _apply(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+  def _apply(self, model: mjx.Model, data: mjx.Data, action: jax.Array) -> mjx.Data:
     ctl, grip = self.controller, action[-1]
     if self.control == "joint":
       q_target = ctl.arm_qpos(data) + action[:7]
       if self.mode == "keyframe":
-        return ctl.move_to_joints(self.model, data, q_target, grip)
-      return ctl.joint_step(self.model, data, q_target, grip)
+        return ctl.move_to_joints(model, data, q_target, grip)
+      return ctl.joint_step(model, data, q_target, grip)
     pos, rot = ctl.ee_pose(data)
     pos_target, rot_target = pos + action[:3], euler_to_mat(action[3:6]) @ rot
     if self.mode == "keyframe":
-      return ctl.move_to_pose(self.model, data, pos_target, rot_target, grip)
-    return ctl.pose_step(self.model, data, pos_target, rot_target, grip)
+      return ctl.move_to_pose(model, data, pos_target, rot_target, grip)
+    return ctl.pose_step(model, data, pos_target, rot_target, grip)
 
-  def _observe(self, data: mjx.Data, info: dict, rng: jax.Array) -> dict:
+  def _observe(self, model: mjx.Model, data: mjx.Data, info: dict, rng: jax.Array) -> dict:
     obs = {"state": self.controller.robot_state(data),
            "joint_pos": self.controller.joint_pos(data)}
     depth0 = None
     for i, (name, cam) in enumerate(zip(self.camera_names, self.cameras)):
-      rgb, depth = cam.render(self.model, data, geom_rgba=info.get("geom_rgba"),
+      rgb, depth = cam.render(model, data, geom_rgba=info.get("geom_rgba"),
                               light_dir=info.get("light_dir"))
       suffix = "" if i == 0 else f"_{name}"
       obs["image" + suffix], obs["depth" + suffix] = rgb, depth
@@ -290,9 +299,9 @@ class Env:
     el = jax.random.uniform(k_el, (), minval=np.deg2rad(35), maxval=np.deg2rad(85))
     return -jnp.array([jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el)])
 
-  def _place_distractors(self, data: mjx.Data, rng: jax.Array) -> mjx.Data:
+  def _place_distractors(self, layout: base.Layout, rng: jax.Array) -> base.Layout:
     if not self.num_distractors:
-      return data
+      return layout
     k_region, k_xy, k_yaw = jax.random.split(rng, 3)
     n = self.num_distractors
     region = jnp.asarray(self._regions)[jax.random.randint(k_region, (n,), 0, len(self._regions))]
@@ -301,9 +310,8 @@ class Env:
     pos = jnp.concatenate([xy, jnp.asarray(self._distractor_half_z)[:, None]], axis=1)
     yaw = jax.random.uniform(k_yaw, (n,), minval=-jnp.pi, maxval=jnp.pi)
     quat = jax.vmap(base.yaw_quat)(yaw)
-    idx = jnp.asarray(self._distractor_mocap)
-    return data.replace(mocap_pos=data.mocap_pos.at[idx].set(pos),
-                        mocap_quat=data.mocap_quat.at[idx].set(quat))
+    idx = jnp.asarray(self._distractor_body)
+    return base.Layout(layout.body_pos.at[idx].set(pos), layout.body_quat.at[idx].set(quat))
 
   def _half_height(self, i: int) -> float:
     """Half extent along z of distractor ``i`` (m)."""

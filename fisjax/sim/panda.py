@@ -205,10 +205,10 @@ def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 
 
 def distractor_xml(i: int) -> str:
-  """A visual-only distractor: a mocap body placed by ``reset`` (parked below the table)."""
+  """A visual-only distractor body, placed on the table by ``reset`` (parked below it here)."""
   shapes = ('type="box" size="0.025 0.025 0.025"', 'type="sphere" size="0.03"',
             'type="capsule" size="0.02 0.03"', 'type="box" size="0.04 0.015 0.02"')
-  return (f'<body name="distractor{i}" mocap="true" pos="0 0 -1">'
+  return (f'<body name="distractor{i}" pos="0 0 -1">'
           f'<geom name="distractor{i}" {shapes[i % len(shapes)]} rgba="0.5 0.5 0.5 1" {VISUAL}/>'
           "</body>")
 

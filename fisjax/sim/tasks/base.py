@@ -6,19 +6,21 @@ A task is one small file with one :class:`Task` subclass that declares:
   per expert phase) and ``max_keyframes`` (the episode horizon in keyframe decisions; dense mode
   allows ``max_keyframes * steps_per_keyframe`` control steps).
 - ``objects``: its MJCF bodies, built from primitives, hinges and slides, with the collision
-  classes of :mod:`fisjax.sim.panda` (``WORLD``, ``OBJECT``, ``ARTICULATED``, ``VISUAL``). Fixtures
-  whose pose is randomised are ``mocap`` bodies, so ``reset`` can place them per environment;
-  free objects have a free joint.
+  classes of :mod:`fisjax.sim.panda` (``WORLD``, ``OBJECT``, ``ARTICULATED``, ``VISUAL``). Free
+  objects have a free joint; fixtures (a box, a base, a fridge) are plain bodies without a joint
+  of their own, which ``randomise`` places per episode through the :class:`Layout` (their parts
+  may have hinges and slides). Do not use mocap bodies for fixtures with moving parts: MJX poses
+  the children of a mocap body from the model, not from ``mocap_pos``.
 - ``recolourable`` (geom names whose colour the ``colours`` switch may change) and
   ``distractor_regions`` (table rectangles where distractor objects may appear).
-- ``randomise(data, rng)``: the initial object poses (documented ranges) written into
-  ``mjx.Data``.
+- ``randomise(data, layout, rng)``: the initial state (documented ranges): free objects and
+  joint angles into ``mjx.Data``, fixture poses into the :class:`Layout`.
 - ``success(data)``: a jittable predicate on ``mjx.Data``.
 - ``waypoints(data)``: the scripted expert's keyframes from the current state, and
   ``waypoint_phases`` (the plan phase of each). The environment turns them into actions.
 
 ``__init__`` receives the compiled host ``mujoco.MjModel`` and looks up ids once (use
-:meth:`Task.body`, :meth:`Task.qadr`, :meth:`Task.mocap`); every other method is a pure function
+:meth:`Task.body`, :meth:`Task.qadr`, :meth:`Task.geom`); every other method is a pure function
 of JAX arrays that jits and vmaps.
 """
 
@@ -33,6 +35,18 @@ from mujoco import mjx
 import numpy as np
 
 from fisjax.sim.controller import GRASP_ROT
+
+
+class Layout(NamedTuple):
+  """Per-episode poses of the bodies (relative to their parents): the model's ``body_pos``
+  [nbody, 3] and ``body_quat`` [nbody, 4] (w, x, y, z), with the fixtures moved. The environment
+  keeps it in ``State.info`` and steps each episode with its own."""
+  body_pos: jax.Array
+  body_quat: jax.Array
+
+  def place(self, body: int, pos: jax.Array, yaw: jax.Array = 0.0) -> Layout:
+    """This layout with ``body`` at ``pos`` [3] (m), turned by ``yaw`` (rad) about z."""
+    return Layout(self.body_pos.at[body].set(pos), self.body_quat.at[body].set(yaw_quat(yaw)))
 
 
 class Waypoints(NamedTuple):
@@ -84,17 +98,11 @@ class Task:
   def dofadr(self, joint: str) -> int:
     return int(self.mj_model.jnt_dofadr[self.mj_model.joint(joint).id])
 
-  def mocap(self, body: str) -> int:
-    """Index into ``data.mocap_pos``/``mocap_quat`` of a mocap body."""
-    idx = int(self.mj_model.body_mocapid[self.body(body)])
-    if idx < 0:
-      raise ValueError(f"body {body!r} of task {self.name!r} is not a mocap body")
-    return idx
-
   # --- what each task implements ----------------------------------------------------------------
 
-  def randomise(self, data: mjx.Data, rng: jax.Array) -> mjx.Data:
-    """Writes a random initial state of the task's objects into ``data`` (before forward)."""
+  def randomise(self, data: mjx.Data, layout: Layout,
+                rng: jax.Array) -> tuple[mjx.Data, Layout]:
+    """A random initial state: free objects and joints in ``data``, fixtures in ``layout``."""
     raise NotImplementedError
 
   def success(self, data: mjx.Data) -> jax.Array:
@@ -121,7 +129,8 @@ def uniform(rng: jax.Array, low, high) -> jax.Array:
 
 def yaw_quat(yaw: jax.Array) -> jax.Array:
   """[4] quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
-  return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+  yaw = jnp.asarray(yaw, jnp.float32)
+  return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
 
 
 def rot_z(yaw: jax.Array) -> jax.Array:
@@ -148,11 +157,6 @@ def set_free_pose(data: mjx.Data, qadr: int, pos: jax.Array, quat: jax.Array) ->
   """Sets a free joint's position [3] and quaternion [4] (w, x, y, z)."""
   qpos = data.qpos.at[qadr:qadr + 3].set(pos).at[qadr + 3:qadr + 7].set(quat)
   return data.replace(qpos=qpos)
-
-
-def set_mocap_pose(data: mjx.Data, idx: int, pos: jax.Array, quat: jax.Array) -> mjx.Data:
-  return data.replace(mocap_pos=data.mocap_pos.at[idx].set(pos),
-                      mocap_quat=data.mocap_quat.at[idx].set(quat))
 
 
 def stack_waypoints(*points: tuple[jax.Array, jax.Array, float]) -> Waypoints:

@@ -1,9 +1,11 @@
 """close_box: push the open lid of a box shut (articulated; RLBench's close_box).
 
-Scene: an open-topped box (four walls, visual only) on a mocap body, with a lid hinged along its
+Scene: an open-topped box (four walls, visual only), a fixture placed per episode, with a lid
+hinged along its
 far top edge. The lid is weightless (``gravcomp``) and damped, so it stays where the gripper
 leaves it; its joint limit, not contacts, stops it at the closed position. Only the gripper
-touches the lid.
+touches the lid, with low friction (the lid's, by contact priority): the fingertips slide along it
+as it turns instead of wedging it against its hinge.
 
 Randomised at reset (uniform):
   box centre x in [0.45, 0.55] m, y in [-0.15, 0.15] m, yaw in [-0.3, 0.3] rad;
@@ -12,7 +14,7 @@ Randomised at reset (uniform):
 Success: the lid within 0.1 rad of closed.
 
 Expert (gripper closed, pointing down, aligned with the box): go behind the lid's outer face,
-touch it, push it along its arc to half the opening and then shut, and move away.
+touch it, push it along its arc to half the opening, then shut.
 """
 
 from __future__ import annotations
@@ -26,11 +28,11 @@ from fisjax.sim.tasks import base
 # Box (m): outer depth (x), width (y), wall height, wall thickness; the lid (length from the hinge,
 # width, thickness) overhangs the walls a little.
 _DEPTH, _WIDTH, _HEIGHT, _WALL = 0.16, 0.22, 0.09, 0.01
-_LID_LEN, _LID_WIDTH, _LID_THICK = 0.17, 0.23, 0.012
+_LID_LEN, _LID_WIDTH, _LID_THICK = 0.17, 0.23, 0.016
 #: Hinge position in the box frame (on the far top edge).
 _HINGE = (_DEPTH / 2, 0.0, _HEIGHT)
 #: Distance from the hinge, along the lid, where the gripper pushes.
-_PUSH_AT = 0.13
+_PUSH_AT = 0.14
 #: Lid angle (rad) below which the box counts as closed.
 CLOSED_ANGLE = 0.1
 _TIP = 0.009  # TCP height above the fingertips (m)
@@ -48,20 +50,20 @@ class CloseBox(base.Task):
   name = "close_box"
   instructions = ("close the box", "close the lid of the box", "shut the box",
                   "push the box lid closed")
-  plan = ("reach behind the lid", "push the lid closed", "move away")
-  waypoint_phases = (0, 0, 1, 1, 2)
+  plan = ("reach behind the lid", "push the lid closed")
+  waypoint_phases = (0, 0, 1, 1)
   max_keyframes = 8
   recolourable = ("box_wall0", "box_wall1", "box_wall2", "box_wall3", "lid")
   distractor_regions = (((0.35, 0.3), (0.65, 0.36)), ((0.35, -0.36), (0.65, -0.3)))
   objects = f"""
-    <body name="box" mocap="true" pos="0.5 0 0">
+    <body name="box" pos="0.5 0 0">
       {_walls()}
       <body name="lid" pos="{panda._fmt(_HINGE)}" gravcomp="1">
         <joint name="lid_hinge" type="hinge" axis="0 1 0" range="0 1.9" damping="0.3"
                armature="0.002"/>
         <geom name="lid" type="box" pos="{-_LID_LEN / 2} 0 {_LID_THICK / 2}"
               size="{_LID_LEN / 2} {_LID_WIDTH / 2} {_LID_THICK / 2}" mass="0.2"
-              rgba="0.35 0.55 0.85 1" {panda.ARTICULATED}/>
+              priority="1" friction="0.3 0.005 0.0001" rgba="0.35 0.55 0.85 1" {panda.ARTICULATED}/>
         <geom name="lid_handle" type="box" pos="{-_LID_LEN + 0.01} 0 {_LID_THICK + 0.006}"
               size="0.008 0.03 0.006" mass="0.01" rgba="0.9 0.9 0.9 1" {panda.VISUAL}/>
       </body>
@@ -70,20 +72,19 @@ class CloseBox(base.Task):
   def __init__(self, mj_model):
     super().__init__(mj_model)
     self._box = self.body("box")
-    self._box_mocap = self.mocap("box")
     self._lid = self.qadr("lid_hinge")
 
   def lid_angle(self, data) -> jax.Array:
     """Opening of the lid (rad, 0 = closed)."""
     return data.qpos[self._lid]
 
-  def randomise(self, data, rng):
+  def randomise(self, data, layout, rng):
     k_pos, k_yaw, k_lid = jax.random.split(rng, 3)
     xy = base.uniform(k_pos, (0.45, -0.15), (0.55, 0.15))
-    yaw = base.uniform(k_yaw, -0.3, 0.3)
-    data = base.set_mocap_pose(data, self._box_mocap, jnp.array([xy[0], xy[1], 0.0]),
-                               base.yaw_quat(yaw))
-    return data.replace(qpos=data.qpos.at[self._lid].set(base.uniform(k_lid, 0.6, 1.1)))
+    layout = layout.place(self._box, jnp.array([xy[0], xy[1], 0.0]),
+                          base.uniform(k_yaw, -0.3, 0.3))
+    data = data.replace(qpos=data.qpos.at[self._lid].set(base.uniform(k_lid, 0.6, 1.1)))
+    return data, layout
 
   def success(self, data):
     return self.lid_angle(data) < CLOSED_ANGLE
@@ -101,11 +102,8 @@ class CloseBox(base.Task):
     angle = self.lid_angle(data)
     rot = base.top_down(base.yaw_of(data.xmat[self._box]))
     touch = self._on_lid(data, angle, 0.012)
-    shut = self._on_lid(data, 0.0, -0.004)
-    up = jnp.array([0.0, 0.0, 0.12])
     return base.stack_waypoints(
-        (touch + up, rot, 0.0),                      # above the lid's outer face, gripper closed
-        (touch, rot, 0.0),                           # just off the face
-        (self._on_lid(data, angle / 2, 0.0), rot, 0.0),  # half way along the arc
-        (shut, rot, 0.0),                            # closed (pressing a little)
-        (shut + up, rot, 0.0))                       # away
+        (touch + jnp.array([0.0, 0.0, 0.12]), rot, 0.0),  # above the lid's face, gripper closed
+        (touch, rot, 0.0),                                # just off the face
+        (self._on_lid(data, angle / 2, 0.0), rot, 0.0),   # half way along the arc
+        (self._on_lid(data, 0.0, -0.004), rot, 0.0))      # shut (pressing a little)

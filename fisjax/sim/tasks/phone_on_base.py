@@ -1,7 +1,7 @@
 """phone_on_base: pick up a phone and put it on its base (pick and place; RLBench's phone_on_base).
 
-Scene: a thin box "phone" with a free joint lying on the table, and a flat base (a slab on a mocap
-body, with a visual back rest) that the phone must lie on, lengthwise.
+Scene: a thin box "phone" with a free joint lying on the table, and a flat base (a fixture slab
+with a visual back rest) that the phone must lie on, lengthwise.
 
 Randomised at reset (uniform):
   side s = +1 or -1 (the phone on the robot's left and the base on its right, or the reverse);
@@ -13,7 +13,7 @@ within 2 cm above its top, long axes within 0.3 rad, speed under 5 cm/s) and is 
 gripper open wider than the phone).
 
 Expert: grasp the phone across its width from above, lift it, carry it over the base turned to
-the base's heading, lower it, open the gripper and move away.
+the base's heading, lower it and open the gripper.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ class PhoneOnBase(base.Task):
   instructions = ("put the phone on the base", "place the phone on its base",
                   "put the phone back on the stand", "pick up the phone and set it on the base")
   plan = ("grasp the phone", "lift the phone", "place it on the base", "release it")
-  waypoint_phases = (0, 0, 0, 1, 2, 2, 3, 3)
+  waypoint_phases = (0, 0, 0, 1, 2, 2, 3)
   max_keyframes = 12
   recolourable = ("phone", "phone_base")
   distractor_regions = (((0.68, -0.3), (0.76, 0.3)), ((0.3, -0.34), (0.36, 0.34)))
@@ -47,7 +47,7 @@ class PhoneOnBase(base.Task):
       <geom name="phone_screen" type="box" size="{PHONE[0] - 0.006} {PHONE[1] - 0.004} 0.0005"
             pos="0 0 {PHONE[2]}" mass="0.001" rgba="0.2 0.45 0.7 1" {panda.VISUAL}/>
     </body>
-    <body name="phone_base" mocap="true" pos="0.5 -0.15 0">
+    <body name="phone_base" pos="0.5 -0.15 0">
       <geom name="phone_base" type="box" size="{panda._fmt(BASE)}" pos="0 0 {BASE[2]}"
             rgba="0.85 0.85 0.82 1" {panda.WORLD}/>
       <geom name="phone_base_back" type="box" size="0.006 {BASE[1]} 0.03" pos="{BASE[0] + 0.006} 0 0.03"
@@ -60,11 +60,10 @@ class PhoneOnBase(base.Task):
     self._phone_q = self.qadr("phone")
     self._phone_v = self.dofadr("phone")
     self._base = self.body("phone_base")
-    self._base_mocap = self.mocap("phone_base")
     self._fingers = tuple(self.qadr(j) for j in panda.FINGER_JOINTS)
     self._tcp = int(mj_model.site("tcp").id)
 
-  def randomise(self, data, rng):
+  def randomise(self, data, layout, rng):
     k_side, k_phone, k_base = jax.random.split(rng, 3)
     side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
     phone = base.uniform(k_phone, (0.42, 0.1, -0.5), (0.6, 0.24, 0.5))
@@ -72,9 +71,8 @@ class PhoneOnBase(base.Task):
     data = base.set_free_pose(data, self._phone_q,
                               jnp.array([phone[0], side * phone[1], PHONE[2]]),
                               base.yaw_quat(phone[2]))
-    return base.set_mocap_pose(data, self._base_mocap,
-                               jnp.array([stand[0], -side * stand[1], 0.0]),
-                               base.yaw_quat(stand[2]))
+    layout = layout.place(self._base, jnp.array([stand[0], -side * stand[1], 0.0]), stand[2])
+    return data, layout
 
   def _base_top(self, data):
     return data.xpos[self._base] + jnp.array([0.0, 0.0, 2 * BASE[2]])
@@ -111,5 +109,4 @@ class PhoneOnBase(base.Task):
         (lift, grasp_rot, 0.0),        # lift
         (place + up, target_rot, 0.0),  # over the base, turned
         (place, target_rot, 0.0),      # lower onto it
-        (place, target_rot, 1.0),      # release
-        (place + up, target_rot, 1.0))  # away
+        (place, target_rot, 1.0))      # release

@@ -1,0 +1,36 @@
+"""Environments and their jitted, vmapped functions, built once per test process.
+
+MJX compiles take 10-60 s each on the CI's CPU cores, so every sim test file takes its envs from
+here and shares the compiled functions.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import fisjax  # noqa: F401  (sets the MJX XLA flag before JAX starts)
+import jax
+
+from fisjax import sim
+
+
+@functools.lru_cache(maxsize=None)
+def env(task: str, mode: str = "keyframe") -> sim.Env:
+  return sim.make(task, mode=mode, cameras=())
+
+
+@functools.lru_cache(maxsize=None)
+def batched(task: str, mode: str = "keyframe"):
+  """(reset, step, expert), each ``jax.jit(jax.vmap(...))`` of the env's method."""
+  e = env(task, mode)
+  return jax.jit(jax.vmap(e.reset)), jax.jit(jax.vmap(e.step)), jax.jit(jax.vmap(e.expert))
+
+
+def expert_rollout(task: str, rng: jax.Array, batch: int, mode: str = "keyframe"):
+  """Runs the expert for the episode horizon; returns (first states, last states)."""
+  reset, step, expert = batched(task, mode)
+  first = state = reset(jax.random.split(rng, batch))
+  for _ in range(env(task, mode).horizon):
+    action, _ = expert(state)
+    state = step(state, action)
+  return first, state
