@@ -94,9 +94,10 @@ VISUAL = 'contype="0" conaffinity="0"'
 
 #: Cameras in every scene: a front view of the workspace and one on the hand.
 CAMERAS = ("front", "wrist")
-#: Where the front camera sits and what it looks at (m, world frame).
-FRONT_CAMERA_POS = (1.25, 0.0, 0.75)
-FRONT_CAMERA_TARGET = (0.45, 0.0, 0.05)
+#: Where the front camera sits and what it looks at (m, world frame): in front of the robot and a
+#: little to its left, so that lids and doors opening towards or away from the robot show depth.
+FRONT_CAMERA_POS = (1.0, 0.3, 0.55)
+FRONT_CAMERA_TARGET = (0.5, 0.0, 0.08)
 FRONT_CAMERA_FOVY = 45.0
 
 #: Region of the table where task objects go (m, world frame): x in [0.3, 0.7], y in [-0.3, 0.3].
