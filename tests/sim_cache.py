@@ -15,8 +15,8 @@ from fisjax import sim
 
 
 @functools.lru_cache(maxsize=None)
-def env(task: str, mode: str = "keyframe") -> sim.Env:
-  return sim.make(task, mode=mode, cameras=())
+def env(task: str, mode: str = "keyframe", control: str = "ee") -> sim.Env:
+  return sim.make(task, mode=mode, control=control, cameras=())
 
 
 @functools.lru_cache(maxsize=None)

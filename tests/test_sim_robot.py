@@ -166,3 +166,16 @@ def test_keyframe_ik_reaches_target_poses():
   np.testing.assert_array_less(np.rad2deg(angle), 3.0)
   # The state reports the orientation relative to the top-down grasp frame.
   np.testing.assert_allclose(state.obs["state"][:, 3:6], target_rpy, atol=0.05)
+
+
+@pytest.mark.slow
+def test_joint_control_keyframe_reaches_joint_targets():
+  env = sim_cache.env("close_box", "keyframe", "joint")
+  state = jax.jit(env.reset)(jax.random.key(0))
+  delta = jnp.array([0.3, -0.2, 0.2, 0.25, -0.3, 0.2, -0.4, 0.0])  # last: gripper closed
+  after = jax.jit(env.step)(state, delta)
+  np.testing.assert_allclose(after.obs["joint_pos"][:7], state.obs["joint_pos"][:7] + delta[:7],
+                             atol=0.01)
+  assert after.obs["state"][6] < 0.05  # the gripper closed
+  with pytest.raises(ValueError, match=r"shape \(8,\)"):
+    env.step(state, jnp.zeros(7))
