@@ -262,7 +262,7 @@ def siglip_hf() -> Table:
   e = "embeddings"
   rules = [Rule(f"{e}.patch_embedding.weight", ("patch_embed/kernel",), CONV),
            Rule(f"{e}.patch_embedding.bias", ("patch_embed/bias",)),
-           Rule(f"{e}.position_embedding.weight", ("pos_embed",), pos_embed_op("hf", False)),
+           Rule(f"{e}.position_embedding.weight", ("pos_embed",), pos_embed_op("plain", False)),
            *_vit_block("encoder.layers.{i}", "layer_norm1",
                        {"q": "self_attn.q_proj", "k": "self_attn.k_proj", "v": "self_attn.v_proj",
                         "o": "self_attn.out_proj"}, "layer_norm2", "mlp.fc1", "mlp.fc2")]
@@ -276,12 +276,17 @@ def siglip_hf() -> Table:
                strip=("vision_model.",))
 
 
-def dinov2_hf() -> Table:
-  """``Dinov2Model`` / ``Dinov2WithRegistersModel`` -> the DINOv2 ``ViT`` (``vision/dino``)."""
+def dinov2_hf(registers: bool) -> Table:
+  """``Dinov2Model`` / ``Dinov2WithRegistersModel`` -> the DINOv2 ``ViT`` (``vision/dino``).
+
+  The two HF classes resize position embeddings differently (``Dinov2WithRegistersModel``
+  with antialiasing), hence ``registers``.
+  """
   e = "embeddings"
+  method = "antialias" if registers else "plain"
   rules = [Rule(f"{e}.patch_embeddings.projection.weight", ("patch_embed/kernel",), CONV),
            Rule(f"{e}.patch_embeddings.projection.bias", ("patch_embed/bias",)),
-           Rule(f"{e}.position_embeddings", ("pos_embed",), pos_embed_op("hf", True)),
+           Rule(f"{e}.position_embeddings", ("pos_embed",), pos_embed_op(method, True)),
            Rule(f"{e}.cls_token", ("cls_token",)),
            Rule(f"{e}.register_tokens", ("reg_tokens",))]
   ls = ("layer_scale1.lambda1", "layer_scale2.lambda1")
@@ -304,7 +309,7 @@ def timm_vit(class_token: bool) -> Table:
   """timm ``VisionTransformer`` -> a fisjax ``ViT`` (SigLIP without, DINOv2 with class token)."""
   rules = [Rule("patch_embed.proj.weight", ("patch_embed/kernel",), CONV),
            Rule("patch_embed.proj.bias", ("patch_embed/bias",)),
-           Rule("pos_embed", ("pos_embed",), pos_embed_op("timm", class_token))]
+           Rule("pos_embed", ("pos_embed",), pos_embed_op("antialias", class_token))]
   if class_token:
     rules += [Rule("cls_token", ("cls_token",)), Rule("reg_token", ("reg_tokens",))]
   b = "blocks.{i}"
@@ -392,7 +397,8 @@ def components_for(keys: list[str], tied_embeddings: bool = False,
   if layout == "siglip_hf":
     return layout, [Component(siglip_hf(), "", *SIGLIP)]
   if layout == "dinov2_hf":
-    return layout, [Component(dinov2_hf(), "", *DINO)]
+    registers = any(k.endswith("embeddings.register_tokens") for k in keys)
+    return layout, [Component(dinov2_hf(registers), "", *DINO)]
   if layout == "timm_vit":
     return layout, [Component(*_tower_component(keys, ""))]
   comps = []

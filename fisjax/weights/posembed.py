@@ -1,15 +1,16 @@
 """Bicubic resizing of a ViT's learned position embedding, as timm and Hugging Face do it.
 
 A checkpoint trained at one image size can run at another by resampling its patch position
-embeddings on their 2-D grid (prefix rows, such as DINOv2's class position, are kept). The two
-reference libraries resample differently, so each converter uses the one of its source:
+embeddings on their 2-D grid (prefix rows, such as DINOv2's class position, are kept). The
+reference implementations resample in one of two ways, so each converter uses its source's:
 
-- ``"timm"``: ``timm.layers.resample_abs_pos_embed`` = ``F.interpolate(mode="bicubic",
-  antialias=True)``. PyTorch's antialiased path is PIL's: the cubic kernel with ``a = -0.5``,
-  widened by the scale when downsampling, truncated at the borders and renormalised.
-- ``"hf"``: ``interpolate_pos_encoding`` of ``SiglipVisionModel`` / ``Dinov2Model`` =
-  ``F.interpolate(mode="bicubic", align_corners=False)`` without antialiasing: the cubic
-  kernel with ``a = -0.75``, four taps, border pixels repeated.
+- ``"antialias"``: ``F.interpolate(mode="bicubic", antialias=True)``, which timm's
+  ``resample_abs_pos_embed`` (all timm ViTs) and HF's ``Dinov2WithRegistersModel`` use.
+  PyTorch's antialiased path is PIL's: the cubic kernel with ``a = -0.5``, widened by the
+  scale when downsampling, truncated at the borders and renormalised.
+- ``"plain"``: ``F.interpolate(mode="bicubic", align_corners=False)``, which HF's
+  ``SiglipVisionModel`` and ``Dinov2Model`` use: the cubic kernel with ``a = -0.75``, four
+  taps, border pixels repeated.
 
 Both are separable, so the resize is ``R_h @ grid @ R_w^T`` per channel with an ``[out, in]``
 weight matrix per axis, computed here in float64.
@@ -21,7 +22,7 @@ import math
 
 import numpy as np
 
-METHODS = ("timm", "hf")
+METHODS = ("antialias", "plain")
 
 
 def _cubic(x: np.ndarray, a: float) -> np.ndarray:
@@ -37,7 +38,7 @@ def bicubic_matrix(n_in: int, n_out: int, method: str) -> np.ndarray:
     raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
   scale = n_in / n_out
   w = np.zeros((n_out, n_in))
-  if method == "hf":
+  if method == "plain":
     for i in range(n_out):
       src = (i + 0.5) * scale - 0.5
       i0 = math.floor(src)
@@ -66,7 +67,7 @@ def resize_pos_embed(pos: np.ndarray, num_prefix: int, new_grid: int, method: st
       ``g x g`` grid.
     num_prefix: leading rows that are not on the grid (kept as they are).
     new_grid: the new side length (``image_size // patch_size`` of the config).
-    method: ``"timm"`` or ``"hf"`` (the module docstring).
+    method: ``"antialias"`` or ``"plain"`` (the module docstring).
 
   Returns:
     ``[1, num_prefix + new_grid**2, W]`` in the dtype of ``pos`` (computed in float64).

@@ -1,0 +1,58 @@
+"""Test-session setup shared by every test file.
+
+torchvision beside the CPU torch build: the parity tests run timm's real ViT code, and timm
+imports torchvision (``FrozenBatchNorm2d`` and its transforms, not its C++ operators). PyPI's
+torchvision wheel for torch 2.13 is built against CUDA torch, so its ``_C`` extension does not
+load beside ``torch==2.13.0+cpu``; torchvision then fails at import with ``RuntimeError:
+operator torchvision::nms does not exist``, because ``torchvision/_meta_registrations.py``
+registers fake kernels for ``nms`` and ``qnms`` without checking that the extension loaded
+(every other registration there does check). ``transformers`` imports torchvision too when it
+is installed, so the failure reaches every test that builds a transformers model.
+
+The fix below changes nothing when torchvision imports by itself. Otherwise, on the first
+``import torchvision``, it declares the two operator schemas (schemas only, no kernels), so that
+torchvision's pure-Python code imports as released; calling ``torchvision.ops.nms`` would still
+fail ("no kernel"), which no test does (timm's ViT never calls it). There is no CPU build of
+torchvision on PyPI to install instead (those live on PyTorch's own index, out of reach here).
+"""
+
+from __future__ import annotations
+
+import importlib.abc
+import importlib.util
+import sys
+
+
+class _TorchvisionSchemas(importlib.abc.MetaPathFinder):
+  """On the first ``import torchvision``: declare ``nms``/``qnms`` if its extension won't load."""
+
+  def find_spec(self, name, path=None, target=None):
+    if name != "torchvision":
+      return None
+    sys.meta_path.remove(self)  # once; then the normal finders take over
+    spec = importlib.util.find_spec("torchvision")
+    if spec is None or not spec.submodule_search_locations:
+      return None
+    import glob  # pylint: disable=import-outside-toplevel
+    import os  # pylint: disable=import-outside-toplevel
+
+    import torch  # pylint: disable=import-outside-toplevel
+
+    libs = glob.glob(os.path.join(spec.submodule_search_locations[0], "_C*.so"))
+    try:
+      for lib in libs:
+        torch.ops.load_library(lib)
+      loaded = bool(libs)
+    except OSError:
+      loaded = False
+    if not loaded and not hasattr(torch.ops.torchvision, "nms"):
+      global _SCHEMAS  # pylint: disable=global-statement
+      _SCHEMAS = torch.library.Library("torchvision", "DEF")  # kept alive for the session
+      _SCHEMAS.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+      _SCHEMAS.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+    return None
+
+
+_SCHEMAS = None
+if "torchvision" not in sys.modules:
+  sys.meta_path.insert(0, _TorchvisionSchemas())
