@@ -12,6 +12,7 @@ by what the checkpoint provides, and a :class:`LoadReport`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -266,9 +267,9 @@ def stream(ckpt: Checkpoint, steps: Sequence[_Step], target: Mapping[str, Any], 
       if tuple(y.shape) != tuple(target[p].shape):  # a rule bug, never a user error
         raise AssertionError(f"{step.op.name} gave {_shape(y.shape)} for {p!r}, expected "
                              f"{_shape(target[p].shape)}")
-      if report is not None and step.op.name.startswith("pos_embed") \
-          and y.shape != ckpt.shape(step.key):
-        report.resized.append(f"{p}: {_shape(ckpt.shape(step.key))} -> {_shape(y.shape)}")
+      stored = ckpt.shape(step.key)
+      if report is not None and step.op.resized(stored, tuple(y.shape)):
+        report.resized.append(f"{p}: {_shape(stored)} -> {_shape(y.shape)}")
       sink(p, np.asarray(y, dtype=out_dtype, order="C"))
     del outs
 
@@ -337,21 +338,31 @@ def _check_llm_config(mc, hf: dict, source: str) -> None:
                                f"{field}={mc.llm[field]}: set the config field to the checkpoint's")
 
 
+_INIT_FNS: dict = {}  # (config json, paths) -> jitted init: a second load reuses the compile
+
+
 def _init_leaves(config, rng, paths: Sequence[str]) -> dict[str, Any]:
-  """``fisjax.init_params`` for ``paths`` only: the jit drops the unused initialisers."""
+  """``fisjax.init_params`` for ``paths`` only: the outer jit drops the unused initialisers, so
+  a 7B model's LLM and vision weights are never drawn (nor held) just to be overwritten."""
   import jax  # pylint: disable=import-outside-toplevel
 
   import fisjax  # pylint: disable=import-outside-toplevel
 
-  paths = list(paths)
+  paths = tuple(paths)
   if not paths:
     return {}
+  key = (config.to_json_best_effort(sort_keys=True), paths)
+  if key not in _INIT_FNS:
+    frozen = copy.deepcopy(config)
 
-  def init(key):
-    flat = flatten(fisjax.init_params(config, key))
-    return {p: flat[p] for p in paths}
+    def init(k):
+      flat = flatten(fisjax.init_params(frozen, k))
+      return {p: flat[p] for p in paths}
 
-  return jax.jit(init)(rng)
+    if len(_INIT_FNS) >= 4:
+      _INIT_FNS.pop(next(iter(_INIT_FNS)))
+    _INIT_FNS[key] = jax.jit(init)
+  return _INIT_FNS[key](rng)
 
 
 def abstract_params(config) -> dict:
@@ -417,7 +428,6 @@ def load_pretrained(config, path: str | os.PathLike | Sequence[str | os.PathLike
                               allow_unexpected=allow_unexpected, model_config=mc, sink=sink)
     report.merge(r)
   report.dtype = dtype
-  report.mapped = {k: v for k, v in report.mapped.items()}
   report.left_at_init = sorted(p for p in target if p not in out)
   if rng is None:
     rng = jax.random.key(int(config.get("seed", 0)) if "model" in config else 0)

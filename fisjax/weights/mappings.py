@@ -58,6 +58,8 @@ class Op:
   name: str
   apply: Callable[[np.ndarray, tuple[Shape, ...]], tuple[np.ndarray, ...]]
   source_shape: Callable[[Shape, tuple[Shape, ...]], Shape]
+  # (stored shape, output shape) -> whether the op resized (reported in the LoadReport).
+  resized: Callable[[Shape, Shape], bool] = lambda stored, out: False
 
 
 SAME = Op("same", lambda x, t: (x,), lambda s, t: t[0])
@@ -108,7 +110,30 @@ def pos_embed_op(method: str, class_row: bool) -> Op:
     grid = math.isqrt(t[0][1] - int(class_row))
     return (posembed.resize_pos_embed(x, int(class_row), grid, method),)
 
-  return Op(f"pos_embed({method})", apply, source_shape)
+  def resized(stored: Shape, out: Shape) -> bool:
+    return math.isqrt(rows(stored)) ** 2 != math.isqrt(out[1] - int(class_row)) ** 2
+
+  return Op(f"pos_embed({method})", apply, source_shape, resized)
+
+
+def _vocab_rows(transpose: bool) -> Op:
+  """Embedding / LM head ``[V', D]`` with ``V' >= V``: rows past the config's vocabulary dropped.
+
+  OpenVLA pads LLaMA-2's 32000-piece vocabulary (+ its ``<PAD>`` id 32000) to 32064 rows
+  (``pad_to_multiple_of=64``); its action tokens are ids ``32000 - 1 .. 32000 - 256`` (counted
+  from the tokenizer's 32000, not from the padded size), so with ``llm.vocab_size = 32000`` the
+  fisjax :class:`~fisjax.tokenizers.ActionTokenizer` gives OpenVLA's ids and the dropped rows
+  are ones no target ever uses.
+  """
+  def source_shape(s: Shape, t: tuple[Shape, ...]) -> Shape:
+    rows, d = (t[0][1], t[0][0]) if transpose else t[0]
+    return s if len(s) == 2 and s[1] == d and s[0] >= rows else (rows, d)
+
+  def apply(x: np.ndarray, t: tuple[Shape, ...]) -> tuple[np.ndarray, ...]:
+    rows = t[0][1] if transpose else t[0][0]
+    return (x[:rows].T if transpose else x[:rows],)
+
+  return Op("vocab_rows", apply, source_shape, lambda stored, out: stored[0] != max(out))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -219,8 +244,12 @@ def _norm(src: str, dst: str, bias: bool = True, **kw) -> list[Rule]:
   return rules
 
 
-def llama_hf(tied: bool = False) -> Table:
-  """``LlamaForCausalLM`` -> ``fisjax.models.llama.Llama`` (relative to ``llm``)."""
+def llama_hf(tied: bool = False, padded_vocab: bool = False) -> Table:
+  """``LlamaForCausalLM`` -> ``fisjax.models.llama.Llama`` (relative to ``llm``).
+
+  ``padded_vocab``: the embedding and head may have more rows than ``llm.vocab_size``
+  (OpenVLA's padding, see :func:`_vocab_rows`); they are cut to the config's vocabulary.
+  """
   b = "model.layers.{i}"
   rules = [
       *_norm(f"{b}.input_layernorm", "block_{i}/attn_norm", bias=False),
@@ -234,6 +263,9 @@ def llama_hf(tied: bool = False) -> Table:
   if tied:
     rules.append(Rule("model.embed_tokens.weight", ("embed/embedding", "lm_head/kernel"),
                       TIED_EMBED))
+  elif padded_vocab:
+    rules += [Rule("model.embed_tokens.weight", ("embed/embedding",), _vocab_rows(False)),
+              Rule("lm_head.weight", ("lm_head/kernel",), _vocab_rows(True))]
   else:
     rules += [Rule("model.embed_tokens.weight", ("embed/embedding",)),
               *_linear("lm_head", "lm_head", bias=False)]
@@ -411,7 +443,7 @@ def components_for(keys: list[str], tied_embeddings: bool = False,
     comps.append(Component(projector(), "projector.", "projector"))
   for prefix in ("language_model.", "llm_backbone.llm."):
     if has(prefix):
-      comps.append(Component(llama_hf(tied_embeddings), prefix, *LLM))
+      comps.append(Component(llama_hf(tied_embeddings, padded_vocab=True), prefix, *LLM))
   return layout, comps
 
 
