@@ -114,6 +114,16 @@ class SentencePieceTokenizer:
 
   LLaMA's model has unk 0, bos 1, eos 2 and no pad piece; ``pad_id`` defaults to the model's pad
   id if it has one, else 0 (padding is marked by ``token_mask``, so its id never matters).
+  :meth:`from_pretrained` finds the model in a checkpoint directory (Hugging Face LLaMA-2 and
+  OpenVLA directories hold it as ``tokenizer.model``).
+
+  OpenVLA's prompt (and so that of checkpoints fine-tuned from it): training tokenised
+  ``"In: What action should the robot take to {instruction}?\nOut: " + actions + "</s>"``, and
+  LLaMA's model keeps whitespace (``remove_extra_whitespaces: false``), so the space after
+  ``"Out:"`` becomes the bare piece ``"▁"`` (:attr:`space_id`, 29871 in LLaMA-2) right before the
+  action tokens; OpenVLA's ``predict_action`` appends 29871 to the prompt for the same reason.
+  A prompt template ending in ``"Out: "`` (``configs/fis7b.py``) gives exactly those ids here,
+  since :func:`build_prompt` encodes the prompt text on its own and appends the action ids.
 
   Args:
     model_path: path to the SentencePiece model file.
@@ -133,6 +143,28 @@ class SentencePieceTokenizer:
     if pad_id is None:
       pad_id = self.sp.pad_id() if self.sp.pad_id() >= 0 else 0
     self.pad_id = int(pad_id)
+
+  MODEL_FILE = "tokenizer.model"
+
+  @classmethod
+  def from_pretrained(cls, path: str, pad_id: int | None = None) -> "SentencePieceTokenizer":
+    """From a model file, or a checkpoint directory holding ``tokenizer.model``."""
+    path = os.path.expanduser(os.fspath(path))
+    if os.path.isdir(path):
+      file = os.path.join(path, cls.MODEL_FILE)
+      if not os.path.isfile(file):
+        raise FileNotFoundError(f"{path}: no {cls.MODEL_FILE} (the SentencePiece model of a "
+                                "LLaMA / OpenVLA checkpoint directory)")
+      path = file
+    return cls(path, pad_id=pad_id)
+
+  @property
+  def space_id(self) -> int:
+    """The id of the bare whitespace piece ``"▁"`` (29871 in LLaMA-2; see the class docstring)."""
+    i = int(self.sp.piece_to_id("\u2581"))
+    if self.sp.id_to_piece(i) != "\u2581":
+      raise ValueError(f"{self.model_path}: the model has no bare whitespace piece")
+    return i
 
   def encode(self, text: str, bos: bool = True, eos: bool = False) -> list[int]:
     ids = list(self.sp.encode(text, out_type=int))
@@ -173,13 +205,16 @@ def make_text_tokenizer(model_config) -> ByteTokenizer | SentencePieceTokenizer:
   """The text tokenizer ``config.model.text`` names.
 
   ``text.tokenizer == "byte"`` gives :class:`ByteTokenizer`; ``"sentencepiece"`` loads
-  ``text.sentencepiece_model`` (a LLaMA ``tokenizer.model``), with ``text.pad_id`` if set.
+  ``text.sentencepiece_model`` (a LLaMA ``tokenizer.model``, or a checkpoint directory holding
+  one), with ``text.pad_id`` if set.
   """
   text = _model_config(model_config).text
   if text.tokenizer == "byte":
     return ByteTokenizer()
   if text.tokenizer == "sentencepiece":
     path = text.get("sentencepiece_model", "")
+    if path and os.path.isdir(os.path.expanduser(path)):
+      return SentencePieceTokenizer.from_pretrained(path, pad_id=text.get("pad_id", None))
     if not path or not os.path.isfile(os.path.expanduser(path)):
       raise FileNotFoundError(
           f"model.text.sentencepiece_model: expected the path of a SentencePiece model file "
