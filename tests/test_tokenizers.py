@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -165,9 +167,13 @@ def test_sentencepiece_matches_processor(sp_model):
   np.testing.assert_array_equal(out["tokens"][:n], prompt + act.encode(np.zeros(2)).tolist() + [2])
 
 
-def test_sentencepiece_matches_transformers_llama(sp_model):
+def test_sentencepiece_matches_transformers_llama(sp_model, tmp_path):
   transformers = pytest.importorskip("transformers")
-  ref = transformers.LlamaTokenizer(vocab_file=sp_model, legacy=True)
+  # transformers 5 ignores LlamaTokenizer(vocab_file=...) (an empty vocabulary); from_pretrained
+  # converts a directory's tokenizer.model, and needs LLaMA-2's add_bos_token spelled out.
+  shutil.copy(sp_model, tmp_path / "tokenizer.model")
+  ref = transformers.LlamaTokenizer.from_pretrained(str(tmp_path), legacy=True,
+                                                    add_bos_token=True)
   tok = tk.SentencePieceTokenizer(sp_model)
   for s in SENTENCES:
     assert tok.encode(s) == ref(s)["input_ids"]
