@@ -50,7 +50,9 @@ def get_config():
   model.llm.mlp_dim = 11008
   model.llm.max_seq_len = 2048
   model.text.tokenizer = "sentencepiece"
-  model.text.prompt = "In: What action should the robot take to {instruction}?\nOut:"
+  # OpenVLA's prompt; the trailing space encodes as LLaMA's bare "▁" piece (id 29871), which
+  # OpenVLA's training put before the action tokens (fisjax/tokenizers.py, SentencePieceTokenizer).
+  model.text.prompt = "In: What action should the robot take to {instruction}?\nOut: "
   model.text.max_len = 128
   config.sim.image_size = 224
   config.sim.num_points = 1024
