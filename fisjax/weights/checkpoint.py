@@ -26,11 +26,14 @@ CONFIG_FILE = "config.json"
 
 def save_params(out_dir: str | os.PathLike, params: Any, report: Any = None,
                 config: Any = None) -> str:
-  """Writes ``params`` (NumPy or JAX leaves) as ``<out_dir>/params`` and the side files.
+  """Writes ``params`` (JAX leaves; NumPy ones are moved to JAX first) as ``<out_dir>/params``
+  and the side files.
 
   Returns:
     The params directory. Refuses to overwrite an existing one (``FileExistsError``).
   """
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
 
   out_dir = os.path.abspath(os.fspath(out_dir))
@@ -38,7 +41,11 @@ def save_params(out_dir: str | os.PathLike, params: Any, report: Any = None,
   if os.path.exists(path):
     raise FileExistsError(f"{path} exists: choose another --out or remove it")
   os.makedirs(out_dir, exist_ok=True)
-  with ocp.Checkpointer(ocp.PyTreeCheckpointHandler()) as ckptr:
+  # Measured on a 1.6 GiB bf16 conversion (benchmarks/convert_memory.py): NumPy leaves or
+  # orbax's default compression each add ~1.4-1.8 GiB of buffers during the write; JAX arrays
+  # written uncompressed add none (and weights barely compress).
+  params = jax.tree.map(jnp.asarray, params)
+  with ocp.Checkpointer(ocp.PyTreeCheckpointHandler(use_compression=False)) as ckptr:
     ckptr.save(path, args=ocp.args.PyTreeSave(params))
   if report is not None:
     with open(os.path.join(out_dir, REPORT_FILE), "w") as f:

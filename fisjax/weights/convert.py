@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
   config = load_config(args.config, overrides)
   try:
     params, report = load_pretrained(config, args.sources, dtype=args.dtype, layout=args.layout,
-                                     allow_unexpected=args.allow_unexpected, as_numpy=True)
+                                     allow_unexpected=args.allow_unexpected)
   except CheckpointMismatch as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

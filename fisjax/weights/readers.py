@@ -9,11 +9,15 @@
   write the same format, only the key names differ).
 
 Nothing is read until :meth:`Checkpoint.read` asks for one tensor, so a 7B conversion holds one
-source tensor at a time. ``safetensors.safe_open(framework="numpy")`` gives keys, shapes and
-dtypes, and the tensors whose dtype NumPy knows. NumPy has no bfloat16 (nor float8), and
-``safe_open`` raises ``TypeError: data type 'bfloat16' not understood`` on them; those are read as
-raw bytes at the offsets of the file header and viewed with the ``ml_dtypes`` types (the same
-bytes, no rounding). Tensors come back in their stored dtype: the caller casts.
+source tensor at a time. A tensor is read with one ``readinto`` of its byte range (the offsets
+of the file's JSON header) into a fresh buffer that becomes the array, viewed with the
+``ml_dtypes`` types where NumPy has none: the same bytes, no rounding, no second copy. Why not
+``safetensors.safe_open(framework="numpy")``: it raises ``TypeError: data type 'bfloat16' not
+understood`` on bf16 (and float8) tensors, the dtype 7B checkpoints ship in; and it reads
+through a memory map whose touched pages count in the process's resident set until the file is
+closed (measured: a 3.2 GiB float32 conversion peaked at 2.27x the checkpoint through
+``safe_open``; benchmarks/convert_memory.py). Tensors come back in their stored dtype: the
+caller casts.
 """
 
 from __future__ import annotations
@@ -36,7 +40,6 @@ _DTYPES = {
     "I64": np.int64, "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8,
     "BOOL": np.bool_,
 }
-_RAW = {"BF16", "F8_E4M3", "F8_E5M2"}  # read from the bytes: safe_open's numpy path fails on them
 
 
 def read_header(path: str) -> dict:
@@ -58,12 +61,11 @@ def read_header(path: str) -> dict:
 
 
 class _File:
-  """One safetensors file, opened lazily."""
+  """One safetensors file (its header; tensors are read on demand)."""
 
   def __init__(self, path: str):
     self.path = path
     self.header = read_header(path)
-    self._handle = None
 
   def keys(self) -> list[str]:
     return [k for k in self.header if not k.startswith("__")]
@@ -74,21 +76,21 @@ class _File:
     if dtype not in _DTYPES:
       raise ValueError(f"{self.path}: tensor {key!r} has dtype {dtype}, which fisjax cannot read "
                        f"(known: {sorted(_DTYPES)})")
-    if dtype in _RAW:
-      start, end = info["data_offsets"]
-      with open(self.path, "rb") as f:
-        f.seek(self.header["__data_start__"] + start)
-        buf = bytearray(end - start)  # writable, so the array needs no second copy
-        if f.readinto(buf) != len(buf):
-          raise ValueError(f"{self.path}: tensor {key!r} is truncated")
-      return np.frombuffer(buf, dtype=_DTYPES[dtype]).reshape(info["shape"])
-    if self._handle is None:
-      from safetensors import safe_open  # pylint: disable=import-outside-toplevel
-      self._handle = safe_open(self.path, framework="numpy")
-    return self._handle.get_tensor(key)
+    start, end = info["data_offsets"]
+    shape = tuple(info["shape"])
+    np_dtype = np.dtype(_DTYPES[dtype])
+    if end - start != int(np.prod(shape)) * np_dtype.itemsize:
+      raise ValueError(f"{self.path}: tensor {key!r} has {end - start} bytes for shape "
+                       f"{list(shape)} of {dtype}")
+    buf = bytearray(end - start)  # writable, so the array needs no second copy
+    with open(self.path, "rb") as f:
+      f.seek(self.header["__data_start__"] + start)
+      if f.readinto(buf) != len(buf):
+        raise ValueError(f"{self.path}: tensor {key!r} is truncated")
+    return np.frombuffer(buf, dtype=np_dtype).reshape(shape)
 
   def close(self):
-    self._handle = None
+    pass  # nothing stays open between reads
 
 
 class Checkpoint:
