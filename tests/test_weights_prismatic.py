@@ -223,3 +223,25 @@ def test_convert_command_writes_orbax_params(openvla, tmp_path, capsys):
       [p for p in flat_p if p.split("/")[0] not in S1_MODULES])
   with pytest.raises(FileExistsError):
     weights.save_params(out, params)
+
+
+def test_prismatic_native_key_names_give_the_same_params(openvla, tmp_path):
+  """Prismatic's own training checkpoints (flattened with "."): dino_/siglip_featurizer,
+  projector.projector.{0,2,4}, llm_backbone.llm, LayerScale ``gamma``."""
+  from fisjax.weights.readers import open_checkpoint  # pylint: disable=import-outside-toplevel
+  config, _, path, _, rng, params, _ = openvla
+  renames = [("vision_backbone.featurizer.", "vision_backbone.dino_featurizer."),
+             ("vision_backbone.fused_featurizer.", "vision_backbone.siglip_featurizer."),
+             ("projector.fc1.", "projector.projector.0."), ("projector.fc2.", "projector.projector.2."),
+             ("projector.fc3.", "projector.projector.4."), ("language_model.", "llm_backbone.llm.")]
+  state = {}
+  with open_checkpoint(path) as ckpt:
+    for k in ckpt.keys():
+      new = k.replace(".scale_factor", ".gamma")
+      for a, b in renames:
+        new = new.replace(a, b) if new.startswith(a) else new
+      state[new] = torch.from_numpy(np.array(ckpt.read(k)))
+  save_file(state, str(tmp_path / "prismatic.safetensors"))
+  native, report = weights.load_pretrained(config, tmp_path / "prismatic.safetensors", rng=rng)
+  assert report.layout == ["prismatic"] and not report.unexpected
+  jax.tree.map(np.testing.assert_array_equal, native, params)
