@@ -30,9 +30,14 @@ _LAZY = {
 }
 
 
+_SUBPACKAGES = ("weights",)  # `fisjax.weights.load_pretrained(...)` after a plain `import fisjax`
+
+
 def __getattr__(name):
   if name in _LAZY:
     return getattr(importlib.import_module(_LAZY[name]), name)
+  if name in _SUBPACKAGES:
+    return importlib.import_module(f"fisjax.{name}")
   raise AttributeError(f"module 'fisjax' has no attribute {name!r}")
 
 
