@@ -99,6 +99,15 @@ def test_hf_siglip_hidden_states(shape, tmp_path):
   with torch.no_grad():
     out = ref(pixel_values(imgs, vit.SIGLIP_MEAN, vit.SIGLIP_STD), output_hidden_states=True)
   compare(out.hidden_states, tower, params, imgs, f"hf siglip w{w}")
+  # The Hub's SigLIP checkpoints are whole SiglipModels: "vision_model." keys and a text tower.
+  state = {("vision_model." + k if not k.startswith("vision_model.") else k): v.contiguous()
+           for k, v in ref.state_dict().items()}
+  state |= {"text_model.embeddings.token_embedding.weight": torch.zeros(5, w),
+            "logit_scale": torch.zeros(1)}
+  save_file(state, str(tmp_path / "siglip_model.safetensors"))
+  full, report = convert(tmp_path / "siglip_model.safetensors", tower, None)
+  assert report.layout == ["siglip_hf"] and "SigLIP's text tower" in report.skipped.values()
+  jax.tree.map(np.testing.assert_array_equal, full, params)
 
 
 # (width, heads, mlp_ratio, depth, patch, image, registers)
