@@ -102,7 +102,8 @@ def measure(src: str, out: str, layers: int, dtype: str) -> dict:
   thread.start()
   t0 = time.perf_counter()
   overrides = {"model.llm.depth": layers, **SMALL_VISION}
-  argv = ["--config", "configs/fis7b.py", "--from", src, "--out", out, "--dtype", dtype]
+  fis7b = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs", "fis7b.py")
+  argv = ["--config", fis7b, "--from", src, "--out", out, "--dtype", dtype]
   for k, v in overrides.items():
     argv += ["--set", f"{k}={v}"]
   rc = convert.main(argv)
@@ -129,7 +130,8 @@ def main():
   src, out = os.path.join(args.workdir, "ckpt"), os.path.join(args.workdir, "out")
   shutil.rmtree(args.workdir, ignore_errors=True)
   gen = subprocess.run([sys.executable, "-c", (
-      "import sys; sys.path.insert(0, 'benchmarks'); import convert_memory as c; "
+      f"import sys; sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r}); "
+      "import convert_memory as c; "
       f"print(c.generate({src!r}, {args.layers}, {args.dtype!r}, {args.shard_mb} << 20))")],
       check=True, capture_output=True, text=True)
   total = int(gen.stdout.strip().splitlines()[-1])

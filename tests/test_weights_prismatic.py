@@ -11,6 +11,7 @@ vocabulary padded to a multiple of 64, in 2 shards with an index, as on the Hub.
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,7 @@ transformers = pytest.importorskip("transformers")
 timm = pytest.importorskip("timm")
 from safetensors.torch import save_file  # noqa: E402
 
+TINY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs", "tiny.py")
 S1_MODULES = ("state_encoder", "timestep_embed", "action_embed", "action_head", "point_tokenizer")
 PADDED_VOCAB = 576  # 515 rounded up to a multiple of 64, as OpenVLA pads 32001 to 32064
 
@@ -38,7 +40,7 @@ def max_rel_err(a, b) -> float:
 
 def tiny_config(**overrides):
   # timm's SigLIP runs exact GELU (as fis7b sets); the tiny default is HF's tanh form.
-  return fisjax.load_config("configs/tiny.py", {"model.vision.siglip.act": "gelu", **overrides})
+  return fisjax.load_config(TINY, {"model.vision.siglip.act": "gelu", **overrides})
 
 
 def randomise(module, scale=0.2):
@@ -197,7 +199,7 @@ def test_convert_command_writes_orbax_params(openvla, tmp_path, capsys):
   from fisjax.weights import convert  # pylint: disable=import-outside-toplevel
   config, _, path, _, _, params, _ = openvla
   out = tmp_path / "out"
-  rc = convert.main(["--config", "configs/tiny.py", "--from", str(path), "--out", str(out),
+  rc = convert.main(["--config", TINY, "--from", str(path), "--out", str(out),
                      "--dtype", "bfloat16", "--set", "model.vision.siglip.act=gelu"])
   assert rc == 0
   printed = capsys.readouterr().out
