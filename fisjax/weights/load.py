@@ -222,7 +222,6 @@ def plan(ckpt: Checkpoint, components: Sequence[mappings.Component], target: Map
         report.unexpected.append(f"{key!r}: fisjax {p!r} is already given by {claimed[p]!r}")
       claimed[p] = key
     steps.append(_Step(key, rule.op, paths))
-  covered = [c.dst for c in components]
   for path in target:
     comp = next((c for c in components
                  if not c.dst or path == c.dst or path.startswith(c.dst + "/")), None)
@@ -233,7 +232,6 @@ def plan(ckpt: Checkpoint, components: Sequence[mappings.Component], target: Map
     hint = f" (checkpoint key {comp.src_prefix + src!r})" if src else ""
     report.missing.append(f"fisjax {path!r} {_shape(target[path].shape)}{hint} is not in the "
                           "checkpoint")
-  del covered
   report.mapped = dict(claimed)
   return steps, report
 
