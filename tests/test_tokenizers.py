@@ -169,15 +169,11 @@ def test_sentencepiece_matches_processor(sp_model):
 
 def test_sentencepiece_matches_transformers_llama(sp_model, tmp_path):
   transformers = pytest.importorskip("transformers")
-  if int(transformers.__version__.split(".")[0]) >= 5:
-    # transformers 5 builds LlamaTokenizer from a checkpoint folder's `tokenizer.model`; passing
-    # `vocab_file=` alone gives an empty vocabulary there.
-    folder = tmp_path / "llama_tokenizer"
-    folder.mkdir()
-    shutil.copy(sp_model, folder / "tokenizer.model")
-    ref = transformers.LlamaTokenizer.from_pretrained(str(folder), legacy=True, add_bos_token=True)
-  else:
-    ref = transformers.LlamaTokenizer(vocab_file=sp_model, legacy=True)
+  # transformers 5 ignores LlamaTokenizer(vocab_file=...) (an empty vocabulary); from_pretrained
+  # converts a directory's tokenizer.model, and needs LLaMA-2's add_bos_token spelled out.
+  shutil.copy(sp_model, tmp_path / "tokenizer.model")
+  ref = transformers.LlamaTokenizer.from_pretrained(str(tmp_path), legacy=True,
+                                                    add_bos_token=True)
   tok = tk.SentencePieceTokenizer(sp_model)
   for s in SENTENCES:
     assert tok.encode(s) == ref(s)["input_ids"]
