@@ -34,10 +34,18 @@ def get_config():
 
   model.vision = ml_collections.ConfigDict()
   model.vision.patch_size = 8
-  model.vision.siglip = ml_collections.ConfigDict(dict(width=96, depth=3, heads=4, mlp_dim=384))
+  # act: MLP activation, "gelu" (exact) or "gelu_tanh". SigLIP: HF uses gelu_tanh, timm (and so
+  # Prismatic / OpenVLA / FiS-VLA checkpoints) exact gelu; DINOv2: exact gelu everywhere.
+  model.vision.siglip = ml_collections.ConfigDict(
+      dict(width=96, depth=3, heads=4, mlp_dim=384, act="gelu_tanh"))
   model.vision.dino = ml_collections.ConfigDict(
-      dict(width=96, depth=3, heads=4, mlp_dim=384, num_registers=4, layer_scale_init=1.0))
-  model.vision.feature_layer = -2  # patch features from the second-to-last block (official code)
+      dict(width=96, depth=3, heads=4, mlp_dim=384, num_registers=4, layer_scale_init=1.0,
+           act="gelu"))
+  # Features: HF hidden_states index (0 = embeddings, i = output of block i-1, negative from the
+  # end): -2 = output of the second-to-last block, as Prismatic / the official code take them.
+  # Only the blocks up to it are built.
+  model.vision.feature_layer = -2
+  model.vision.norm_eps = 1e-6  # LayerNorm epsilon of both towers (SigLIP and DINOv2: 1e-6)
 
   model.pointcloud = ml_collections.ConfigDict()
   model.pointcloud.num_points = 256  # points per cloud fed to the tokenizer
@@ -71,6 +79,9 @@ def get_config():
   model.diffusion.sampler = "ddim"  # or "ddpm"
   model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
   model.diffusion.ddim_eta = 0.0
+
+  # The "separate_head" baseline's diffusion transformer (CogACT-like; unused by other variants).
+  model.separate_head = ml_collections.ConfigDict(dict(width=128, depth=2, heads=4, mlp_dim=512))
 
   model.loss = ml_collections.ConfigDict()
   model.loss.use_slow = True  # L = L_fast + slow_weight * L_slow; False drops L_slow
@@ -110,17 +121,29 @@ def get_config():
   # ----------------------------------------------------------------------------------------------
   # Training (fisjax/training).
   train = config.train = ml_collections.ConfigDict()
-  train.steps = 2000
-  train.learning_rate = 3e-4
-  train.warmup_steps = 100
-  train.weight_decay = 0.0
-  train.grad_clip = 1.0
-  train.grad_accum_steps = 1
-  train.ema_decay = 0.0  # 0 disables the EMA of params
-  train.log_every = 20
-  train.checkpoint_every = 500
-  train.keep_checkpoints = 3
+  train.steps = 2000  # optimizer updates (each of data.batch_size samples, the global batch)
+  train.learning_rate = 3e-4  # peak of the schedule: linear warmup, then cosine decay
+  train.warmup_steps = 100  # linear warmup from 0 over this many steps
+  train.end_learning_rate = 0.0  # the cosine reaches this at train.steps
+  train.adam_b1 = 0.9  # AdamW betas and epsilon (the optax / PyTorch defaults, as OpenVLA)
+  train.adam_b2 = 0.999
+  train.adam_eps = 1e-8
+  train.weight_decay = 0.0  # AdamW decoupled decay; never on biases, norms, embeddings, tokens
+  train.grad_clip = 1.0  # clip the global gradient norm to this; <= 0 disables clipping
+  train.grad_accum_steps = 1  # micro-batches per step (data.batch_size must be a multiple)
+  train.ema_decay = 0.0  # 0 disables the EMA of params; e.g. 0.999 keeps ema_params in the state
+  train.log_every = 20  # steps between metrics.jsonl / TensorBoard records (window means)
+  train.tensorboard = True  # also write TensorBoard event files into the workdir
+  train.checkpoint_every = 500  # steps between checkpoints (and one at the end)
+  train.keep_checkpoints = 3  # most recent checkpoints kept on disk
+  # Device mesh: "data" replicates params, "fsdp" shards them (and both split the batch).
   train.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))  # -1: all remaining devices
+  # Params (and their optimizer moments) of at least this many elements are sharded over "fsdp"
+  # on their largest dimension that the fsdp size divides; smaller ones are replicated.
+  train.fsdp_min_size = 2**14
+  # JAX's persistent compilation cache, so that a resumed run does not compile its train step
+  # again; "{workdir}" is replaced by the run's workdir, "" disables it.
+  train.compilation_cache_dir = "{workdir}/xla_cache"
 
   # ----------------------------------------------------------------------------------------------
   # Simulation suite (fisjax/sim) and evaluation (fisjax/eval).
