@@ -38,9 +38,11 @@ def sampling_schedule(model_config) -> diffusion.Schedule:
   """The schedule System 1 samples on: the training schedule respaced by ``sample_timesteps``
   (IDDPM ``space_timesteps``; "" keeps all ``num_timesteps`` steps)."""
   d = model_config.diffusion
-  schedule = diffusion.make_schedule(d.schedule, d.num_timesteps)
-  if d.sample_timesteps:
-    schedule = diffusion.respace(schedule, d.sample_timesteps)
+  # Host constants even when called inside jit (respace reads the schedule with NumPy).
+  with jax.ensure_compile_time_eval():
+    schedule = diffusion.make_schedule(d.schedule, d.num_timesteps)
+    if d.sample_timesteps:
+      schedule = diffusion.respace(schedule, d.sample_timesteps)
   return schedule
 
 
