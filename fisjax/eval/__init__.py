@@ -1,0 +1,14 @@
+"""Batched evaluation in the MJX suite: rollouts, success tables, plots and GIFs.
+
+    summary = fisjax.eval.evaluate(fisjax.load_policy("runs/tiny"), config, out_dir="runs/tiny/eval")
+
+``eval.py`` is the command-line front end (docs/eval.md).
+"""
+
+from fisjax.eval import evaluate as evaluate_lib
+from fisjax.eval import report, rollout
+from fisjax.eval.evaluate import evaluate, resolve_tasks
+from fisjax.eval.rollout import PolicyController, ScriptedController, TaskResult, rollout_task
+
+__all__ = ["evaluate", "resolve_tasks", "report", "rollout", "rollout_task", "PolicyController",
+           "ScriptedController", "TaskResult", "evaluate_lib"]

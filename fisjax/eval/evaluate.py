@@ -1,0 +1,200 @@
+"""The evaluation that ``eval.py`` runs: a trained policy over the suite's tasks.
+
+::
+
+    summary = fisjax.eval.evaluate(policy, config, out_dir="runs/tiny/eval")
+
+Tasks: ``"all"`` evaluates every task the sim has implemented and reports the others as skipped
+(with the reason); naming a task that is not implemented is an error before anything compiles.
+The envs of upcoming tasks are built and compiled in background threads
+(``compile_workers``) while the current task rolls out: XLA compiles one program on one core,
+so on a multi-core machine the compiles of several tasks overlap each other and the rollouts.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import datetime
+import os
+import platform
+import sys
+import time
+from typing import Any, Sequence
+
+import jax
+import numpy as np
+
+from fisjax.eval import report as report_lib
+from fisjax.eval import rollout as rollout_lib
+
+
+def resolve_tasks(tasks: str | Sequence[str]) -> tuple[list[str], dict[str, str]]:
+  """``(tasks to run, {skipped task: reason})`` for ``"all"``, ``"a,b"`` or a list.
+
+  Raises:
+    ValueError: an unknown task, or an explicitly requested task that is not implemented yet.
+  """
+  from fisjax.sim import tasks as sim_tasks  # noqa: PLC0415
+
+  implemented = set(sim_tasks.implemented())
+  if isinstance(tasks, str):
+    names = list(sim_tasks.TASKS) if tasks.strip() == "all" else [
+        t.strip() for t in tasks.split(",") if t.strip()]
+    explicit = tasks.strip() != "all"
+  else:
+    names, explicit = list(tasks), True
+  if not names:
+    raise ValueError("tasks: no task given (use 'all' or comma-separated names)")
+  unknown = [t for t in names if t not in sim_tasks.TASKS]
+  if unknown:
+    raise ValueError(f"tasks: unknown {unknown}; valid tasks: {', '.join(sim_tasks.TASKS)}")
+  missing = [t for t in names if t not in implemented]
+  if explicit and missing:
+    raise ValueError(f"tasks: {missing} not implemented in fisjax.sim yet (implemented: "
+                     f"{', '.join(sorted(implemented))}); use --tasks all to skip them")
+  skipped = {t: "not implemented in fisjax.sim yet" for t in missing}
+  return [t for t in names if t in implemented], skipped
+
+
+def _prepare_env(task: str, config, episodes: int) -> dict:
+  """Builds a task's env and compiles its batched reset and step (warm-up calls)."""
+  t0 = time.perf_counter()
+  env = rollout_lib.make_env(task, config)
+  reset = rollout_lib.CountingJit(jax.vmap(env.reset))
+  step = rollout_lib.CountingJit(jax.vmap(env.step))
+  state = reset(jax.random.split(jax.random.PRNGKey(0), episodes))
+  hold = rollout_lib.hold_action(episodes, env.action_dim)
+  state = step(state, hold)
+  jax.block_until_ready(step(state, hold))  # a step's output fed back may compile once more
+  return {"env": env, "reset": reset, "step": step, "compile_s": time.perf_counter() - t0}
+
+
+def machine_info() -> dict:
+  return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+          "cpu_count": os.cpu_count(), "python": sys.version.split()[0],
+          "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
+
+
+def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None = None,
+             seeds: int | None = None, tasks: str | Sequence[str] | None = None,
+             seed: int = 0, record: int | None = None, compile_workers: int = 2,
+             progress: bool = True, method: str | None = None, meta: dict | None = None,
+             log=print) -> dict:
+  """Rolls ``policy`` out on the requested tasks and (if ``out_dir``) writes the report.
+
+  Args:
+    policy: a :class:`fisjax.inference.policy.Policy` (``load_policy``).
+    config: the evaluation config: ``sim`` (mode, image size, domain variations) and ``eval``
+      (episodes, seeds, tasks, gifs_per_task, temporal_ensemble, ...); ``model`` must be the
+      policy's.
+    out_dir: where ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` go.
+    episodes, seeds, tasks, record: default ``config.eval.episodes``, ``.seeds``, ``.tasks``,
+      ``.gifs_per_task``.
+    seed: base PRNG seed of resets and policy noise.
+    compile_workers: background threads compiling upcoming tasks' envs (0: compile in turn).
+    progress: a tqdm bar over control steps.
+    method: the row name of the table.
+    meta: extra entries for ``results.json``.
+
+  Returns:
+    The summary (see :func:`fisjax.eval.report.summarize`).
+  """
+  ev = config.eval
+  episodes = int(ev.episodes if episodes is None else episodes)
+  seeds = int(ev.seeds if seeds is None else seeds)
+  record = int(ev.gifs_per_task if record is None else record)
+  task_list, skipped = resolve_tasks(ev.tasks if tasks is None else tasks)
+  if episodes < 1 or seeds < 1:
+    raise ValueError(f"episodes and seeds must be >= 1, got {episodes} and {seeds}")
+  for t, why in skipped.items():
+    log(f"eval: skipping task {t!r}: {why}")
+  if not task_list:
+    raise ValueError("eval: none of the requested tasks is implemented in fisjax.sim yet")
+
+  t_start = time.perf_counter()
+  policy_fn = policy.policy_fn(dataset=_sim_dataset(policy))
+  loop_options = {"temporal_ensemble": bool(ev.temporal_ensemble)}
+  if "ensemble_weight" in ev:
+    loop_options["ensemble_weight"] = float(ev.ensemble_weight)
+  controller = rollout_lib.PolicyController(policy_fn, policy.params, **loop_options)
+
+  pool = None
+  if compile_workers > 0:
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=compile_workers,
+                                                 thread_name_prefix="fisjax-env-compile")
+    futures = [pool.submit(_prepare_env, t, config, episodes) for t in task_list]
+  else:
+    futures = None
+
+  bar = None
+  if progress:
+    from tqdm.auto import tqdm  # noqa: PLC0415
+    bar = tqdm(total=len(task_list) * seeds, unit="seed", dynamic_ncols=True, file=sys.stdout,
+               desc="eval")
+  results = []
+  try:
+    for k, task in enumerate(task_list):
+      if bar is not None:
+        bar.set_description(f"eval {task} (compiling)")
+      prepared = futures[k].result() if futures is not None else _prepare_env(task, config,
+                                                                               episodes)
+      if bar is not None:
+        bar.set_description(f"eval {task}")
+
+      def on_seed(s, success, task=task):
+        if bar is not None:
+          bar.set_postfix(success=f"{np.mean(success):.2f}", refresh=False)
+          bar.update(1)
+
+      r = rollout_lib.rollout_task(
+          prepared["env"], controller, episodes=episodes, seeds=seeds, seed=seed,
+          task_index=k, record=record, reset=prepared["reset"], step=prepared["step"],
+          on_seed=on_seed)
+      r.compile_time += prepared["compile_s"]
+      results.append(r)
+      prepared.clear()  # drop the env's compiled functions once its rollouts are done
+  finally:
+    if bar is not None:
+      bar.close()
+    if pool is not None:
+      pool.shutdown(wait=False, cancel_futures=True)
+
+  from fisjax.sim import tasks as sim_tasks  # noqa: PLC0415
+  mc = policy.config.model
+  info = {
+      "checkpoint": policy.path, "step": policy.step, "episodes_per_seed": episodes,
+      "seeds": seeds, "seed": seed, "wall_s": time.perf_counter() - t_start,
+      "date": datetime.datetime.now().isoformat(timespec="seconds"),
+      "machine": machine_info(),
+      "model": {"variant": mc.variant, "s1_blocks": mc.s1_blocks,
+                "slow_fast_ratio": mc.slow_fast_ratio, "action_chunk": mc.action_chunk,
+                "system1_inputs": list(mc.system1_inputs),
+                "system2_inputs": list(mc.system2_inputs),
+                "sample_timesteps": mc.diffusion.sample_timesteps},
+      "sim": config.sim.to_dict(),
+      "temporal_ensemble": loop_options["temporal_ensemble"],
+  }
+  info.update(meta or {})
+  summary = report_lib.summarize(results, batch=episodes, skipped=skipped, meta=info,
+                                 all_tasks=sim_tasks.TASKS)
+  if out_dir is not None:
+    summary["files"] = report_lib.write_report(summary, results, out_dir,
+                                               method or _method_name(policy))
+  return summary
+
+
+def _method_name(policy) -> str:
+  mc = policy.config.model
+  return f"fisjax {mc.variant} (step {policy.step})"
+
+
+def _sim_dataset(policy) -> str | None:
+  """The statistics to act with: the sim dataset's when the run trained on several."""
+  stats = policy.norm_stats
+  if "action" in stats or len(stats) <= 1:
+    return None
+  for ds in policy.config.data.datasets:
+    if ds.get("mapping", "") == "fisjax_sim" and ds.name in stats:
+      return ds.name
+  raise ValueError(f"the run's statistics cover several datasets {sorted(stats)} and none is "
+                   "the sim's (mapping 'fisjax_sim'): the sim cannot pick one")

@@ -1,0 +1,243 @@
+"""Batched closed-loop rollouts in the MJX suite.
+
+Per task, ``jax.jit(jax.vmap(env.reset))`` and ``jax.jit(jax.vmap(env.step))`` compile once, and
+the policy's control step (:class:`PolicyController`, the
+:class:`~fisjax.inference.runner.ControlLoop` step) compiles once for the whole evaluation: every
+task gives the policy the same shapes. A Python loop alternates the two for at most the task's
+horizon of decisions and stops as soon as every episode of the batch is done. We do not scan
+the episode inside one program: that would put the policy into every task's program and compile
+it once per task (docs/benchmarks.md, "Inference", has the measurement).
+
+Success is the sim's own predicate: an episode succeeded if ``state.metrics["success"]`` is 1 in
+its final state (an episode that succeeds is done and frozen by the env, so the flag stays set;
+one that reaches the horizon first is done with the flag 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fisjax.inference.policy import from_sim_obs
+from fisjax.inference.runner import ControlLoop
+
+
+class CountingJit:
+  """``jax.jit(fn)`` that counts its traces, so a caller can tell calls that compiled."""
+
+  def __init__(self, fn: Callable, **jit_kwargs):
+    self.traces = 0
+
+    def traced(*args):
+      self.traces += 1
+      return fn(*args)
+
+    self._fn = jax.jit(traced, **jit_kwargs)
+
+  def __call__(self, *args):
+    return self._fn(*args)
+
+
+def _timed(fn, counter, *args):
+  """(outputs, seconds, whether the call traced/compiled) of a blocking call; ``counter`` has
+  the ``traces`` count (or None: unknown)."""
+  before = getattr(counter, "traces", None)
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(fn(*args))
+  dt = time.perf_counter() - t0
+  return out, dt, (before is not None and counter.traces > before)
+
+
+@dataclasses.dataclass
+class TaskResult:
+  """One task's rollouts.
+
+  Attributes:
+    task: the task name.
+    success: [seeds, episodes] bool, the sim's success flag at the end of each episode.
+    length: [seeds, episodes] int, decisions until the episode was done (success or horizon).
+    policy_time, policy_calls: seconds in, and number of, the controller's batched steps that did
+      not compile (each step serves every episode of the batch).
+    env_time, env_calls: the same for ``env.step``.
+    compile_time: seconds of the calls that compiled (reset, step, the controller).
+    frames: per recorded episode, uint8 [T, H, W, 3] (the first seed's first episodes).
+    frame_success, instructions: per recorded episode.
+  """
+  task: str
+  success: np.ndarray
+  length: np.ndarray
+  policy_time: float = 0.0
+  policy_calls: int = 0
+  env_time: float = 0.0
+  env_calls: int = 0
+  compile_time: float = 0.0
+  frames: list = dataclasses.field(default_factory=list)
+  frame_success: list = dataclasses.field(default_factory=list)
+  instructions: list = dataclasses.field(default_factory=list)
+
+
+def make_env(task: str, config):
+  """The task's env from ``config.sim`` (mode, image size, domain) and the model's cameras."""
+  from fisjax import sim  # noqa: PLC0415
+
+  s, d = config.sim, config.sim.domain
+  if int(s.image_size) != int(config.model.image_size):
+    raise ValueError(f"config.sim.image_size={s.image_size} differs from the model's "
+                     f"model.image_size={config.model.image_size}: the policy takes images of "
+                     "the size it was trained on")
+  cameras = tuple(config.model.cameras) if _needs_cameras(config.model) else ()
+  return sim.make(task, mode=s.mode, image_size=int(s.image_size),
+                  num_points=int(config.model.pointcloud.num_points), cameras=cameras,
+                  colours=bool(d.colours), lighting=bool(d.lighting),
+                  distractors=int(d.distractors))
+
+
+def _needs_cameras(model_config) -> bool:
+  inputs = set(model_config.system1_inputs) | set(model_config.system2_inputs)
+  return bool(inputs & {"image", "point_cloud"})
+
+
+class PolicyController:
+  """Drives a batch of envs with a policy through the :class:`ControlLoop` (one compile for
+  every task of an evaluation).
+
+  Args:
+    policy: a :class:`~fisjax.inference.policy.PolicyFn`.
+    params: its params.
+    **loop_options: :class:`ControlLoop` options.
+  """
+
+  def __init__(self, policy, params, **loop_options):
+    self.policy, self.params = policy, params
+    self.loop = ControlLoop(policy, **loop_options)
+
+    def init(params, sim_obs, prompt, rng, cameras):
+      return self.loop.init(params, from_sim_obs(sim_obs, prompt, cameras), rng)
+
+    def step(params, carry, sim_obs, prompt, cameras):
+      carry, action, _ = self.loop.step(params, carry, from_sim_obs(sim_obs, prompt, cameras))
+      return carry, action
+
+    self._init = jax.jit(init, static_argnums=4)
+    self.step_fn = CountingJit(step, static_argnums=4)
+
+  def init(self, env, state, prompt, rng):
+    return self._init(self.params, state.obs, prompt, rng, tuple(env.camera_names))
+
+  def act(self, env, carry, state, prompt):
+    return self.step_fn(self.params, carry, state.obs, prompt, tuple(env.camera_names))
+
+  @property
+  def traces(self) -> int:
+    """Times the control step was traced (each trace is a compile)."""
+    return self.step_fn.traces
+
+
+def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
+                 task_index: int = 0, record: int = 0, reset=None, step=None,
+                 on_step: Callable[[], Any] | None = None,
+                 on_seed: Callable[[int, np.ndarray], Any] | None = None) -> TaskResult:
+  """``seeds`` batches of ``episodes`` vmapped episodes of ``env`` under ``controller``.
+
+  Args:
+    env: a ``fisjax.sim`` env.
+    controller: ``init(env, state, prompt, rng) -> carry`` and
+      ``act(env, carry, state, prompt) -> (carry, action [B, A])``; e.g. :class:`PolicyController`
+      (tests drive the scripted expert through the same loop).
+    seed: seed ``s`` of task ``task_index`` resets from
+      ``fold_in(fold_in(PRNGKey(seed), s), task_index)``.
+    record: episodes of the first seed whose frames are kept (for GIFs; needs a camera).
+    reset, step: ``jax.jit(jax.vmap(env.reset/step))`` to reuse (default: compiled here).
+    on_step: called after every control step (progress bars).
+    on_seed: called after each seed with ``(seed, success [episodes])``.
+  """
+  reset = reset or CountingJit(jax.vmap(env.reset))
+  step = step or CountingJit(jax.vmap(env.step))
+  policy = getattr(controller, "policy", None)
+  instructions = tuple(env.task.instructions)
+  prompts = policy.tokenize(list(instructions)) if policy is not None else None
+  record = record if "image" in _obs_keys(env) else 0
+  result = TaskResult(task=env.task.name, success=np.zeros((seeds, episodes), bool),
+                      length=np.full((seeds, episodes), env.horizon, np.int32))
+  first = {"reset": True, "step": True, "act": True}
+
+  def timed(name, fn, *args):
+    counter = controller if name == "act" else fn
+    out, dt, compiled = _timed(fn, counter, *args)
+    # Functions without a trace count: their first call in this task compiled.
+    compiled = compiled or (getattr(counter, "traces", None) is None and first.get(name, False))
+    first[name] = False
+    if compiled:
+      result.compile_time += dt
+    elif name == "act":
+      result.policy_time += dt
+      result.policy_calls += 1
+    elif name == "step":
+      result.env_time += dt
+      result.env_calls += 1
+    return out
+
+  for s in range(seeds):
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), s), task_index)
+    k_env, k_policy = jax.random.split(key)
+    state = timed("reset", reset, jax.random.split(k_env, episodes))
+    which = np.asarray(state.info["instruction"])
+    prompt = None if prompts is None else {k: v[which] for k, v in prompts.items()}
+    carry = controller.init(env, state, prompt, k_policy)
+    frames = [np.asarray(state.obs["image"][:record])] if (s == 0 and record) else None
+    length = result.length[s]
+    for t in range(env.horizon):
+      carry, action = timed("act", controller.act, env, carry, state, prompt)
+      state = timed("step", step, state, action)
+      done = np.asarray(state.done) > 0
+      length[done & (length > t + 1)] = t + 1
+      if frames is not None:
+        frames.append(np.asarray(state.obs["image"][:record]))
+      if on_step is not None:
+        on_step()
+      if done.all():
+        break
+    result.success[s] = np.asarray(state.metrics["success"]) > 0
+    if frames is not None:
+      result.frames = list(np.stack(frames, axis=1))
+      result.frame_success = [bool(x) for x in result.success[s][:record]]
+      result.instructions = [instructions[i] for i in which[:record]]
+    if on_seed is not None:
+      on_seed(s, result.success[s])
+  return result
+
+
+def _obs_keys(env) -> set:
+  return {"image"} if getattr(env, "cameras", ()) else set()
+
+
+class ScriptedController:
+  """Actions from a (jitted) function of the batched env state (tests, scripted baselines)::
+
+      expert = jax.jit(jax.vmap(env.expert))
+      ScriptedController(lambda env, state: expert(state)[0])
+  """
+
+  policy = None
+  traces = None  # unknown: the first call of each task counts as compiling
+
+  def __init__(self, fn: Callable):
+    self._fn = fn
+
+  def init(self, env, state, prompt, rng):
+    del env, state, prompt, rng
+    return ()
+
+  def act(self, env, carry, state, prompt):
+    del prompt
+    return carry, self._fn(env, state)
+
+
+def hold_action(batch: int, action_dim: int = 7) -> jnp.ndarray:
+  """[B, A] "do nothing": zero motion, gripper open."""
+  return jnp.tile(jnp.concatenate([jnp.zeros(action_dim - 1), jnp.ones(1)]), (batch, 1))

@@ -1,0 +1,485 @@
+"""The deployable policy: robot-unit observations in, robot-unit action chunks out.
+
+::
+
+    policy = fisjax.load_policy("runs/tiny")                   # params, config, norm_stats
+    policy_fn = fisjax.make_policy_fn(policy.config, policy.norm_stats)
+    obs = {"images": {"front": rgb}, "point_cloud": points, "state": state,
+           **policy_fn.tokenize("close the box")}
+    actions, aux = jax.jit(policy_fn)(policy.params, obs)      # [H, A] robot units
+    actions, _ = jax.jit(policy_fn)(policy.params, obs, rng, latent=aux)   # skip System 2
+
+The observation (robot units; a leading batch axis ``B`` on every array, or none at all):
+
+============================  ============================  ===============================
+key                           shape, dtype                  meaning
+============================  ============================  ===============================
+``images``                    ``{camera: [(B,) S, S, 3]}``   RGB per camera of
+                              uint8                         ``config.model.cameras``,
+                                                            ``S = config.model.image_size``
+``point_cloud``               ``[(B,) N, 3]`` float32        world frame, metres,
+                                                            ``N = pointcloud.num_points``
+``depth`` (instead of         ``{camera: [(B,) h, w]}``      z-depth in metres (0 = no
+``point_cloud``)              float32                       surface), any cameras
+``intrinsics``                ``{camera: [(B,) 3, 3]}``      with ``depth``: pinhole K
+``extrinsics``                ``{camera: [(B,) 4, 4]}``      with ``depth``: camera-to-world
+``state``                     ``[(B,) S]`` float32           raw robot state (m, rad, gripper
+                                                            0..1); normalised here
+``tokens``, ``token_mask``    ``[(B,) L]`` int32, bool       the prompt, from
+                                                            :meth:`PolicyFn.tokenize`
+============================  ============================  ===============================
+
+Only the keys the config's systems read are needed (``system1_inputs``, ``system2_inputs``;
+the prompt always). ``depth`` is turned into a cloud of ``N`` points inside ``jit``
+(``fisjax.geometry``, the same sampling as the data pipeline). The instruction is text, which
+``jit`` cannot carry: :meth:`PolicyFn.tokenize` makes the tokens outside ``jit`` (or pass
+``"instruction": str`` to an un-jitted call, which tokenizes it first). :func:`from_sim_obs`
+turns the simulator's ``State.obs`` into this format.
+
+The output: ``actions [(B,) H, A]`` float32 in the robot's units (BOUNDS_Q99 un-normalised,
+clipped to the data's ``[q01, q99]`` range on the normalised dimensions, gripper binarised at
+0.5: 1 open, 0 closed) and ``aux``, System 2's output (``latent``, ``latent_mask``,
+``cognition``; batch axis as the obs), which ``latent=aux`` feeds back to skip System 2.
+
+Validation: :meth:`PolicyFn.check_obs` raises a ``ValueError`` naming the key, the expected and
+the received shape and dtype (missing camera, wrong image size or dtype, ...) and, on concrete
+arrays, for non-finite state, points or depth. Every un-jitted call runs it, so no action comes
+out of a bad observation; under ``jit`` the shapes and dtypes are still checked (at trace time)
+but values cannot be, so check the observation first (the :class:`~fisjax.inference.runner.Runner`
+does).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from fisjax import geometry, sampling, tokenizers
+from fisjax.data import normalization
+
+STAT_KEYS = ("q01", "q99", "mask")
+
+
+# ------------------------------------------------------------------------------------------------
+# Normalisation statistics.
+
+
+def resolve_norm_stats(norm_stats: Mapping[str, Any], dataset: str | None = None) -> dict:
+  """``{"action": stats, "state": stats}`` from a checkpoint's ``{dataset: {...}}`` or itself.
+
+  Args:
+    norm_stats: ``loader.norm_stats`` / the checkpoint's (one entry per dataset), or one
+      dataset's ``{"action", "state"}``.
+    dataset: which dataset's statistics to use; needed only when there are several.
+
+  Raises:
+    ValueError: no statistics, an unknown ``dataset``, or several datasets and no choice.
+  """
+  if not isinstance(norm_stats, Mapping) or not norm_stats:
+    raise ValueError(f"norm_stats: expected {{dataset: {{'action': ..., 'state': ...}}}} or "
+                     f"{{'action': ..., 'state': ...}}, got {norm_stats!r:.200}")
+  if "action" in norm_stats:
+    chosen = norm_stats
+  else:
+    names = sorted(norm_stats)
+    if dataset is None:
+      if len(names) > 1:
+        raise ValueError(f"norm_stats hold the statistics of several datasets {names}; pass "
+                         "dataset=<name> (the robot's dataset) to choose one")
+      dataset = names[0]
+    if dataset not in norm_stats:
+      raise ValueError(f"norm_stats: no dataset {dataset!r}; it has {names}")
+    chosen = norm_stats[dataset]
+  out = {}
+  for part in ("action", "state"):
+    if part not in chosen:
+      raise ValueError(f"norm_stats: missing {part!r} statistics, got keys {sorted(chosen)}")
+    missing = [k for k in STAT_KEYS if k not in chosen[part]]
+    if missing:
+      raise ValueError(f"norm_stats[{part!r}]: missing {missing}")
+    out[part] = {k: np.asarray(chosen[part][k], bool if k == "mask" else np.float32)
+                 for k in STAT_KEYS}
+  return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Observation checks.
+
+
+def _shape(x) -> tuple[int, ...]:
+  return tuple(np.shape(x))
+
+
+def _dtype(x):
+  return getattr(x, "dtype", None)
+
+
+def _describe(x) -> str:
+  if isinstance(x, str):
+    return f"a string {x!r:.40}"
+  if isinstance(x, Mapping):
+    return f"a dict with keys {sorted(x)}"
+  return f"{list(_shape(x))} {_dtype(x) if _dtype(x) is not None else type(x).__name__}"
+
+
+def _is_concrete(x) -> bool:
+  return not isinstance(x, jax.core.Tracer)
+
+
+class PolicyFn:
+  """``actions, aux = policy_fn(params, obs, rng=None, latent=None)``: see the module docstring.
+
+  Pure (a function of its arguments and of the config and statistics it was made with) and
+  ``jax.jit``-able; the pieces the runner schedules separately are its methods
+  (:meth:`model_obs`, :meth:`system2`, :meth:`system1`, :meth:`postprocess`).
+
+  Args:
+    config: the full config (``config.model`` is read) of the trained model.
+    norm_stats: the run's statistics (see :func:`resolve_norm_stats`).
+    dataset: which dataset's statistics, when the run trained on several.
+    gripper_dim: the action dimension binarised at 0.5 (None: none).
+  """
+
+  def __init__(self, config, norm_stats: Mapping[str, Any], *, dataset: str | None = None,
+               gripper_dim: int | None = -1):
+    self.config = config
+    mc = self.model_config = config.model if "model" in config else config
+    self.stats = resolve_norm_stats(norm_stats, dataset)
+    for part, dim in (("action", mc.action_dim), ("state", mc.state_dim)):
+      got = self.stats[part]["q01"].shape
+      if got != (dim,):
+        raise ValueError(f"norm_stats[{part!r}] have {got[0] if got else 0} dimensions, the "
+                         f"config's model.{part}_dim is {dim}")
+    self.gripper_dim = None if gripper_dim is None else int(gripper_dim) % mc.action_dim
+    self.text_tokenizer, self.action_tokenizer = tokenizers.make_tokenizers(mc)
+    inputs = set(mc.system1_inputs) | set(mc.system2_inputs)
+    if mc.variant != "fis":  # no System 1 of its own: only System 2's inputs are read
+      inputs = set(mc.system2_inputs)
+    self.inputs = inputs
+    self.__name__ = "policy_fn"  # for jax.jit's and profilers' names
+
+  # --- text -------------------------------------------------------------------------------------
+
+  def tokenize(self, instruction: str | list[str]) -> dict[str, np.ndarray]:
+    """The prompt of ``instruction``: ``tokens`` int32 [L] and ``token_mask`` bool [L]
+    (``[B, L]`` for a list of instructions), as the training data builds it."""
+    mc = self.model_config
+    if isinstance(instruction, (list, tuple)):
+      rows = [self.tokenize(i) for i in instruction]
+      return {k: np.stack([r[k] for r in rows]) for k in ("tokens", "token_mask")}
+    if not isinstance(instruction, str):
+      raise ValueError(f"instruction: expected a string, got {type(instruction).__name__}")
+    p = tokenizers.build_prompt(self.text_tokenizer, self.action_tokenizer, instruction,
+                                mc.text.max_len, mc.text.prompt)
+    return {"tokens": p["tokens"], "token_mask": p["token_mask"]}
+
+  # --- validation -------------------------------------------------------------------------------
+
+  def check_obs(self, obs: Mapping[str, Any]) -> bool:
+    """Checks ``obs`` against the format in the module docstring; returns whether it is batched.
+
+    Shapes and dtypes always; values (NaN/inf in state, points, depth) where the arrays are
+    concrete. Raises ``ValueError`` naming the key, the expected and the received shape/dtype.
+    """
+    mc = self.model_config
+    if not isinstance(obs, Mapping):
+      raise ValueError(f"obs: expected a dict, got {type(obs).__name__}")
+    if "tokens" not in obs:
+      hint = (" (pass it through policy_fn.tokenize before jit)" if "instruction" in obs
+              else "; make them with policy_fn.tokenize(instruction)")
+      raise ValueError(f"obs['tokens']: missing, expected [(B,) {mc.text.max_len}] int32 prompt "
+                       f"tokens{hint}; got keys {sorted(obs)}")
+    tokens = obs["tokens"]
+    if len(_shape(tokens)) not in (1, 2):
+      raise ValueError(f"obs['tokens']: expected [L] or [B, L] int32, got {_describe(tokens)}")
+    batched = len(_shape(tokens)) == 2
+    lead = _shape(tokens)[:1] if batched else ()
+    lead_txt = "B, " if batched else ""
+
+    def check(key, x, shape, dtype, where=None):
+      name = where or f"obs[{key!r}]"
+      want = "[" + lead_txt + ", ".join(str(s) for s in shape) + f"] {np.dtype(dtype)}"
+      if isinstance(x, (str, Mapping)) or _dtype(x) is None:
+        raise ValueError(f"{name}: expected {want}, got {_describe(x)}")
+      if _shape(x) != lead + tuple(shape) or np.dtype(_dtype(x)) != np.dtype(dtype):
+        extra = f" (batch {lead[0]} from obs['tokens'])" if batched else ""
+        raise ValueError(f"{name}: expected {want}{extra}, got {_describe(x)}")
+
+    def finite(name, x):
+      if _is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+        bad = int(np.sum(~np.isfinite(np.asarray(x))))
+        raise ValueError(f"{name}: {bad} non-finite values (NaN/inf) in {_describe(x)}; no "
+                         "action is computed from it")
+
+    def get(key, what):
+      if key not in obs:
+        raise ValueError(f"obs[{key!r}]: missing, expected {what}; got keys {sorted(obs)}")
+      return obs[key]
+
+    length = _shape(tokens)[-1]
+    check("tokens", tokens, (length,), np.int32)
+    if length != mc.text.max_len:
+      raise ValueError(f"obs['tokens']: expected [{lead_txt}{mc.text.max_len}] int32 "
+                       f"(model.text.max_len), got {_describe(tokens)}")
+    check("token_mask", get("token_mask", f"[{lead_txt}{length}] bool"), (length,), np.bool_)
+    if "image" in self.inputs:
+      s = mc.image_size
+      images = get("images", f"{{camera: [{lead_txt}{s}, {s}, 3] uint8}} for cameras "
+                   f"{tuple(mc.cameras)}")
+      if not isinstance(images, Mapping):
+        raise ValueError(f"obs['images']: expected a dict {{camera: [{lead_txt}{s}, {s}, 3] "
+                         f"uint8}} for cameras {tuple(mc.cameras)}, got {_describe(images)}")
+      for cam in mc.cameras:
+        if cam not in images:
+          raise ValueError(f"obs['images'][{cam!r}]: missing camera, expected "
+                           f"[{lead_txt}{s}, {s}, 3] uint8; got cameras {sorted(images)}")
+        check("images", images[cam], (s, s, 3), np.uint8, f"obs['images'][{cam!r}]")
+    if "state" in self.inputs:
+      state = get("state", f"[{lead_txt}{mc.state_dim}] float32")
+      check("state", state, (mc.state_dim,), np.float32)
+      finite("obs['state']", state)
+    if "point_cloud" in self.inputs:
+      n = mc.pointcloud.num_points
+      if "point_cloud" in obs:
+        check("point_cloud", obs["point_cloud"], (n, 3), np.float32)
+        finite("obs['point_cloud']", obs["point_cloud"])
+      elif "depth" in obs:
+        self._check_depth(obs, check, finite, lead_txt)
+      else:
+        raise ValueError(f"obs['point_cloud']: missing, expected [{lead_txt}{n}, 3] float32 "
+                         f"(world frame, m) or 'depth' + 'intrinsics' + 'extrinsics' per "
+                         f"camera; got keys {sorted(obs)}")
+    return batched
+
+  def _check_depth(self, obs, check, finite, lead_txt):
+    depth = obs["depth"]
+    if not isinstance(depth, Mapping) or not depth:
+      raise ValueError(f"obs['depth']: expected {{camera: [{lead_txt}h, w] float32}}, got "
+                       f"{_describe(depth)}")
+    for part, shape in (("intrinsics", (3, 3)), ("extrinsics", (4, 4))):
+      if not isinstance(obs.get(part), Mapping):
+        raise ValueError(f"obs[{part!r}]: expected {{camera: [{lead_txt}{shape[0]}, "
+                         f"{shape[1]}] float32}} with obs['depth'], got "
+                         f"{_describe(obs.get(part)) if part in obs else 'nothing'}")
+    for cam, d in depth.items():
+      if isinstance(d, (str, Mapping)) or len(_shape(d)) < 2:
+        raise ValueError(f"obs['depth'][{cam!r}]: expected [{lead_txt}h, w] float32, got "
+                         f"{_describe(d)}")
+      check("depth", d, _shape(d)[-2:], np.float32, f"obs['depth'][{cam!r}]")
+      for part, shape in (("intrinsics", (3, 3)), ("extrinsics", (4, 4))):
+        if cam not in obs[part]:
+          raise ValueError(f"obs[{part!r}][{cam!r}]: missing for the depth camera {cam!r}, "
+                           f"expected [{lead_txt}{shape[0]}, {shape[1]}] float32")
+        check(part, obs[part][cam], shape, np.float32, f"obs[{part!r}][{cam!r}]")
+        finite(f"obs[{part!r}][{cam!r}]", obs[part][cam])
+      # Depth may hold inf for "no surface" (0 is the convention); NaN never.
+      if _is_concrete(d) and bool(np.any(np.isnan(np.asarray(d)))):
+        raise ValueError(f"obs['depth'][{cam!r}]: NaN values in {_describe(d)}")
+
+  # --- the pieces -------------------------------------------------------------------------------
+
+  def model_obs(self, obs: Mapping[str, Any], rng: jax.Array | None = None) -> dict:
+    """Robot obs -> the model's batched obs (docs/design.md): images stacked on the view axis,
+    state normalised, the cloud made from depth if needed. ``rng`` samples the depth points."""
+    mc = self.model_config
+    batched = len(_shape(obs["tokens"])) == 2
+    add = (lambda x: jnp.asarray(x)) if batched else (lambda x: jnp.asarray(x)[None])
+    out = {"tokens": add(obs["tokens"]), "token_mask": add(obs["token_mask"])}
+    if "image" in self.inputs:
+      out["images"] = jnp.stack([add(obs["images"][c]) for c in mc.cameras], axis=1)
+    if "state" in self.inputs:
+      out["state"] = normalization.normalize(add(obs["state"]), self.stats["state"])
+    if "point_cloud" in self.inputs:
+      if "point_cloud" in obs:
+        out["point_cloud"] = add(obs["point_cloud"]).astype(jnp.float32)
+      else:
+        out["point_cloud"] = self._cloud_from_depth(obs, add, rng)
+    return out
+
+  def _cloud_from_depth(self, obs, add, rng):
+    points, valid = [], []
+    for cam in sorted(obs["depth"]):
+      p, v = geometry.depth_to_points(add(obs["depth"][cam]), add(obs["intrinsics"][cam]),
+                                      add(obs["extrinsics"][cam]))
+      points.append(p)
+      valid.append(v)
+    points, valid = jnp.concatenate(points, axis=1), jnp.concatenate(valid, axis=1)
+    rng = jax.random.PRNGKey(0) if rng is None else rng
+    keys = jax.random.split(rng, points.shape[0])
+    n = self.model_config.pointcloud.num_points
+    return jax.vmap(lambda k, p, v: geometry.sample_points(k, p, v, n))(keys, points, valid)
+
+  def system2(self, params, model_obs: dict, rng: jax.Array) -> dict:
+    """The slow pass: ``aux`` (``latent`` [B, T2, D], ``latent_mask``, ``cognition``); ``{}``
+    for the autoregressive baseline, which has no latent."""
+    if self.model_config.variant == "autoregressive":
+      return {}
+    return sampling.system2_fn(params, self.model_config, model_obs, rng)
+
+  def system1(self, params, model_obs: dict, aux: dict, rng: jax.Array) -> jax.Array:
+    """The fast pass on a (possibly stale) ``aux``: [B, H, A] NORMALISED actions. The
+    autoregressive baseline decodes System 2's action tokens instead."""
+    if self.model_config.variant == "autoregressive":
+      return sampling.autoregressive_actions(params, self.model_config, model_obs, rng)
+    return sampling.system1_fn(params, self.model_config, rng, model_obs, aux)
+
+  def postprocess(self, actions: jax.Array) -> jax.Array:
+    """Normalised [..., A] -> robot units: clip to [-1, 1] where normalised, un-normalise,
+    binarise the gripper at 0.5."""
+    stats = self.stats["action"]
+    mask = jnp.asarray(stats["mask"])
+    actions = jnp.where(mask, jnp.clip(actions, -1.0, 1.0), actions)
+    actions = normalization.unnormalize(actions, stats)
+    if self.gripper_dim is not None:
+      g = self.gripper_dim
+      actions = actions.at[..., g].set(jnp.where(actions[..., g] > 0.5, 1.0, 0.0))
+    return actions
+
+  # --- the whole policy -------------------------------------------------------------------------
+
+  def __call__(self, params, obs: Mapping[str, Any], rng: jax.Array | None = None,
+               latent: Mapping[str, Any] | None = None):
+    """One decision: ``(actions [(B,) H, A] robot units, aux)``.
+
+    Args:
+      params: the model's params.
+      obs: the observation (module docstring).
+      rng: PRNG key of the diffusion noise (and depth-point sampling); None: a fixed key, so
+        the call is deterministic.
+      latent: an earlier call's ``aux`` to reuse its System 2 latent; None runs System 2.
+    """
+    if "instruction" in obs and "tokens" not in obs:
+      obs = {**{k: v for k, v in obs.items() if k != "instruction"},
+             **self.tokenize(obs["instruction"])}
+    batched = self.check_obs(obs)
+    rng = jax.random.PRNGKey(0) if rng is None else rng
+    k_obs, k2, k1 = jax.random.split(rng, 3)
+    model_obs = self.model_obs(obs, k_obs)
+    if latent is None:
+      aux = self.system2(params, model_obs, k2)
+    else:
+      aux = dict(latent) if batched else jax.tree.map(lambda x: jnp.asarray(x)[None], dict(latent))
+      missing = [k for k in sampling.AUX_KEYS if k not in aux]
+      if missing and self.model_config.variant != "autoregressive":
+        raise ValueError(f"latent: missing {missing}; pass the aux that policy_fn returned")
+    actions = self.postprocess(self.system1(params, model_obs, aux, k1))
+    if not batched:
+      actions = actions[0]
+      aux = jax.tree.map(lambda x: x[0], aux)
+    return actions, aux
+
+
+def make_policy_fn(config, norm_stats: Mapping[str, Any], *, dataset: str | None = None,
+                   gripper_dim: int | None = -1) -> PolicyFn:
+  """``policy_fn(params, obs, rng=None, latent=None) -> (actions, aux)``: see :class:`PolicyFn`."""
+  return PolicyFn(config, norm_stats, dataset=dataset, gripper_dim=gripper_dim)
+
+
+# ------------------------------------------------------------------------------------------------
+# Simulator observations.
+
+
+def from_sim_obs(sim_obs: Mapping[str, Any], prompt: Mapping[str, Any],
+                 camera_names=("front",)) -> dict:
+  """``fisjax.sim`` ``State.obs`` (batched or not) + prompt tokens -> the policy's obs.
+
+  The sim names its first camera's image ``image`` and the others ``image_<name>``; the cloud is
+  the first camera's, already in the world frame. Pure (works under ``jit``).
+
+  Args:
+    sim_obs: ``state.obs``.
+    prompt: ``{"tokens", "token_mask"}`` (from :meth:`PolicyFn.tokenize`), batched like
+      ``sim_obs``.
+    camera_names: the env's ``camera_names``, in its order.
+  """
+  images = {}
+  for i, name in enumerate(camera_names):
+    key = "image" if i == 0 else f"image_{name}"
+    if key not in sim_obs:
+      raise ValueError(f"sim obs: no {key!r} for camera {name!r}; got keys {sorted(sim_obs)} "
+                       "(make the env with the policy's cameras)")
+    images[name] = sim_obs[key]
+  obs = {"images": images, "state": sim_obs["state"], "tokens": prompt["tokens"],
+         "token_mask": prompt["token_mask"]}
+  if "point_cloud" in sim_obs:
+    obs["point_cloud"] = sim_obs["point_cloud"]
+  return obs
+
+
+# ------------------------------------------------------------------------------------------------
+# Restoring a trained policy.
+
+
+def _config_from_json(tree: Any) -> Any:
+  """The checkpoint's config JSON -> ConfigDict, with JSON lists back to tuples (as the config
+  files write them)."""
+  if isinstance(tree, Mapping):
+    return ml_collections.ConfigDict({k: _config_from_json(v) for k, v in tree.items()})
+  if isinstance(tree, list):
+    return tuple(_config_from_json(v) for v in tree)
+  return tree
+
+
+@dataclasses.dataclass
+class Policy:
+  """A trained policy: ``params, config, norm_stats = fisjax.load_policy(workdir)`` unpacks it.
+
+  Attributes:
+    params: the model params (on the first local device).
+    config: the run's full config (``ml_collections.ConfigDict``).
+    norm_stats: the run's normalisation statistics ``{dataset: {"action", "state"}}``.
+    step: the training step of the checkpoint.
+    path: the checkpoint directory it came from.
+  """
+  params: Any
+  config: ml_collections.ConfigDict
+  norm_stats: dict
+  step: int
+  path: str
+
+  def __iter__(self):
+    return iter((self.params, self.config, self.norm_stats))
+
+  def policy_fn(self, **kwargs) -> PolicyFn:
+    """:func:`make_policy_fn` of this policy's config and statistics."""
+    return make_policy_fn(self.config, self.norm_stats, **kwargs)
+
+
+def load_policy(workdir_or_checkpoint: str | os.PathLike, step: int | None = None,
+                ema: bool = False) -> Policy:
+  """Restores a training run's params, config and statistics in one call.
+
+  Args:
+    workdir_or_checkpoint: the run's workdir (holding ``checkpoints/``; the latest complete step
+      is used unless ``step`` is given) or one step's directory ``<workdir>/checkpoints/<step>``.
+    step: the training step to restore.
+    ema: the EMA params (the run needs ``train.ema_decay > 0``).
+
+  Returns:
+    A :class:`Policy`.
+  """
+  from fisjax.training import checkpoint  # noqa: PLC0415  (orbax only when restoring)
+
+  path = os.path.abspath(os.fspath(workdir_or_checkpoint))
+  if not os.path.exists(path):
+    raise FileNotFoundError(f"load_policy: {path} does not exist (expected a training workdir "
+                            "or a checkpoint step directory)")
+  workdir = path
+  name = os.path.basename(path)
+  if name.isdigit() and os.path.basename(os.path.dirname(path)) == "checkpoints":
+    if step is not None and int(step) != int(name):
+      raise ValueError(f"load_policy: step={step} contradicts the checkpoint directory {path}")
+    workdir, step = os.path.dirname(os.path.dirname(path)), int(name)
+  elif name == "checkpoints":
+    workdir = os.path.dirname(path)
+  restored = checkpoint.load_for_inference(workdir, step=step, ema=ema)
+  config = _config_from_json(restored["config"])
+  return Policy(params=restored["params"], config=config, norm_stats=restored["norm_stats"],
+                step=int(restored["step"]),
+                path=os.path.join(workdir, "checkpoints", str(restored["step"])))

@@ -1,0 +1,439 @@
+"""Closed-loop control: System 2 refreshes a cached latent at a low rate, System 1 acts on it.
+
+The schedule (paper section 3.3, "asynchronous frequency design"), counted in control steps
+``t = 0, 1, 2, ...`` (one action out per step):
+
+- System 1 runs on the newest observation at every step with temporal ensembling, or once per
+  executed chunk (every ``execute`` steps, ``execute = H`` by default) in open-loop mode; in
+  between, the chunk's next action is sent.
+- System 2 runs on every ``n``-th System 1 call (``n = config.model.slow_fast_ratio``: the
+  paper's 1:n ratio of the two systems' rates), so with ``H = 1`` or ensembling it runs when
+  ``t % n == 0``. Its latent is cached and reused by the System 1 calls in between.
+- Temporal ensembling (ACT, Zhao et al. 2023): the action for step ``t`` averages what each of
+  the last ``H`` chunks predicted for ``t``, with weights ``exp(-m * i)``, ``i = 0`` for the
+  OLDEST prediction (ACT's convention: older predictions weigh more for ``m > 0``, newer ones
+  for ``m < 0``; ``m = 0`` is a plain mean). Averaging happens on the normalised actions (the
+  un-normalisation is affine there); the gripper is binarised after it.
+
+Two drivers share this logic:
+
+- :class:`ControlLoop`: ``init`` / ``step`` pure functions of ``(params, state, obs)`` with the
+  latent in the carry; System 2 and System 1 sit behind ``lax.cond`` on the step counters, so one
+  ``jax.jit(loop.step)`` drives a whole batch of simulated robots (``fisjax/eval``).
+- :class:`Runner`: a Python object for one real robot, ``reset(instruction)`` then
+  ``act(obs) -> action [A]`` per control step. Synchronous (the jitted ``ControlLoop.step``), or
+  ``asynchronous=True`` (beyond the paper): System 2 runs in a background thread (on a second
+  device when there is one), System 1 never waits for it but uses the newest latent that has
+  finished; a latent older than ``max_staleness`` control steps is never used (``act`` blocks
+  until a fresh enough one is ready).
+
+The "policy" the loop drives is anything with :class:`~fisjax.inference.policy.PolicyFn`'s
+pieces: ``model_obs(obs, rng)``, ``system2(params, model_obs, rng) -> aux``,
+``system1(params, model_obs, aux, rng) -> [B, H, A]`` normalised, ``postprocess(actions)``,
+``check_obs(obs)``, ``tokenize(text)`` and a ``model_config`` (tests plug in stubs).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Mapping
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@flax.struct.dataclass
+class LoopState:
+  """The carry of :class:`ControlLoop` (a pytree; the batch axis ``B`` is inside the arrays).
+
+  Attributes:
+    aux: the cached System 2 output (``latent`` [B, T2, D], ...).
+    latent_step: int32 [], the control step whose observation System 2 saw (-1: none yet).
+    step: int32 [], control steps taken.
+    s1_calls: int32 [], System 1 calls made.
+    since_s1: int32 [], control steps since the last System 1 call.
+    chunks: [B, H, H, A] float32 normalised; ``chunks[:, j]`` is the chunk of the ``j``-th most
+      recent System 1 call (``j = 0`` the newest).
+    num_chunks: int32 [], how many entries of ``chunks`` are filled (at most H).
+    rng: the PRNG key of the next step.
+  """
+  aux: Any
+  latent_step: jax.Array
+  step: jax.Array
+  s1_calls: jax.Array
+  since_s1: jax.Array
+  chunks: jax.Array
+  num_chunks: jax.Array
+  rng: jax.Array
+
+
+def ensemble_weights(num_chunks, horizon: int, m: float) -> jax.Array:
+  """[H] weights of the chunks ``j = 0 .. H-1`` (newest first) for the current step.
+
+  The ``num_chunks`` filled ones get ACT's ``exp(-m * i)`` with ``i = num_chunks - 1 - j`` (the
+  oldest ``i = 0``), normalised to sum to 1; unfilled ones 0.
+  """
+  j = jnp.arange(horizon)
+  i = (num_chunks - 1 - j).astype(jnp.float32)
+  w = jnp.where(j < num_chunks, jnp.exp(-m * i), 0.0)
+  return w / jnp.sum(w)
+
+
+def ensembled_action(chunks: jax.Array, num_chunks, m: float) -> jax.Array:
+  """[B, H, H, A] chunks (newest first) -> [B, A]: chunk ``j`` contributes its entry ``j`` (what
+  it predicted for this step), weighted by :func:`ensemble_weights`."""
+  h = chunks.shape[1]
+  j = jnp.arange(h)
+  current = chunks[:, j, j]  # [B, H, A]
+  w = ensemble_weights(num_chunks, h, m)
+  return jnp.einsum("j,bja->ba", w, current)
+
+
+class ControlLoop:
+  """The pure System 2 / System 1 schedule over a batch of robots (see the module docstring).
+
+  ::
+
+      loop = ControlLoop(policy_fn)
+      state = loop.init(params, obs, rng)
+      step = jax.jit(loop.step)
+      state, action, info = step(params, state, obs)   # action [B, A] robot units
+
+  Args:
+    policy: a :class:`~fisjax.inference.policy.PolicyFn` (or a stub with its pieces).
+    slow_fast_ratio: ``n``; default ``config.model.slow_fast_ratio``.
+    temporal_ensemble: run System 1 every step and ensemble the chunks; default
+      ``config.eval.temporal_ensemble`` if the policy's config has it, else False.
+    ensemble_weight: ``m`` of the weights ``exp(-m * i)`` (ACT: 0.01).
+    execute: open loop: actions of each chunk sent before System 1 runs again (1..H;
+      default H).
+  """
+
+  def __init__(self, policy, *, slow_fast_ratio: int | None = None,
+               temporal_ensemble: bool | None = None, ensemble_weight: float | None = None,
+               execute: int | None = None):
+    mc = policy.model_config
+    full = getattr(policy, "config", None)
+    ev = full.get("eval", None) if hasattr(full, "get") else None
+    self.policy = policy
+    self.horizon = int(mc.action_chunk)
+    self.action_dim = int(mc.action_dim)
+    self.n = int(mc.slow_fast_ratio if slow_fast_ratio is None else slow_fast_ratio)
+    if temporal_ensemble is None:
+      temporal_ensemble = bool(ev.get("temporal_ensemble", False)) if ev is not None else False
+    if ensemble_weight is None:
+      ensemble_weight = float(ev.get("ensemble_weight", 0.01)) if ev is not None else 0.01
+    self.temporal_ensemble = bool(temporal_ensemble)
+    self.m = float(ensemble_weight)
+    self.execute = self.horizon if execute is None else int(execute)
+    if self.n < 1:
+      raise ValueError(f"slow_fast_ratio: expected an integer >= 1, got {self.n}")
+    if not 1 <= self.execute <= self.horizon:
+      raise ValueError(f"execute: expected 1 <= execute <= action_chunk={self.horizon}, got "
+                       f"{self.execute}")
+
+  # --- the carry --------------------------------------------------------------------------------
+
+  def init(self, params, obs: Mapping[str, Any], rng: jax.Array) -> LoopState:
+    """The carry before the first step; ``obs`` (batched) fixes the shapes only."""
+    model_obs = jax.eval_shape(self.policy.model_obs, obs, rng)
+    aux = jax.eval_shape(self.policy.system2, params, model_obs, rng)
+    aux = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux)
+    b = jax.tree.leaves(model_obs)[0].shape[0]
+    zero = jnp.int32(0)
+    return LoopState(aux=aux, latent_step=jnp.int32(-1), step=zero, s1_calls=zero,
+                     since_s1=zero,
+                     chunks=jnp.zeros((b, self.horizon, self.horizon, self.action_dim),
+                                      jnp.float32),
+                     num_chunks=zero, rng=rng)
+
+  # --- the pieces the Python runner shares -----------------------------------------------------
+
+  def needs_system1(self, state: LoopState):
+    """Whether System 1 runs at this step (works on jnp scalars and on Python ints)."""
+    if self.temporal_ensemble:
+      return state.step >= 0  # always (and the same type as the other branch)
+    return (state.num_chunks == 0) | (state.since_s1 >= self.execute)
+
+  def needs_system2(self, state: LoopState):
+    """Whether this System 1 call refreshes the latent first."""
+    return state.s1_calls % self.n == 0
+
+  def with_chunk(self, state: LoopState, chunk: jax.Array, aux, latent_step) -> LoopState:
+    """The carry after a System 1 call that produced ``chunk`` [B, H, A] from ``aux``."""
+    chunks = jnp.concatenate([chunk[:, None].astype(jnp.float32), state.chunks[:, :-1]], axis=1)
+    return state.replace(aux=aux, latent_step=jnp.asarray(latent_step, jnp.int32),
+                         s1_calls=state.s1_calls + 1, since_s1=jnp.int32(0), chunks=chunks,
+                         num_chunks=jnp.minimum(state.num_chunks + 1, self.horizon))
+
+  def emit(self, state: LoopState) -> tuple[LoopState, jax.Array]:
+    """The action of this step ([B, A] robot units) and the carry of the next step."""
+    if self.temporal_ensemble:
+      action = ensembled_action(state.chunks, state.num_chunks, self.m)
+    else:
+      action = jax.lax.dynamic_index_in_dim(state.chunks[:, 0], state.since_s1, axis=1,
+                                            keepdims=False)
+    action = self.policy.postprocess(action)
+    return state.replace(step=state.step + 1, since_s1=state.since_s1 + 1), action
+
+  # --- one control step -------------------------------------------------------------------------
+
+  def step(self, params, state: LoopState, obs: Mapping[str, Any]):
+    """One control step for the whole batch.
+
+    Returns:
+      ``(state, action [B, A] robot units, info)`` with ``info`` = ``{"system1", "system2"}``
+      (bool: which ran at this step) and ``"latent_age"`` (int32: control steps between the
+      observation System 2 saw and this step's).
+    """
+    rng, k_obs, k2, k1 = jax.random.split(state.rng, 4)
+    state = state.replace(rng=rng)
+    model_obs = self.policy.model_obs(obs, k_obs)
+
+    def run_system1(state):
+      def refresh():
+        return self.policy.system2(params, model_obs, k2), state.step
+
+      def keep():
+        return state.aux, state.latent_step
+
+      ran2 = self.needs_system2(state)
+      aux, latent_step = jax.lax.cond(ran2, refresh, keep)
+      chunk = self.policy.system1(params, model_obs, aux, k1)
+      return self.with_chunk(state, chunk, aux, latent_step), ran2
+
+    ran1 = jnp.asarray(self.needs_system1(state))
+    state, ran2 = jax.lax.cond(ran1, run_system1, lambda s: (s, jnp.bool_(False)), state)
+    age = state.step - state.latent_step
+    state, action = self.emit(state)
+    return state, action, {"system1": ran1, "system2": ran2, "latent_age": age}
+
+
+# ------------------------------------------------------------------------------------------------
+# One real robot.
+
+
+class _System2Worker:
+  """Runs System 2 in a background thread on the newest requested observation.
+
+  ``submit(model_obs, step)`` leaves a request (replacing one not yet started: only the newest
+  observation matters); ``newest(min_step)`` returns the newest finished ``(aux, step)`` whose
+  step is at least ``min_step``, blocking until there is one.
+  """
+
+  def __init__(self, fn, params, device=None):
+    self._fn, self._params, self._device = fn, params, device
+    self._cond = threading.Condition()
+    self._request = None
+    self._result = None
+    self._error: BaseException | None = None
+    self._closed = False
+    self.calls = 0
+    self.steps_seen: list[int] = []
+    self._thread = threading.Thread(target=self._loop, name="fisjax-system2", daemon=True)
+    self._thread.start()
+
+  def _loop(self):
+    while True:
+      with self._cond:
+        while self._request is None and not self._closed:
+          self._cond.wait()
+        if self._closed:
+          return
+        (model_obs, rng), step = self._request
+        self._request = None
+      try:
+        if self._device is not None:
+          model_obs = jax.device_put(model_obs, self._device)
+          rng = jax.device_put(rng, self._device)
+        aux = jax.block_until_ready(self._fn(self._params, model_obs, rng))
+      except BaseException as e:  # noqa: BLE001  (re-raised in the control thread)
+        with self._cond:
+          self._error = e
+          self._cond.notify_all()
+        return
+      with self._cond:
+        self.calls += 1
+        self.steps_seen.append(step)
+        if self._result is None or step > self._result[1]:
+          self._result = (aux, step)
+        self._cond.notify_all()
+
+  def submit(self, model_obs, rng, step: int) -> None:
+    with self._cond:
+      self._request = ((model_obs, rng), step)
+      self._cond.notify_all()
+
+  def newest(self, min_step: int, timeout: float | None = None):
+    """``(aux, step, waited)``: the newest finished latent with ``step >= min_step``."""
+    waited = False
+    deadline = None if timeout is None else time.monotonic() + timeout
+    with self._cond:
+      while self._error is None and (self._result is None or self._result[1] < min_step):
+        waited = True
+        left = None if deadline is None else deadline - time.monotonic()
+        if left is not None and left <= 0:
+          raise TimeoutError(f"System 2 gave no latent of step >= {min_step} in {timeout} s")
+        self._cond.wait(left)
+      if self._error is not None:
+        raise RuntimeError(f"System 2 failed in the background thread: {self._error!r}") \
+            from self._error
+      aux, step = self._result
+    return aux, step, waited
+
+  def close(self):
+    with self._cond:
+      self._closed = True
+      self._cond.notify_all()
+    self._thread.join(timeout=60)
+
+
+class Runner:
+  """Closed-loop control of one robot: ``reset(instruction)``, then ``act(obs)`` every step.
+
+  ::
+
+      runner = Runner(policy_fn, params, asynchronous=True)
+      runner.reset("close the box")
+      while True:
+        action = runner.act(obs)      # [A] robot units (numpy); obs without the tokens
+
+  Args:
+    policy: a :class:`~fisjax.inference.policy.PolicyFn`.
+    params: its params.
+    asynchronous: System 2 in a background thread (see the module docstring); False runs the
+      jitted :class:`ControlLoop` step.
+    max_staleness: async only: the oldest latent System 1 may use, in control steps between the
+      observation System 2 saw and the current one. Default: one refresh period more than the
+      synchronous schedule's own lag, ``(2n - 1) * e`` (``e`` = ``execute``, or 1 with temporal
+      ensembling); at least ``(n - 1) * e``.
+    system2_device: async only: where System 2 runs; default the second local device if there
+      is one, else the same device as System 1.
+    rng: PRNG key (default ``PRNGKey(0)``).
+    **loop_options: ``slow_fast_ratio``, ``temporal_ensemble``, ``ensemble_weight``,
+      ``execute`` of :class:`ControlLoop`.
+
+  Attributes:
+    log: per ``act`` call a dict ``step``, ``system1`` (ran), ``latent_step`` (the step of the
+      observation whose latent System 1 used), ``waited`` (async: blocked for System 2), ``dt``
+      (seconds in ``act``).
+  """
+
+  def __init__(self, policy, params, *, asynchronous: bool = False,
+               max_staleness: int | None = None, system2_device=None,
+               rng: jax.Array | None = None, **loop_options):
+    self.policy, self.params = policy, params
+    self.loop = ControlLoop(policy, **loop_options)
+    self.asynchronous = bool(asynchronous)
+    n, ex = self.loop.n, (1 if self.loop.temporal_ensemble else self.loop.execute)
+    lag = (n - 1) * ex  # the oldest latent the synchronous schedule uses
+    self.max_staleness = lag + n * ex if max_staleness is None else int(max_staleness)
+    if self.max_staleness < lag:
+      raise ValueError(f"max_staleness: expected at least {lag} control steps (System 2 runs "
+                       f"every {n * ex} steps, System 1 every {ex}), got {self.max_staleness}")
+    self._rng0 = jax.random.PRNGKey(0) if rng is None else rng
+    self._step_fn = jax.jit(self.loop.step)
+    self._s1_fn = jax.jit(self._system1_step)
+    self._emit_fn = jax.jit(self.loop.emit)
+    self._obs_fn = jax.jit(self._prepare)
+    self._worker = None
+    if self.asynchronous:
+      if system2_device is None:
+        devices = jax.local_devices()
+        system2_device = devices[1] if len(devices) > 1 else None
+      s2_params = params if system2_device is None else jax.device_put(params, system2_device)
+      self._worker = _System2Worker(jax.jit(policy.system2), s2_params, system2_device)
+    self._prompt = None
+    self.log: list[dict] = []
+
+  # --- jitted pieces ----------------------------------------------------------------------------
+
+  def _prepare(self, obs, rng):
+    rng, k_obs, k2, k1 = jax.random.split(rng, 4)
+    return self.policy.model_obs(obs, k_obs), rng, k2, k1
+
+  def _system1_step(self, params, state, model_obs, aux, latent_step, k1):
+    chunk = self.policy.system1(params, model_obs, aux, k1)
+    return self.loop.emit(self.loop.with_chunk(state, chunk, aux, latent_step))
+
+  # --- the API ----------------------------------------------------------------------------------
+
+  def reset(self, instruction: str) -> None:
+    """A new episode with ``instruction``: the cached latent and chunks are dropped."""
+    self._prompt = self.policy.tokenize(instruction)
+    self._state = None
+    self._host = {"step": 0, "s1_calls": 0, "since_s1": 0, "num_chunks": 0}
+    self.log = []
+
+  def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+    """The action [A] (robot units) for this control step's observation.
+
+    ``obs`` is one robot's observation without a batch axis (the policy's format, without the
+    tokens: the instruction of :meth:`reset` is added). It is validated first: a bad one raises
+    ``ValueError`` and no action is returned.
+    """
+    if self._prompt is None:
+      raise RuntimeError("Runner.act before Runner.reset(instruction)")
+    t0 = time.perf_counter()
+    obs = {**obs, **self._prompt}
+    if self.policy.check_obs(obs):
+      raise ValueError("Runner.act: expected one robot's observation without a batch axis")
+    batched = jax.tree.map(lambda x: np.asarray(x)[None], dict(obs))
+    if self._state is None:
+      self._state = self.loop.init(self.params, batched, self._rng0)
+    step = self._host["step"]
+    entry = {"step": step, "system1": False, "latent_step": None, "waited": False}
+    if not self.asynchronous:
+      self._state, action, info = self._step_fn(self.params, self._state, batched)
+      entry["system1"] = bool(info["system1"])
+      entry["latent_step"] = step - int(info["latent_age"])
+    else:
+      action = self._act_async(batched, entry)
+    action = np.asarray(action[0])
+    entry["dt"] = time.perf_counter() - t0
+    self.log.append(entry)
+    self._host["step"] += 1
+    return action
+
+  def _act_async(self, batched, entry):
+    h = self._host
+    run1 = (self.loop.temporal_ensemble or h["num_chunks"] == 0
+            or h["since_s1"] >= self.loop.execute)
+    if not run1:
+      self._state, action = self._emit_fn(self._state)
+      h["since_s1"] += 1
+      return action
+    model_obs, rng, k2, k1 = self._obs_fn(batched, self._state.rng)
+    self._state = self._state.replace(rng=rng)
+    if h["s1_calls"] % self.loop.n == 0:
+      self._worker.submit(model_obs, k2, h["step"])
+    aux, latent_step, waited = self._worker.newest(h["step"] - self.max_staleness)
+    if self._worker._device is not None:
+      aux = jax.device_put(aux, jax.local_devices()[0])
+    self._state, action = self._s1_fn(self.params, self._state, model_obs, aux, latent_step, k1)
+    h["s1_calls"] += 1
+    h["since_s1"] = 1
+    h["num_chunks"] = min(h["num_chunks"] + 1, self.loop.horizon)
+    entry.update(system1=True, latent_step=int(latent_step), waited=waited)
+    return action
+
+  @property
+  def system2_calls(self) -> int:
+    """System 2 calls so far (async: finished in the background thread)."""
+    if self._worker is not None:
+      return self._worker.calls
+    return sum(1 for e in self.log if e["system1"] and e["latent_step"] == e["step"])
+
+  def close(self) -> None:
+    """Stops the background thread (async)."""
+    if self._worker is not None:
+      self._worker.close()
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
