@@ -55,8 +55,10 @@ TCP_OFFSET = 0.1034
 MAX_OPENING = 0.08
 
 #: Home arm configuration (rad): the TCP 0.45 m in front of the base and 0.35 m above the table,
-#: pointing straight down (q6 = q2 - q4), the fingers opening along the world y axis.
-HOME_QPOS = np.array([0.0, -0.3, 0.0, -2.35, 0.0, 2.05, np.pi / 4])
+#: pointing straight down (q6 = q2 - q4), the fingers opening along the world y axis. q2 and q4
+#: solved to 1e-7 m against MuJoCo's forward kinematics (the rounded -0.3 / -2.35 put the TCP 5 mm
+#: off).
+HOME_QPOS = np.array([0.0, -0.31101535, 0.0, -2.34742294, 0.0, 2.03640759, np.pi / 4])
 
 #: Masses (kg) of link1..link7, the hand and each finger (Franka's published values).
 LINK_MASSES = (4.97, 0.65, 3.23, 3.59, 1.23, 1.67, 0.74)
@@ -66,7 +68,11 @@ FINGER_MASS = 0.015
 # Position servos: stiffness kp (N m/rad) per arm joint, with the real torque limits. Chosen so
 # the arm tracks a keyframe over a few tenths of a second without oscillating at the timestep.
 _KP = (4500.0, 4500.0, 3500.0, 3500.0, 1000.0, 1000.0, 500.0)
-_DAMPING = (80.0, 80.0, 60.0, 60.0, 6.0, 6.0, 3.0)
+# Joint damping (N m s/rad). Under a saturated servo a joint moves at most torque limit / damping:
+# 87 / 40 = 2.175 rad/s for joints 1-4 and 12 / 5 = 2.4 rad/s (datasheet 2.61) for 5-7, Franka's
+# joint velocity limits. (With 80 the shoulder topped out at 1.1 rad/s and a long keyframe was
+# still 8 cm short of its target when the next one began.)
+_DAMPING = (40.0, 40.0, 40.0, 40.0, 5.0, 5.0, 3.0)
 # The gripper's servo acts on the mean finger position (a tendon): 70 N is the Franka Hand's
 # continuous grasp force.
 _GRIP_KP = 1000.0
