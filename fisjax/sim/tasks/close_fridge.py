@@ -1,0 +1,126 @@
+"""close_fridge: push an open fridge door shut (articulated; RLBench's close_fridge).
+
+Scene: a small fridge (a fixture, visual only) facing away from the robot, towards the front
+camera: an open cabinet with a shelf, and a full-height door hinged on a vertical axis along the
+cabinet's front edge on the robot's right (-y), with a handle near its free edge. Opening swings
+the door out towards the camera, showing the inside. As in close_box the door is damped, so it
+stays where the gripper leaves it; its joint limit stops it at the closed position; only the
+gripper touches it, with low friction (the door's, by contact priority), so the fingertips slide
+along it as it turns. (A hinge about a vertical axis needs no gravity compensation.)
+
+Randomised at reset (uniform):
+  fridge centre x in [0.4, 0.48] m, y in [-0.1, 0.1] m, yaw in [-0.3, 0.3] rad;
+  door opening in [40, 80] degrees from closed.
+
+Success: the door within 0.1 rad (6 degrees) of closed.
+
+Expert (gripper closed, pointing down, aligned with the fridge): come down beside the door's
+outside face, the pads just off it near the door's top and 12 cm from the hinge, then push
+sideways along the door's arc in three chords (to two thirds of the opening, to one third, to
+closed), pressing it shut at the end.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fisjax.sim import panda
+from fisjax.sim.tasks import base, pushing
+
+# Cabinet (m): depth (x), width (y), height, wall thickness; the door is as wide and as tall.
+_DEPTH, _WIDTH, _HEIGHT, _WALL = 0.14, 0.16, 0.26, 0.01
+_DOOR_THICK = 0.015
+#: Hinge position in the fridge frame: the cabinet's front edge on the -y side, at the floor.
+_HINGE = (_DEPTH / 2, -_WIDTH / 2, 0.0)
+#: Where the gripper pushes: distance from the hinge along the door, and TCP height (m).
+_PUSH_AT, _PUSH_HEIGHT = 0.12, _HEIGHT - 0.03
+#: Door angle (rad) below which the fridge counts as closed.
+CLOSED_ANGLE = 0.1
+#: Range of the opening at reset (rad).
+OPEN_RANGE = (0.698, 1.396)
+
+_BODY = "0.9 0.92 0.94 1"
+_INSIDE = "0.78 0.86 0.9 1"
+
+
+def _cabinet() -> str:
+  """The cabinet's five walls and a shelf, visual only (the gripper touches only the door)."""
+  hx, hy, hz, t = _DEPTH / 2, _WIDTH / 2, _HEIGHT / 2, _WALL / 2
+  walls = (("back", (-hx + t, 0, hz), (t, hy, hz), _BODY),
+           ("left", (0, hy - t, hz), (hx, t, hz), _BODY),
+           ("right", (0, -hy + t, hz), (hx, t, hz), _BODY),
+           ("top", (0, 0, _HEIGHT - t), (hx, hy, t), _BODY),
+           ("bottom", (0, 0, t), (hx, hy, t), _BODY),
+           ("inside", (-hx + 2 * t + 0.0005, 0, hz), (0.0005, hy - 2 * t, hz - 2 * t), _INSIDE),
+           ("shelf", (-0.005, 0, hz), (hx - 2 * t, hy - 2 * t, 0.003), _INSIDE))
+  return "".join(
+      f'<geom name="fridge_{name}" type="box" pos="{panda._fmt(pos)}" size="{panda._fmt(size)}" '
+      f'rgba="{rgba}" {panda.VISUAL}/>' for name, pos, size, rgba in walls)
+
+
+class CloseFridge(base.Task):
+  name = "close_fridge"
+  instructions = ("close the fridge", "close the fridge door", "shut the fridge",
+                  "push the fridge door shut", "close the door of the fridge")
+  plan = ("reach the outside of the door", "push the door closed", "press it shut")
+  waypoint_phases = (0, 0, 1, 1, 2)
+  max_keyframes = 9
+  recolourable = ("fridge_back", "fridge_left", "fridge_right", "fridge_top", "fridge_bottom",
+                  "door", "fridge_handle")
+  distractor_regions = (((0.33, 0.26), (0.6, 0.34)), ((0.3, -0.34), (0.45, -0.26)))
+  objects = f"""
+    <body name="fridge" pos="0.44 0 0">
+      {_cabinet()}
+      <body name="door" pos="{panda._fmt(_HINGE)}">
+        <joint name="door_hinge" type="hinge" axis="0 0 -1" range="0 1.7" damping="0.3"
+               armature="0.002"/>
+        <geom name="door" type="box" pos="{_DOOR_THICK / 2} {_WIDTH / 2} {_HEIGHT / 2 + 0.0025}"
+              size="{_DOOR_THICK / 2} {_WIDTH / 2} {_HEIGHT / 2 - 0.0025}" mass="0.3" priority="1"
+              friction="0.3 0.005 0.0001" rgba="0.85 0.88 0.92 1" {panda.ARTICULATED}/>
+        <geom name="fridge_handle" type="capsule" size="0.006" mass="0.01"
+              fromto="{_DOOR_THICK + 0.008} {_WIDTH - 0.02} 0.13 {_DOOR_THICK + 0.008} {_WIDTH - 0.02} 0.21"
+              rgba="0.35 0.36 0.4 1" {panda.VISUAL}/>
+      </body>
+    </body>"""
+
+  def __init__(self, mj_model):
+    super().__init__(mj_model)
+    self._fridge = self.body("fridge")
+    self._door = self.qadr("door_hinge")
+
+  def door_angle(self, data) -> jax.Array:
+    """Opening of the door (rad, 0 = closed)."""
+    return data.qpos[self._door]
+
+  def randomise(self, data, layout, rng):
+    k_pos, k_yaw, k_open = jax.random.split(rng, 3)
+    xy = base.uniform(k_pos, (0.4, -0.1), (0.48, 0.1))
+    layout = layout.place(self._fridge, jnp.array([xy[0], xy[1], 0.0]),
+                          base.uniform(k_yaw, -0.3, 0.3))
+    angle = base.uniform(k_open, *OPEN_RANGE)
+    return data.replace(qpos=data.qpos.at[self._door].set(angle)), layout
+
+  def success(self, data):
+    return self.door_angle(data) < CLOSED_ANGLE
+
+  def _beside_door(self, data, angle, rot, clearance):
+    """TCP position (world) with the closed pads ``clearance`` off the door's outside face at
+    ``_PUSH_AT`` from the hinge and ``_PUSH_HEIGHT`` up, for a door open by ``angle``."""
+    along, normal = pushing.door_axes(angle)
+    local = (jnp.asarray(_HINGE) + jnp.array([0.0, 0.0, _PUSH_HEIGHT]) + _PUSH_AT * along
+             + _DOOR_THICK * normal)
+    frame_pos, frame_rot = data.xpos[self._fridge], data.xmat[self._fridge]
+    return pushing.off_face(frame_pos + frame_rot @ local, frame_rot @ normal, rot, clearance)
+
+  def waypoints(self, data):
+    angle = self.door_angle(data)
+    rot = base.top_down(base.yaw_of(data.xmat[self._fridge]))
+    touch = self._beside_door(data, angle, rot, 0.01)
+    # Recomputed from the state at every decision: each push is a fraction of what is left open.
+    return base.stack_waypoints(
+        (touch + jnp.array([0.0, 0.0, 0.08]), rot, 0.0),              # above, gripper closed
+        (touch, rot, 0.0),                                            # beside the door
+        (self._beside_door(data, angle * 2 / 3, rot, 0.0), rot, 0.0),  # along the arc
+        (self._beside_door(data, angle / 2, rot, 0.0), rot, 0.0),
+        (self._beside_door(data, 0.0, rot, -0.004), rot, 0.0))        # shut (pressing a little)
