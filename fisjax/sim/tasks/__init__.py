@@ -12,6 +12,7 @@ import importlib
 from fisjax.sim.tasks.base import Task
 
 #: The ten task names, in the paper's order.
+TASKS = ("close_box", "close_laptop_lid", "toilet_seat_down", "sweep_to_dustpan", "close_fridge",
          "phone_on_base", "take_umbrella_out", "frame_off_hanger", "wine_at_rack", "water_plants")
 
 # name -> "module:Class" of the tasks written so far.
@@ -19,6 +20,7 @@ _IMPLEMENTED = {
     "close_box": "fisjax.sim.tasks.close_box:CloseBox",
     "close_laptop_lid": "fisjax.sim.tasks.close_laptop_lid:CloseLaptopLid",
     "toilet_seat_down": "fisjax.sim.tasks.toilet_seat_down:ToiletSeatDown",
+    "sweep_to_dustpan": "fisjax.sim.tasks.sweep_to_dustpan:SweepToDustpan",
     "close_fridge": "fisjax.sim.tasks.close_fridge:CloseFridge",
     "phone_on_base": "fisjax.sim.tasks.phone_on_base:PhoneOnBase",
 }
