@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import sim_cache
+from fisjax import sim
 from fisjax.sim import panda
 from fisjax.sim.tasks import base, pushing
 
@@ -81,6 +82,22 @@ def test_part_axes_follow_mujoco_hinge(task):
     thin, wide = (2, 0) if axes is pushing.flap_axes else (0, 1)
     np.testing.assert_allclose(geom_rot[:, thin], normal, atol=1e-6)
     np.testing.assert_allclose(geom_rot[:, wide], along, atol=1e-6)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_declarations_and_domain_variation(task):
+  """Recolourable geoms exist and are visible; distractor regions are on the table; the env
+  builds with colours and distractors (host model only, nothing jitted)."""
+  env = sim.make(task, colours=True, distractors=3, cameras=())
+  model = env.mj_model
+  for name in env.task.recolourable:
+    assert model.geom_rgba[env.task.geom(name), 3] > 0, name
+  for (x0, y0), (x1, y1) in env.task.distractor_regions:
+    assert 0.25 <= x0 < x1 <= 0.8 and -0.4 <= y0 < y1 <= 0.4
+  assert len(set(env.task.instructions)) >= 4 and env.task.max_keyframes >= env.task.num_waypoints
+  # No cylinders or meshes: the ray-cast camera cannot draw them.
+  kinds = set(model.geom_type.tolist())
+  assert not kinds & {int(mujoco.mjtGeom.mjGEOM_CYLINDER), int(mujoco.mjtGeom.mjGEOM_MESH)}
 
 
 # --- randomisation and success predicates (host data, no physics) ---------------------------------
@@ -151,7 +168,7 @@ def test_sweep_success_region():
     assert bool(task.success(mjx.put_data(env.mj_model, data))) == expected, (local, speed)
 
 
-# --- the scripted experts ---------------------------------------------------------------------------
+# --- the scripted experts -------------------------------------------------------------------------
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)

@@ -40,6 +40,9 @@ CLOSED_ANGLE = 0.1
 #: Range of the opening at reset (rad).
 OPEN_RANGE = (0.698, 1.396)
 
+#: The handle's axis in the door frame (m): off the outside face, near the free edge.
+_HANDLE_X, _HANDLE_Y = _DOOR_THICK + 0.008, _WIDTH - 0.02
+
 _BODY = "0.9 0.92 0.94 1"
 _INSIDE = "0.78 0.86 0.9 1"
 
@@ -79,7 +82,7 @@ class CloseFridge(base.Task):
               size="{_DOOR_THICK / 2} {_WIDTH / 2} {_HEIGHT / 2 - 0.0025}" mass="0.3" priority="1"
               friction="0.3 0.005 0.0001" rgba="0.85 0.88 0.92 1" {panda.ARTICULATED}/>
         <geom name="fridge_handle" type="capsule" size="0.006" mass="0.01"
-              fromto="{_DOOR_THICK + 0.008} {_WIDTH - 0.02} 0.13 {_DOOR_THICK + 0.008} {_WIDTH - 0.02} 0.21"
+              fromto="{_HANDLE_X} {_HANDLE_Y} 0.13 {_HANDLE_X} {_HANDLE_Y} 0.21"
               rgba="0.35 0.36 0.4 1" {panda.VISUAL}/>
       </body>
     </body>"""

@@ -16,8 +16,8 @@ Success: the screen within 0.1 rad (6 degrees) of closed.
 
 Expert (gripper closed, pointing down, aligned with the laptop): come down behind the screen,
 its pads just off the screen's back near the top edge (an open screen leaning back over the
-hinge hangs over anything lower), then push the top edge along its arc in three chords (to two thirds of the opening, to one third,
-to closed), pressing the lid shut at the end.
+hinge hangs over anything lower), then push the top edge along its arc in three chords (to two
+thirds of the opening, to one third, to closed), pressing the lid shut at the end.
 """
 
 from __future__ import annotations
@@ -54,7 +54,8 @@ class CloseLaptopLid(base.Task):
   objects = f"""
     <body name="laptop" pos="0.52 0 0">
       <geom name="laptop_base" type="box" pos="0 0 {_BASE_THICK / 2}"
-            size="{_DEPTH / 2} {_WIDTH / 2} {_BASE_THICK / 2}" rgba="0.55 0.57 0.6 1" {panda.VISUAL}/>
+            size="{_DEPTH / 2} {_WIDTH / 2} {_BASE_THICK / 2}" rgba="0.55 0.57 0.6 1"
+            {panda.VISUAL}/>
       <geom name="laptop_keys" type="box" pos="-0.01 0 {_BASE_THICK}"
             size="{_DEPTH / 2 - 0.03} {_WIDTH / 2 - 0.02} 0.0015" rgba="0.12 0.12 0.14 1"
             {panda.VISUAL}/>

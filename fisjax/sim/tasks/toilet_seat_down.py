@@ -34,6 +34,8 @@ _RIM = 0.11
 _HINGE = (-0.06, 0.0, _RIM)
 # Seat (m): length from the hinge, width, thickness.
 _SEAT_LEN, _SEAT_WIDTH, _SEAT_THICK = 0.15, 0.13, 0.012
+#: The seat's rounded front edge (a visual capsule along y), distance from the hinge (m).
+_FRONT_X = _SEAT_LEN - 0.006
 #: Distance from the hinge, along the seat, where the gripper pushes: near the top edge.
 _PUSH_AT = _SEAT_LEN - 0.015
 #: Seat angle (rad) below which it counts as down.
@@ -76,7 +78,7 @@ class ToiletSeatDown(base.Task):
               priority="1" friction="0.3 0.005 0.0001" rgba="0.8 0.84 0.9 1"
               {panda.ARTICULATED}/>
         <geom name="seat_front" type="capsule" size="{_SEAT_THICK / 2}" mass="0.01"
-              fromto="{_SEAT_LEN - 0.006} -0.045 {_SEAT_THICK / 2} {_SEAT_LEN - 0.006} 0.045 {_SEAT_THICK / 2}"
+              fromto="{_FRONT_X} -0.045 {_SEAT_THICK / 2} {_FRONT_X} 0.045 {_SEAT_THICK / 2}"
               rgba="0.8 0.84 0.9 1" {panda.VISUAL}/>
       </body>
     </body>"""
