@@ -27,8 +27,10 @@ def test_task_names():
                        "wine_at_rack", "water_plants")
   with pytest.raises(ValueError, match=r"close_boxx.*valid tasks: close_box, close_laptop_lid"):
     sim.make("close_boxx")
-  with pytest.raises(NotImplementedError, match="water_plants"):
-    sim.make("water_plants")
+  missing = [t for t in sim.TASKS if t not in sim.tasks.implemented()]
+  if missing:  # (once every task is written there is nothing left to refuse)
+    with pytest.raises(NotImplementedError, match=missing[-1]):
+      sim.make(missing[-1])
 
 
 def test_bad_options_are_named():

@@ -20,6 +20,7 @@ _IMPLEMENTED = {
     "phone_on_base": "fisjax.sim.tasks.phone_on_base:PhoneOnBase",
     "take_umbrella_out": "fisjax.sim.tasks.take_umbrella_out:TakeUmbrellaOut",
     "wine_at_rack": "fisjax.sim.tasks.wine_at_rack:WineAtRack",
+    "water_plants": "fisjax.sim.tasks.water_plants:WaterPlants",
 }
 
 
