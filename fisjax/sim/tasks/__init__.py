@@ -13,11 +13,13 @@ from fisjax.sim.tasks.base import Task
 
 #: The ten task names, in the paper's order.
 TASKS = ("close_box", "close_laptop_lid", "toilet_seat_down", "sweep_to_dustpan", "close_fridge",
+         "phone_on_base", "take_umbrella_out", "frame_off_hanger", "wine_at_rack", "water_plants")
 
 # name -> "module:Class" of the tasks written so far.
 _IMPLEMENTED = {
     "close_box": "fisjax.sim.tasks.close_box:CloseBox",
     "phone_on_base": "fisjax.sim.tasks.phone_on_base:PhoneOnBase",
+    "frame_off_hanger": "fisjax.sim.tasks.frame_off_hanger:FrameOffHanger",
     "take_umbrella_out": "fisjax.sim.tasks.take_umbrella_out:TakeUmbrellaOut",
     "wine_at_rack": "fisjax.sim.tasks.wine_at_rack:WineAtRack",
     "water_plants": "fisjax.sim.tasks.water_plants:WaterPlants",

@@ -55,7 +55,8 @@ def _stand() -> str:
 
 class TakeUmbrellaOut(base.Task):
   name = "take_umbrella_out"
-  instructions = ("take the umbrella out of the stand", "take the umbrella out of the umbrella stand",
+  instructions = ("take the umbrella out of the stand",
+                  "take the umbrella out of the umbrella stand",
                   "lift the umbrella out of its stand", "remove the umbrella from the stand")
   plan = ("grasp the umbrella handle", "lift it out of the stand", "move it away from the stand")
   waypoint_phases = (0, 0, 0, 1, 2)

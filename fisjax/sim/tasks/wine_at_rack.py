@@ -2,13 +2,12 @@
 place_wine_at_rack_location).
 
 Scene: a wine bottle (a capsule body with a thinner capsule neck and a box label band, free joint)
-lying on the table,
-and a rack (a fixture): a base slab with two low ridges that form one slot, and visual corner
-posts and top bars. The bottle must lie in the slot along it, its neck pointing out of the rack's
+lying on the table, and a rack (a fixture): a base slab with two low ridges that form one slot,
+and visual corner posts and top bars. The bottle must lie in the slot along it, its neck pointing out of the rack's
 front (the rack's -x side, towards the robot at yaw 0): placing with orientation.
 
-The ridges are low (1.4 cm above the slab) so that the fingers, which hold the bottle at its
-equator, pass over them; they keep a released bottle from rolling out of the slot. The neck is
+The ridges are low (1.4 cm above the slab) so that the fingers, which hold the bottle's label at
+its middle, pass over them; they keep a released bottle from rolling out of the slot. The neck is
 visual only (it overhangs the rack's front, where nothing touches it).
 
 Randomised at reset (uniform):
