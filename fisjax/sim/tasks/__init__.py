@@ -23,6 +23,10 @@ _IMPLEMENTED = {
     "sweep_to_dustpan": "fisjax.sim.tasks.sweep_to_dustpan:SweepToDustpan",
     "close_fridge": "fisjax.sim.tasks.close_fridge:CloseFridge",
     "phone_on_base": "fisjax.sim.tasks.phone_on_base:PhoneOnBase",
+    "frame_off_hanger": "fisjax.sim.tasks.frame_off_hanger:FrameOffHanger",
+    "take_umbrella_out": "fisjax.sim.tasks.take_umbrella_out:TakeUmbrellaOut",
+    "wine_at_rack": "fisjax.sim.tasks.wine_at_rack:WineAtRack",
+    "water_plants": "fisjax.sim.tasks.water_plants:WaterPlants",
 }
 
 
