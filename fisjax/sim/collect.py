@@ -1,0 +1,437 @@
+"""Collects the scripted experts' demonstrations into the sim RLDS dataset.
+
+    python -m fisjax.sim.collect --tasks all --episodes 100 --out data
+    python -m fisjax.sim.collect --tasks close_box,phone_on_base --episodes 20 --batch 8 --out /tmp/d
+
+writes ``<out>/fisjax_sim/1.0.0`` (docs/design.md, "The sim dataset"), which
+``configs/tiny.py``'s data section reads. The environments run in vmapped batches: one jitted
+call resets ``--batch`` environments and rolls the expert out for the task's horizon under
+``lax.scan`` (one compile per task). Only successful episodes are kept, ``--episodes`` per task.
+
+An episode of ``T`` steps holds, at step ``t``, the observation before the ``t``-th action, that
+action (the expert's), the plan text of the expert's phase, and the reward of the transition
+(1 on the last step, where the task succeeded). ``is_first`` is set at step 0, ``is_last`` and
+``is_terminal`` at step ``T - 1``: its action reaches success, and no step after it is stored.
+
+Resumable. Each batch is written as its own shard (``<out>/.collect.fisjax_sim/<task>/
+<k>.npz``, atomically: written under a temporary name, then renamed), and a re-run with the
+same settings skips the shards present, so an interrupted run continues where it stopped and
+ends with the same episodes as an uninterrupted one (batch ``k`` of a task always uses the same
+random keys). The dataset itself is written last, by :func:`fisjax.data.write_rlds_dataset`,
+which renames a finished folder into place: an interrupted run never leaves a dataset that
+reads as complete. The shards are removed once it is written.
+"""
+
+from __future__ import annotations
+
+import fisjax  # noqa: F401  isort: skip  (sets the MJX XLA flag before JAX starts)
+
+import argparse
+import dataclasses
+import functools
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from typing import Any, Iterator, Sequence
+
+import jax
+import numpy as np
+
+from fisjax.sim import env as env_lib
+from fisjax.sim import tasks as tasks_lib
+
+DATASET = "fisjax_sim"
+VERSION = "1.0.0"
+#: Folded into the seed so that collection's initial states are not evaluation's
+#: (``fisjax/eval/rollout.py`` folds in small seed indices).
+_DATA_STREAM = 0x5EEDDA7A & 0x7FFFFFFF
+#: A task whose expert needs more than this many attempts per wanted episode is an error.
+MAX_ATTEMPTS_PER_EPISODE = 4
+_OBS_KEYS = ("image", "depth", "point_cloud", "state", "joint_pos")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+  """What determines the collected episodes (stored with the shards; a resume must match).
+
+  Attributes:
+    batch: environments per jitted rollout.
+    seed: base random seed.
+    mode: ``"keyframe"`` or ``"dense"`` (see :class:`fisjax.sim.Env`).
+    image_size: square camera image side, pixels.
+    num_points: points per point cloud.
+    colours, lighting, distractors: domain randomisation (see :class:`fisjax.sim.Env`).
+  """
+  batch: int = 16
+  seed: int = 0
+  mode: str = "keyframe"
+  image_size: int = 64
+  num_points: int = 256
+  colours: bool = False
+  lighting: bool = False
+  distractors: int = 0
+
+  def __post_init__(self):
+    for name, low in (("batch", 1), ("image_size", 1), ("num_points", 1), ("distractors", 0)):
+      value = getattr(self, name)
+      if int(value) != value or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if self.mode not in env_lib.MODES:
+      raise ValueError(f"mode must be one of {env_lib.MODES}, got {self.mode!r}")
+
+
+def settings_from_config(config, **overrides) -> Settings:
+  """The :class:`Settings` of a config's ``sim`` section (``configs/tiny.py``)."""
+  sim, domain = config.sim, config.sim.domain
+  values = dict(seed=int(config.seed), mode=str(sim.mode), image_size=int(sim.image_size),
+                num_points=int(sim.num_points), colours=bool(domain.colours),
+                lighting=bool(domain.lighting), distractors=int(domain.distractors))
+  values.update(overrides)
+  return Settings(**values)
+
+
+def resolve_tasks(tasks: str | Sequence[str], warn=True) -> tuple[str, ...]:
+  """Task names from ``"all"``, ``"close_box,phone_on_base"`` or a sequence of names.
+
+  ``"all"`` is every implemented task (a warning lists the suite's tasks not written yet); a
+  named task must be implemented.
+  """
+  if isinstance(tasks, str):
+    if tasks == "all":
+      missing = [t for t in tasks_lib.TASKS if t not in tasks_lib.implemented()]
+      if missing and warn:
+        warnings.warn(f"tasks='all': {len(missing)} of the suite's {len(tasks_lib.TASKS)} tasks "
+                      f"are not implemented yet and are left out: {', '.join(missing)}",
+                      stacklevel=2)
+      return tasks_lib.implemented()
+    tasks = [t.strip() for t in tasks.split(",") if t.strip()]
+  tasks = tuple(tasks)
+  if not tasks:
+    raise ValueError("tasks: expected 'all' or at least one task name, got none")
+  for t in tasks:
+    tasks_lib.get_task(t)  # unknown / not implemented: a ValueError / NotImplementedError
+  return tasks
+
+
+# ------------------------------------------------------------------------------------------------
+# Rollouts.
+
+@functools.lru_cache(maxsize=None)
+def make_env(task: str, settings: Settings) -> env_lib.Env:
+  return env_lib.Env(task, mode=settings.mode, image_size=settings.image_size,
+                     num_points=settings.num_points, cameras=("front",),
+                     colours=settings.colours, lighting=settings.lighting,
+                     distractors=settings.distractors)
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout_fn(task: str, settings: Settings):
+  """``jit(rngs [B] -> per-step arrays [B, horizon, ...] and per-episode arrays [B, ...])``."""
+  env = make_env(task, settings)
+  camera = env.cameras[0]
+
+  def one(rng):
+    first = env.reset(rng)
+
+    def body(state, _):
+      action, phase = env.expert(state)
+      new = env.step(state, action)
+      out = {"obs": {k: state.obs[k] for k in _OBS_KEYS}, "action": action, "phase": phase,
+             "reward": new.reward, "valid": state.done == 0}
+      return new, out
+
+    last, steps = jax.lax.scan(body, first, None, length=env.horizon)
+    return {"steps": steps, "success": last.metrics["success"] > 0,
+            "instruction": first.info["instruction"],
+            "extrinsics": camera.extrinsics(first.data)}
+
+  return jax.jit(jax.vmap(one))
+
+
+def episode_keys(task: str, shard: int, settings: Settings) -> jax.Array:
+  """The ``[batch]`` reset keys of batch ``shard`` of ``task`` (fixed by the settings)."""
+  key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), _DATA_STREAM)
+  key = jax.random.fold_in(jax.random.fold_in(key, tasks_lib.TASKS.index(task)), shard)
+  return jax.random.split(key, settings.batch)
+
+
+def successful_episodes(out: dict) -> dict:
+  """The successful episodes of one batch rollout, their steps concatenated.
+
+  Args:
+    out: host arrays of a rollout: ``steps/...`` [B, horizon, ...], ``steps/valid`` [B, horizon]
+      (the step was taken before the episode ended), ``success`` [B], ``instruction`` [B],
+      ``extrinsics`` [B, 4, 4].
+
+  Returns:
+    ``steps/...`` [sum of lengths, ...] of the successful episodes in batch order, ``lengths``
+    [E], ``instruction`` [E], ``extrinsics`` [E, 4, 4], and ``attempts`` (B), ``successes`` (E).
+  """
+  success = np.asarray(out["success"], bool)
+  valid = np.asarray(out["steps"]["valid"], bool)
+  lengths = valid.sum(axis=1)
+  # The env freezes a done episode, so its valid steps are a prefix.
+  if not np.array_equal(valid, np.arange(valid.shape[1]) < lengths[:, None]):
+    raise AssertionError("collect: valid steps of a rollout are not a prefix of its steps")
+  keep = np.flatnonzero(success & (lengths > 0))
+  flat = {}
+  for path, value in _flatten(out["steps"]).items():
+    if path == "valid":
+      continue
+    parts = [np.asarray(value[i, :lengths[i]]) for i in keep]
+    flat[f"steps/{path}"] = (np.concatenate(parts) if parts
+                             else np.zeros((0, *np.shape(value)[2:]), np.asarray(value).dtype))
+  return {**flat, "lengths": lengths[keep].astype(np.int64),
+          "instruction": np.asarray(out["instruction"])[keep].astype(np.int64),
+          "extrinsics": np.asarray(out["extrinsics"], np.float32)[keep],
+          "attempts": np.int64(len(success)), "successes": np.int64(len(keep))}
+
+
+def _flatten(tree, prefix=""):
+  if isinstance(tree, dict):
+    out = {}
+    for k, v in tree.items():
+      out.update(_flatten(v, f"{prefix}{k}/"))
+    return out
+  return {prefix[:-1]: tree}
+
+
+# ------------------------------------------------------------------------------------------------
+# Shards on disk.
+
+def staging_dir(out: str, name: str = DATASET) -> str:
+  return os.path.join(os.fspath(out), f".collect.{name}")
+
+
+def _check_settings(stage: str, settings: Settings) -> None:
+  path = os.path.join(stage, "settings.json")
+  wanted = dataclasses.asdict(settings)
+  if os.path.exists(path):
+    with open(path) as f:
+      found = json.load(f)
+    if found != wanted:
+      diff = {k: (found.get(k), wanted[k]) for k in wanted if found.get(k) != wanted[k]}
+      raise ValueError(
+          f"collect: {stage} holds shards of an interrupted run with other settings "
+          f"(setting: (stored, requested)) {diff}; re-run with the stored settings to resume, "
+          "or delete that folder to start afresh")
+    return
+  os.makedirs(stage, exist_ok=True)
+  _atomic_write(path, lambda f: f.write(json.dumps(wanted, indent=1).encode()))
+
+
+def _atomic_write(path: str, write) -> None:
+  tmp = f"{path}.tmp{os.getpid()}"
+  with open(tmp, "wb") as f:
+    write(f)
+    f.flush()
+    os.fsync(f.fileno())
+  os.replace(tmp, path)  # atomic on a local filesystem: the shard is whole or absent
+
+
+def _shard_path(stage: str, task: str, shard: int) -> str:
+  return os.path.join(stage, task, f"{shard:05d}.npz")
+
+
+def write_shard(path: str, episodes: dict) -> None:
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  _atomic_write(path, lambda f: np.savez(f, **episodes))
+
+
+def read_shard(path: str) -> dict:
+  with np.load(path) as z:
+    return {k: z[k] for k in z.files}
+
+
+def _task_shards(stage: str, task: str) -> list[dict]:
+  """The task's shards present, in order, up to the first missing one."""
+  shards = []
+  while os.path.exists(path := _shard_path(stage, task, len(shards))):
+    shards.append(read_shard(path))
+  return shards
+
+
+# ------------------------------------------------------------------------------------------------
+# The dataset.
+
+def _episodes(stage: str, tasks: Sequence[str], episodes: int,
+              settings: Settings) -> Iterator[dict]:
+  """The first ``episodes`` successful episodes of each task, as the RLDS writer takes them."""
+  for task in tasks:
+    env = make_env(task, settings)
+    intrinsics = np.asarray(env.cameras[0].intrinsics, np.float32)
+    plan = np.asarray(env.task.plan, object)
+    left = episodes
+    for shard in _task_shards(stage, task):
+      starts = np.concatenate([[0], np.cumsum(shard["lengths"])])
+      for e in range(min(left, len(shard["lengths"]))):
+        sl = slice(starts[e], starts[e + 1])
+        n = sl.stop - sl.start
+        last = np.arange(n) == n - 1
+        yield {
+            "steps": {
+                "observation": {k: shard[f"steps/obs/{k}"][sl] for k in _OBS_KEYS},
+                "action": shard["steps/action"][sl],
+                "language_instruction": env.task.instructions[int(shard["instruction"][e])],
+                "plan": list(plan[shard["steps/phase"][sl]]),
+                "reward": shard["steps/reward"][sl].astype(np.float32),
+                "discount": np.ones(n, np.float32),
+                "is_first": np.arange(n) == 0,
+                "is_last": last,
+                "is_terminal": last,
+            },
+            "episode_metadata": {"task": task, "intrinsics": intrinsics,
+                                 "extrinsics": shard["extrinsics"][e]},
+        }
+      left -= min(left, len(shard["lengths"]))
+    if left:
+      raise AssertionError(f"collect: task {task!r} has {episodes - left} of {episodes} episodes")
+
+
+def _table(stats: dict[str, dict]) -> str:
+  rows = [f"{'task':<20} {'attempts':>8} {'successes':>9} {'success':>8} {'kept':>5} "
+          f"{'time (s)':>8}"]
+  for task, s in stats.items():
+    rows.append(f"{task:<20} {s['attempts']:>8} {s['successes']:>9} {s['rate']:>8.3f} "
+                f"{s['kept']:>5} {s['seconds']:>8.1f}")
+  return "\n".join(rows)
+
+
+def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = "data", *,
+            settings: Settings | None = None, name: str = DATASET, overwrite: bool = False,
+            keep_shards: bool = False, progress: bool = True, log=print) -> dict:
+  """Collects ``episodes`` successful expert episodes per task into ``<out>/<name>/1.0.0``.
+
+  Args:
+    tasks: ``"all"`` (the implemented tasks), comma-separated names, or a sequence of names.
+    episodes: successful episodes kept per task.
+    out: the tfds data directory.
+    settings: batch, seed, mode, image size, points, domain randomisation (:class:`Settings`).
+    name: the dataset's name.
+    overwrite: replace an existing dataset; otherwise an existing one is left as it is.
+    keep_shards: keep the per-batch shards after the dataset is written.
+    progress: show a tqdm progress bar.
+    log: where the table and messages go.
+
+  Returns:
+    ``{"path", "stats": {task: {"attempts", "successes", "rate", "kept", "seconds"}},
+    "mean_success", "min_success", "seconds"}``.
+
+  Raises:
+    RuntimeError: a task's expert succeeded too rarely to give ``episodes`` episodes within
+      ``MAX_ATTEMPTS_PER_EPISODE * episodes`` attempts.
+  """
+  from fisjax.data import rlds, rlds_writer  # noqa: PLC0415
+
+  t_start = time.time()
+  settings = settings or Settings()
+  if int(episodes) != episodes or episodes < 1:
+    raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+  tasks = resolve_tasks(tasks)
+  existing = rlds.find_version_dir(out, name, VERSION)
+  if existing is not None and not overwrite:
+    log(f"collect: {existing} exists already; nothing to do (pass overwrite=True / --overwrite "
+        "to collect it again)")
+    return {"path": str(existing), "stats": {}, "mean_success": float("nan"),
+            "min_success": float("nan"), "seconds": 0.0}
+  stage = staging_dir(out, name)
+  _check_settings(stage, settings)
+
+  bar = None
+  if progress:
+    from tqdm.auto import tqdm  # noqa: PLC0415
+    bar = tqdm(total=episodes * len(tasks), unit="episode", dynamic_ncols=True, file=sys.stderr)
+  stats = {}
+  try:
+    for task in tasks:
+      t0 = time.time()
+      shards = _task_shards(stage, task)
+      attempts = sum(int(s["attempts"]) for s in shards)
+      successes = sum(int(s["successes"]) for s in shards)
+      if bar is not None:
+        bar.set_description(task)
+        bar.update(min(successes, episodes))
+      while successes < episodes:
+        if attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
+          raise RuntimeError(
+              f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
+              f"({successes / attempts:.1%}); {episodes} successes need more than "
+              f"{MAX_ATTEMPTS_PER_EPISODE} attempts each. Fix the task's expert.")
+        rollout = _rollout_fn(task, settings)
+        out_k = jax.device_get(rollout(episode_keys(task, len(shards), settings)))
+        shard = successful_episodes(out_k)
+        write_shard(_shard_path(stage, task, len(shards)), shard)
+        shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
+        attempts += int(shard["attempts"])
+        new = min(int(shard["successes"]), episodes - successes)
+        successes += int(shard["successes"])
+        if bar is not None:
+          bar.update(new)
+          bar.set_postfix(success=f"{successes / attempts:.2f}", refresh=False)
+      stats[task] = {"attempts": attempts, "successes": successes,
+                     "rate": successes / max(attempts, 1), "kept": episodes,
+                     "seconds": time.time() - t0}
+  finally:
+    if bar is not None:
+      bar.close()
+
+  rates = [s["rate"] for s in stats.values()]
+  metadata = {"tasks": list(tasks), "episodes_per_task": int(episodes),
+              "settings": dataclasses.asdict(settings),
+              "expert_success": {t: s["rate"] for t, s in stats.items()},
+              "made_by": "python -m fisjax.sim.collect"}
+  log(f"collect: writing {episodes * len(tasks)} episodes to {os.path.join(out, name, VERSION)}")
+  path = rlds_writer.write_rlds_dataset(
+      out, name, _episodes(stage, tasks, episodes, settings),
+      rlds_writer.sim_features(image_size=settings.image_size, num_points=settings.num_points),
+      version=VERSION, metadata=metadata, overwrite=overwrite,
+      description="Scripted-expert demonstrations of the fisjax MJX suite (fisjax.sim.collect).")
+  if not keep_shards:
+    shutil.rmtree(stage, ignore_errors=True)
+  seconds = time.time() - t_start
+  log(_table(stats))
+  log(f"collect: {episodes * len(tasks)} episodes of {len(tasks)} tasks in {seconds:.0f} s")
+  log(f"expert success: mean={float(np.mean(rates)):.3f} min={float(np.min(rates)):.3f}")
+  return {"path": str(path), "stats": stats, "mean_success": float(np.mean(rates)),
+          "min_success": float(np.min(rates)), "seconds": seconds}
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(
+      prog="python -m fisjax.sim.collect",
+      description="Collects the scripted experts' demonstrations into the sim RLDS dataset "
+                  "(docs/design.md, 'The sim dataset'). Interrupted runs resume.")
+  parser.add_argument("--tasks", default="all",
+                      help="'all' (the implemented tasks) or comma-separated task names")
+  parser.add_argument("--episodes", type=int, default=100, help="successful episodes per task")
+  parser.add_argument("--out", default="data", help="tfds data directory")
+  parser.add_argument("--config", default=os.path.join(os.path.dirname(__file__), "..", "..",
+                                                       "configs", "tiny.py"),
+                      help="config whose sim section gives mode, image size, points, domain")
+  parser.add_argument("--batch", type=int, default=16, help="environments per jitted rollout")
+  parser.add_argument("--seed", type=int, default=None, help="default: the config's seed")
+  parser.add_argument("--mode", choices=env_lib.MODES, default=None,
+                      help="default: the config's sim.mode (keyframe in configs/tiny.py)")
+  parser.add_argument("--image-size", type=int, default=None, help="default: sim.image_size")
+  parser.add_argument("--num-points", type=int, default=None, help="default: sim.num_points")
+  parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+  parser.add_argument("--keep-shards", action="store_true",
+                      help="keep the per-batch shards after writing the dataset")
+  args = parser.parse_args(argv)
+
+  from fisjax import config as config_lib  # noqa: PLC0415
+  config = config_lib.load_config(args.config)
+  overrides = {k: v for k, v in (("batch", args.batch), ("seed", args.seed), ("mode", args.mode),
+                                 ("image_size", args.image_size),
+                                 ("num_points", args.num_points)) if v is not None}
+  settings = settings_from_config(config, **overrides)
+  collect(args.tasks, args.episodes, args.out, settings=settings, overwrite=args.overwrite,
+          keep_shards=args.keep_shards)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
