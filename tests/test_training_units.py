@@ -142,18 +142,33 @@ def test_global_batch_error_names_the_key():
     sharding.make_global_batch({"s1_obs": {"state": np.float32(1.0)}}, mesh)
 
 
-def test_missing_sim_dataset_is_reported_not_faked(tmp_path, monkeypatch):
+def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
+  from fisjax.sim import collect as collect_lib  # noqa: PLC0415
   from fisjax.training import trainer  # noqa: PLC0415
   config = training_toy.toy_config()
   config.data.datasets[0].data_dir = str(tmp_path / "nowhere")
   config.data.build_if_missing = False
   with pytest.raises(trainer.UnavailableError, match=r"'fisjax_sim' not found.*fisjax\.sim\.collect"):
     trainer.ensure_dataset(config, log=lambda *_: None)
-  config.data.build_if_missing = True
-  monkeypatch.setitem(__import__("sys").modules, "fisjax.sim.collect", None)  # import fails
-  with pytest.raises(trainer.UnavailableError, match=r"fisjax\.sim\.collect`, which is not available"):
-    trainer.ensure_dataset(config, log=lambda *_: None)
   assert not (tmp_path / "nowhere").exists()  # nothing was made up
+
+  # build_if_missing: the collector runs with the config's sim settings (tests/test_collect.py
+  # tests the collector itself; here only what the trainer hands it).
+  calls, lines = [], []
+  monkeypatch.setattr(collect_lib, "collect", lambda *a, **k: calls.append((a, k)) or {"path": "p"})
+  config.data.build_if_missing = True
+  config.data.episodes_per_task = 7
+  config.sim.image_size, config.sim.num_points, config.seed = 32, 64, 5
+  trainer.ensure_dataset(config, log=lines.append)
+  (args, kwargs), = calls
+  assert args == ("all", 7, str(tmp_path / "nowhere"))
+  assert kwargs["settings"] == collect_lib.Settings(seed=5, mode="keyframe", image_size=32,
+                                                    num_points=64)
+  assert kwargs["name"] == "fisjax_sim"
+  assert "7 successful episodes per task" in lines[0] and "config.data.episodes_per_task" in lines[0]
+  config.data.datasets[0].version = "2.0.0"
+  with pytest.raises(trainer.UnavailableError, match=r"version '2.0.0'.*writes version 1.0.0"):
+    trainer.ensure_dataset(config, log=lambda *_: None)
 
 
 def test_distributed_needs_all_three_settings(monkeypatch):

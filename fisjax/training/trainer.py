@@ -60,20 +60,24 @@ def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
           "config.data.build_if_missing is False; build it with `python -m fisjax.sim.collect "
           f"--tasks all --episodes {config.data.episodes_per_task} --out {ds.data_dir}`")
     if jax.process_index() == 0:
-      try:
-        from fisjax.sim import collect as collect_lib  # noqa: PLC0415
-        collect_fn = getattr(collect_lib, "collect")
-      except (ImportError, AttributeError) as e:
+      from fisjax.sim import collect as collect_lib  # noqa: PLC0415
+      if ds.get("version", None) not in (None, "", collect_lib.VERSION):
         raise UnavailableError(
-            f"dataset {ds.name!r} is missing under data_dir={ds.data_dir!r}, and building it needs "
-            "`fisjax.sim.collect`, which is not available yet (issue 3: the sim suite). No "
-            f"stand-in data is made. ({type(e).__name__}: {e})") from e
-      log(f"dataset {ds.name!r} not found under {ds.data_dir!r}: building it first "
-          f"({config.data.episodes_per_task} episodes per task, tasks={config.sim.tasks!r}) ...")
+            f"dataset {ds.name!r} version {ds.version!r} not found under {ds.data_dir!r}; the "
+            f"collector writes version {collect_lib.VERSION} (set version='' to read it)")
+      episodes = int(config.data.episodes_per_task)
+      settings = collect_lib.settings_from_config(config)
+      tasks = config.sim.tasks if isinstance(config.sim.tasks, str) else ",".join(config.sim.tasks)
+      log(f"dataset {ds.name!r} not found under {ds.data_dir!r}: collecting it first with the "
+          f"scripted experts ({episodes} successful episodes per task, "
+          f"config.data.episodes_per_task; tasks={tasks!r}, mode={settings.mode!r}, "
+          f"{settings.image_size} px images, {settings.num_points} points). The same as "
+          f"`python -m fisjax.sim.collect --tasks {tasks} --episodes {episodes} "
+          f"--out {ds.data_dir}`; an interrupted collection resumes on the next run.")
       t0 = time.time()
-      collect_fn(tasks=config.sim.tasks, episodes=int(config.data.episodes_per_task),
-                 out=ds.data_dir)
-      log(f"dataset {ds.name!r} built in {time.time() - t0:.0f} s")
+      result = collect_lib.collect(tasks, episodes, ds.data_dir, settings=settings,
+                                   name=ds.name, log=log)
+      log(f"dataset {ds.name!r} built in {time.time() - t0:.0f} s at {result['path']}")
     if jax.process_count() > 1:
       from jax.experimental import multihost_utils  # noqa: PLC0415
       multihost_utils.sync_global_devices(f"fisjax_dataset_{ds.name}")

@@ -1,0 +1,209 @@
+"""fisjax/sim/collect.py: the collected RLDS dataset read back with fisjax's reader, checked
+against an independent replay of the episodes (tests/sim_cache.py's camera-less env, its own
+jitted reset/step/expert), and interrupted runs that resume.
+
+One collector compile (close_box, 16 px images, batch 4) serves every test here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+import jax
+import numpy as np
+import pytest
+
+import sim_cache
+from fisjax.data import rlds
+from fisjax.sim import collect as collect_lib
+from fisjax.sim import tasks as tasks_lib
+
+TASK = "close_box"
+BATCH = 4  # = tests/test_sim_env.py's BATCH: the replay reuses sim_cache's compiled functions
+SETTINGS = collect_lib.Settings(batch=BATCH, image_size=16, num_points=32)
+EPISODES = 3
+PATHS = ("steps/observation/image", "steps/observation/depth", "steps/observation/point_cloud",
+         "steps/observation/state", "steps/observation/joint_pos", "steps/action", "steps/plan",
+         "steps/language_instruction", "steps/reward", "steps/discount", "steps/is_first",
+         "steps/is_last", "steps/is_terminal", "episode_metadata/task",
+         "episode_metadata/intrinsics", "episode_metadata/extrinsics")
+
+
+def _read(path):
+  source = rlds.RldsSource(collect_lib.DATASET, path)
+  return source, list(source.read(0, source.num_episodes, PATHS))
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+  out = tmp_path_factory.mktemp("collect")
+  result = collect_lib.collect(TASK, EPISODES, str(out), settings=SETTINGS, progress=False,
+                               log=lambda *_: None)
+  return out, result
+
+
+def _replay(keys, max_steps):
+  """Independent rollout of the expert from the same reset keys: per step (state obs, expert
+  action, phase), and the final success."""
+  reset, step, expert = sim_cache.batched(TASK)
+  state = reset(keys)
+  states, actions, phases, done_before = [], [], [], []
+  for _ in range(max_steps):
+    action, phase = expert(state)
+    states.append(np.asarray(state.obs["state"]))
+    actions.append(np.asarray(action))
+    phases.append(np.asarray(phase))
+    done_before.append(np.asarray(state.done) > 0)
+    state = step(state, action)
+  stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731  [B, T, ...]
+  return (stack(states), stack(actions), stack(phases), stack(done_before),
+          np.asarray(state.metrics["success"]) > 0)
+
+
+@pytest.mark.slow
+def test_dataset_matches_an_independent_expert_replay(collected):
+  out, result = collected
+  source, episodes = _read(out)
+  env = collect_lib.make_env(TASK, SETTINGS)
+  assert source.num_episodes == EPISODES
+  assert result["stats"][TASK]["kept"] == EPISODES
+  assert source.builder.info.metadata["tasks"] == [TASK]
+
+  states, actions, phases, done_before, success = _replay(
+      collect_lib.episode_keys(TASK, 0, SETTINGS), env.horizon)
+  kept = np.flatnonzero(success)[:EPISODES]  # only successful episodes, in batch order
+  assert len(kept) == EPISODES, "close_box's expert should succeed in 3 of these 4 episodes"
+  assert result["stats"][TASK]["attempts"] == BATCH
+  assert result["stats"][TASK]["successes"] == int(success.sum())
+
+  # tfds stores examples in an order of its own (hashed keys): pair them up by their actions.
+  matched = [int(kept[np.argmin([np.abs(actions[b, 0] - ep["steps/action"][0]).max()
+                                  for b in kept])]) for ep in episodes]
+  assert sorted(matched) == sorted(kept.tolist())
+  for ep, b in zip(episodes, matched):
+    length = int((~done_before[b]).sum())
+    n = len(ep["steps/action"])
+    assert n == length > 1
+    obs_shapes = {"image": (n, 16, 16, 3), "depth": (n, 16, 16), "point_cloud": (n, 32, 3),
+                  "state": (n, 7), "joint_pos": (n, 9)}
+    for key, shape in obs_shapes.items():
+      assert ep[f"steps/observation/{key}"].shape == shape, key
+    assert ep["steps/observation/image"].dtype == np.uint8
+    assert ep["steps/observation/image"].max() > ep["steps/observation/image"].min()
+    np.testing.assert_allclose(ep["steps/action"], actions[b, :n], atol=1e-4)
+    np.testing.assert_allclose(ep["steps/observation/state"], states[b, :n], atol=1e-4)
+    assert ep["steps/plan"] == [env.task.plan[p] for p in phases[b, :n]]
+    assert len(set(ep["steps/language_instruction"])) == 1
+    assert ep["steps/language_instruction"][0] in env.task.instructions
+    np.testing.assert_array_equal(ep["steps/is_first"], np.arange(n) == 0)
+    np.testing.assert_array_equal(ep["steps/is_last"], np.arange(n) == n - 1)
+    np.testing.assert_array_equal(ep["steps/is_terminal"], np.arange(n) == n - 1)
+    np.testing.assert_array_equal(ep["steps/reward"], (np.arange(n) == n - 1).astype(np.float32))
+    np.testing.assert_array_equal(ep["steps/discount"], 1.0)
+    assert ep["episode_metadata/task"] == TASK
+    np.testing.assert_allclose(ep["episode_metadata/intrinsics"], env.cameras[0].intrinsics)
+    ext = ep["episode_metadata/extrinsics"]
+    np.testing.assert_allclose(ext[:3, :3] @ ext[:3, :3].T, np.eye(3), atol=1e-5)  # a rotation
+    # The point cloud is in the world frame: points on or above the table (z = 0), near the robot.
+    cloud = ep["steps/observation/point_cloud"]
+    assert cloud[..., 2].min() > -0.02 and np.abs(cloud[..., :2]).max() < 2.0
+  assert not os.path.exists(collect_lib.staging_dir(str(out)))  # shards removed once written
+
+
+@pytest.mark.slow
+def test_interrupted_run_is_incomplete_then_resumes_to_the_same_data(collected, tmp_path,
+                                                                    monkeypatch):
+  reference = _read(collected[0])[1]
+  episodes = BATCH + 2  # needs a second batch
+  real_write = collect_lib.write_shard
+  calls = []
+
+  def write_then_stop(path, shard):
+    calls.append(path)
+    if len(calls) == 2:
+      raise KeyboardInterrupt("stopped mid-run")
+    real_write(path, shard)
+
+  monkeypatch.setattr(collect_lib, "write_shard", write_then_stop)
+  with pytest.raises(KeyboardInterrupt):
+    collect_lib.collect(TASK, episodes, str(tmp_path), settings=SETTINGS, progress=False,
+                        log=lambda *_: None)
+  assert rlds.find_version_dir(tmp_path, collect_lib.DATASET) is None  # does not read as done
+  with pytest.raises(FileNotFoundError):
+    rlds.RldsSource(collect_lib.DATASET, tmp_path)
+  stage = collect_lib.staging_dir(str(tmp_path))
+  assert sorted(os.listdir(os.path.join(stage, TASK))) == ["00000.npz"]  # no half shard
+
+  calls.clear()
+  result = collect_lib.collect(TASK, episodes, str(tmp_path), settings=SETTINGS, progress=False,
+                               log=lambda *_: None)
+  assert [os.path.basename(p) for p in calls] == ["00001.npz"]  # batch 0 was not run again
+  source, resumed = _read(tmp_path)
+  assert source.num_episodes == episodes and result["stats"][TASK]["attempts"] == 2 * BATCH
+  # Batch k always uses the same keys: the uninterrupted run's episodes (batch 0's first three)
+  # are among these, bit for bit (in tfds's order of its own, so found by their actions).
+  for b in reference:
+    same = [a for a in resumed if a["steps/action"].shape == b["steps/action"].shape
+            and np.array_equal(a["steps/action"], b["steps/action"])]
+    assert len(same) == 1
+    np.testing.assert_array_equal(same[0]["steps/observation/image"],
+                                  b["steps/observation/image"])
+    np.testing.assert_array_equal(same[0]["steps/observation/point_cloud"],
+                                  b["steps/observation/point_cloud"])
+
+  # A finished dataset is left alone.
+  assert collect_lib.collect(TASK, episodes, str(tmp_path), settings=SETTINGS, progress=False,
+                             log=lambda *_: None)["stats"] == {}
+
+
+def test_successful_episodes_keeps_successes_and_their_valid_prefix():
+  horizon = 5
+  valid = np.arange(horizon) < np.array([3, 5, 2])[:, None]
+  out = {"steps": {"obs": {"state": np.arange(3 * horizon * 2, dtype=np.float32).reshape(3, 5, 2)},
+                   "action": np.arange(3 * horizon, dtype=np.float32).reshape(3, 5, 1),
+                   "valid": valid},
+         "success": np.array([True, False, True]), "instruction": np.array([2, 0, 1]),
+         "extrinsics": np.stack([np.eye(4) * i for i in range(3)])}
+  got = collect_lib.successful_episodes(out)
+  np.testing.assert_array_equal(got["lengths"], [3, 2])
+  np.testing.assert_array_equal(got["steps/action"][:, 0], [0, 1, 2, 10, 11])
+  np.testing.assert_array_equal(got["steps/obs/state"], out["steps"]["obs"]["state"][[0, 0, 0, 2, 2],
+                                                                                     [0, 1, 2, 0, 1]])
+  np.testing.assert_array_equal(got["instruction"], [2, 1])
+  np.testing.assert_array_equal(got["extrinsics"][1], np.eye(4) * 2)
+  assert (int(got["attempts"]), int(got["successes"])) == (3, 2)
+  out["steps"]["valid"] = valid[:, ::-1]  # not a prefix: the env did not freeze
+  with pytest.raises(AssertionError, match="prefix"):
+    collect_lib.successful_episodes(out)
+
+
+def test_resume_with_other_settings_is_an_error(tmp_path):
+  stage = collect_lib.staging_dir(str(tmp_path))
+  os.makedirs(stage)
+  other = collect_lib.Settings(batch=8, image_size=16, num_points=32)
+  with open(os.path.join(stage, "settings.json"), "w") as f:
+    json.dump(collect_lib.dataclasses.asdict(other), f)
+  with pytest.raises(ValueError, match=r"other settings.*'batch': \(8, 4\)"):
+    collect_lib.collect(TASK, 2, str(tmp_path), settings=SETTINGS, progress=False,
+                        log=lambda *_: None)
+
+
+def test_task_selection_and_bad_arguments(monkeypatch):
+  monkeypatch.setattr(tasks_lib, "_IMPLEMENTED", {"close_box": tasks_lib._IMPLEMENTED["close_box"]})
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    assert collect_lib.resolve_tasks("all") == ("close_box",)
+  assert any("phone_on_base" in str(w.message) and "not implemented" in str(w.message)
+             for w in caught)
+  with pytest.raises(NotImplementedError, match="phone_on_base"):
+    collect_lib.resolve_tasks("close_box,phone_on_base")
+  with pytest.raises(ValueError, match="unknown task 'open_box'"):
+    collect_lib.resolve_tasks(["open_box"])
+  with pytest.raises(ValueError, match="batch must be an integer >= 1, got 0"):
+    collect_lib.Settings(batch=0)
+  with pytest.raises(ValueError, match="mode must be one of"):
+    collect_lib.Settings(mode="fast")
+  with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
+    collect_lib.collect(TASK, 0, "unused", progress=False)
