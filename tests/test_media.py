@@ -61,3 +61,36 @@ def test_bad_inputs(tmp_path):
     media.save_gif([], tmp_path / "x.gif")
   with pytest.raises(ValueError, match="depth"):
     media.depth_to_rgb(np.zeros((2, 2, 1)))
+
+
+@pytest.mark.slow
+def test_move_to_pose_frames_ends_where_move_to_pose_does():
+  """The snapshots a GIF shows are of the same motion: the last one is move_to_pose's result,
+  and the gripper moves monotonically towards the target along the way."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+
+  import sim_cache  # pylint: disable=import-outside-toplevel
+
+  env = sim_cache.env("close_box")
+  ctl = env.controller
+  state = jax.jit(env.reset)(jax.random.key(0))
+  model = env.model_for(state.info)
+  pos, rot = ctl.ee_pose(state.data)
+  target = pos + jnp.array([0.05, -0.04, -0.06])
+
+  @jax.jit
+  def both(data):
+    whole = ctl.move_to_pose(model, data, target, rot, jnp.float32(1.0))
+    last, frames = ctl.move_to_pose_frames(model, data, target, rot, jnp.float32(1.0), 3)
+    return whole, last, frames
+
+  whole, last, frames = both(state.data)
+  np.testing.assert_allclose(last.qpos, whole.qpos, atol=1e-6)
+  np.testing.assert_allclose(frames.qpos[-1], whole.qpos, atol=1e-6)
+  assert frames.qpos.shape == (3, *whole.qpos.shape)
+  dist = [float(jnp.linalg.norm(ctl.ee_pose(jax.tree.map(lambda x, i=i: x[i], frames))[0] - target))
+          for i in range(3)]
+  assert dist[0] > dist[1] > dist[2] and dist[2] < 0.01
+  with pytest.raises(ValueError, match="num_frames must be an integer in 1..35, got 0"):
+    ctl.move_to_pose_frames(model, state.data, target, rot, 1.0, 0)

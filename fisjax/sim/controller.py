@@ -245,6 +245,34 @@ class Controller:
                    rot_target: jax.Array, grip: jax.Array) -> mjx.Data:
     """A keyframe: ``move_steps`` control steps along the line / slerp from the current pose,
     then ``hold_steps`` at the target."""
+    body = self._keyframe_body(model, data, pos_target, rot_target, grip)
+    return jax.lax.fori_loop(0, self.steps_per_keyframe, body, data)
+
+  def move_to_pose_frames(self, model: mjx.Model, data: mjx.Data, pos_target: jax.Array,
+                          rot_target: jax.Array, grip: jax.Array,
+                          num_frames: int) -> tuple[mjx.Data, mjx.Data]:
+    """:meth:`move_to_pose`, also returning ``num_frames`` snapshots along the way (for videos).
+
+    Returns:
+      The final data (the same as :meth:`move_to_pose`'s) and a stacked ``mjx.Data``
+      [num_frames, ...]: the state after control steps ``ceil(i * S / num_frames)``,
+      ``i = 1 .. num_frames`` of the keyframe's ``S`` (the last one is the final state).
+    """
+    if int(num_frames) != num_frames or not 1 <= num_frames <= self.steps_per_keyframe:
+      raise ValueError(f"num_frames must be an integer in 1..{self.steps_per_keyframe}, got "
+                       f"{num_frames!r}")
+    body = self._keyframe_body(model, data, pos_target, rot_target, grip)
+    ends = np.array([-(-i * self.steps_per_keyframe // num_frames)
+                     for i in range(num_frames + 1)], np.int32)
+
+    def segment(d, bounds):  # one copy of the physics in the program (traced loop bounds)
+      d = jax.lax.fori_loop(bounds[0], bounds[1], body, d)
+      return d, d
+
+    return jax.lax.scan(segment, data, jnp.stack([ends[:-1], ends[1:]], axis=1))
+
+  def _keyframe_body(self, model, data, pos_target, rot_target, grip):
+    """The control step ``k`` of a keyframe from ``data``'s pose: a ``fori_loop`` body."""
     pos0, rot0 = self.ee_pose(data)
     q0, q1 = mat_to_quat(rot0), mat_to_quat(rot_target)
 
@@ -253,7 +281,7 @@ class Controller:
       return self.pose_step(model, d, pos0 + t * (pos_target - pos0),
                             quat_to_mat(quat_slerp(q0, q1, t)), grip)
 
-    return jax.lax.fori_loop(0, self.steps_per_keyframe, body, data)
+    return body
 
   def move_to_joints(self, model: mjx.Model, data: mjx.Data, q_target: jax.Array,
                      grip: jax.Array) -> mjx.Data:

@@ -7,6 +7,12 @@ Typical use, for a task's pictures in ``docs/``::
     media.save_depth_png(depth, "docs/close_box_depth.png", scale=4)
     media.save_png(media.rgbd_strip(rgb, depth), "docs/close_box.png", scale=4)
     media.save_gif([frame_0, frame_1, ...], "docs/close_box.gif", fps=10, scale=4)
+    frames = media.expert_frames(env, jax.random.key(0))   # an expert episode, [N, H, W, 3]
+
+and from the command line, a task's RGB | depth picture or an expert episode's GIF::
+
+    python -m fisjax.sim.media --task close_box --out docs            # docs/close_box_front.png
+    python -m fisjax.sim.media --task all --gif --out docs/tasks      # docs/tasks/<task>.gif
 
 Images are ``uint8 [H, W, 3]`` RGB; depth maps are ``float32 [H, W]`` metres with 0 = no surface
 (drawn black). ``scale`` enlarges by pixel repetition (nearest neighbour), so 64x64 renders stay
@@ -99,15 +105,80 @@ def save_gif(frames: Iterable, path, fps: float = 10.0, scale: int = 1) -> None:
                  loop=0)
 
 
+def expert_frames(env, rng, frames_per_keyframe: int = 4, hold_last: int = 4,
+                  max_keyframes: int | None = None) -> np.ndarray:
+  """Front-camera frames of the scripted expert's episode from ``env.reset(rng)``.
+
+  Args:
+    env: a keyframe-mode, ``control="ee"`` :class:`fisjax.sim.Env` with a camera (its first
+      camera and ``image_size`` are the frames').
+    rng: the reset key.
+    frames_per_keyframe: frames rendered along each keyframe's motion (evenly spaced control
+      steps; the last is the keyframe's end state).
+    hold_last: extra copies of the final frame (a pause before the GIF loops).
+    max_keyframes: stop after this many keyframes (default: the episode's end, success or
+      horizon).
+
+  Returns:
+    uint8 [1 + K * frames_per_keyframe + hold_last, H, W, 3] for an episode of K keyframes.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  from mujoco import mjx  # pylint: disable=import-outside-toplevel
+
+  from fisjax.sim.controller import euler_to_mat  # pylint: disable=import-outside-toplevel
+
+  if env.mode != "keyframe" or env.control != "ee" or not env.cameras:
+    raise ValueError(f"env: expected a keyframe-mode, control='ee' env with a camera, got "
+                     f"mode={env.mode!r}, control={env.control!r}, cameras={env.camera_names}")
+  camera = env.cameras[0]
+
+  def render(model, data, info):
+    return camera.render(model, mjx.kinematics(model, data), geom_rgba=info.get("geom_rgba"),
+                         light_dir=info.get("light_dir"))[0]
+
+  def keyframe(state):
+    action, _ = env.expert(state)
+    new = env.step(state, action)
+    # The motion env.step just made, replayed with snapshots: the same controller call as
+    # Env._apply's (keyframe, ee), on the same sanitised action.
+    action, _, _ = env._sanitise(state.data, action)  # pylint: disable=protected-access
+    model = env.model_for(state.info)
+    pos, rot = env.controller.ee_pose(state.data)
+    _, snapshots = env.controller.move_to_pose_frames(
+        model, state.data, pos + action[:3], euler_to_mat(action[3:6]) @ rot, action[-1],
+        frames_per_keyframe)
+    return new, jax.vmap(lambda d: render(model, d, state.info))(snapshots)
+
+  state = jax.jit(env.reset)(rng)
+  frames = [np.asarray(state.obs["image"])[None]]
+  step = jax.jit(keyframe)
+  for _ in range(env.horizon if max_keyframes is None else min(max_keyframes, env.horizon)):
+    if float(state.done) > 0:
+      break
+    state, images = step(state)
+    frames.append(np.asarray(images))
+  frames.append(np.repeat(frames[-1][-1:], hold_last, axis=0))
+  return np.concatenate(frames)
+
+
 def main(argv=None):
-  """``python -m fisjax.sim.media --task close_box --out docs``: a task's front RGB | depth PNG."""
+  """``python -m fisjax.sim.media --task close_box --out docs``: a task's front RGB | depth PNG;
+  with ``--gif``, a GIF of its scripted expert's episode (``<out>/<task>.gif``)."""
   import argparse  # pylint: disable=import-outside-toplevel
 
   parser = argparse.ArgumentParser(description=main.__doc__)
-  parser.add_argument("--task", required=True, help="a name of fisjax.sim.TASKS")
-  parser.add_argument("--out", default="docs", help="folder for <task>_<camera>.png")
-  parser.add_argument("--size", type=int, default=64, help="image side, pixels")
-  parser.add_argument("--scale", type=int, default=4, help="pixel repetition in the PNG")
+  parser.add_argument("--task", required=True,
+                      help="a name of fisjax.sim.TASKS, or 'all' (the implemented tasks)")
+  parser.add_argument("--out", default=None,
+                      help="folder for <task>_<camera>.png (default docs) or <task>.gif "
+                           "(default docs/tasks)")
+  parser.add_argument("--gif", action="store_true", help="an expert episode's GIF instead")
+  parser.add_argument("--size", type=int, default=None,
+                      help="image side, pixels (default 64 for the PNG, 112 for the GIF)")
+  parser.add_argument("--scale", type=int, default=None,
+                      help="pixel repetition (default 4 for the PNG, 1 for the GIF)")
+  parser.add_argument("--frames-per-keyframe", type=int, default=4, help="GIF frames per keyframe")
+  parser.add_argument("--fps", type=float, default=8.0, help="GIF frame rate")
   parser.add_argument("--camera", default="front")
   parser.add_argument("--seed", type=int, default=0, help="reset rng seed")
   args = parser.parse_args(argv)
@@ -115,13 +186,23 @@ def main(argv=None):
   import fisjax  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
   import jax  # pylint: disable=import-outside-toplevel
   from fisjax import sim  # pylint: disable=import-outside-toplevel
+  from fisjax.sim import tasks  # pylint: disable=import-outside-toplevel
 
-  env = sim.make(args.task, image_size=args.size, cameras=(args.camera,))
-  state = jax.jit(env.reset)(jax.random.key(args.seed))
-  path = os.path.join(args.out, f"{args.task}_{args.camera}.png")
-  save_png(rgbd_strip(np.asarray(state.obs["image"]), np.asarray(state.obs["depth"])), path,
-           scale=args.scale)
-  print(path)
+  names = tasks.implemented() if args.task == "all" else (args.task,)
+  for name in names:
+    if args.gif:
+      env = sim.make(name, image_size=args.size or 112, cameras=(args.camera,))
+      frames = expert_frames(env, jax.random.key(args.seed), args.frames_per_keyframe)
+      path = os.path.join(args.out or os.path.join("docs", "tasks"), f"{name}.gif")
+      save_gif(frames, path, fps=args.fps, scale=args.scale or 1)
+      print(f"{path}: {len(frames)} frames, {os.path.getsize(path) / 1e3:.0f} kB")
+      continue
+    env = sim.make(name, image_size=args.size or 64, cameras=(args.camera,))
+    state = jax.jit(env.reset)(jax.random.key(args.seed))
+    path = os.path.join(args.out or "docs", f"{name}_{args.camera}.png")
+    save_png(rgbd_strip(np.asarray(state.obs["image"]), np.asarray(state.obs["depth"])), path,
+             scale=args.scale or 4)
+    print(path)
 
 
 if __name__ == "__main__":
