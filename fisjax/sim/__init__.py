@@ -7,7 +7,15 @@
 See ``docs/sim.md`` for the robot, the action space, the two drive modes and how to add a task.
 """
 
-from fisjax.sim.env import Env, State, make
-from fisjax.sim.tasks import TASKS
+import contextlib
+import io
+
+# mujoco.mjx prints "Failed to import warp" (its optional CUDA backend) to stdout on import when
+# warp is absent, as it is on every CPU install; fisjax uses MJX's JAX backend, so hide that line.
+with contextlib.redirect_stdout(io.StringIO()):
+  from mujoco import mjx  # noqa: F401
+
+from fisjax.sim.env import Env, State, make  # noqa: E402
+from fisjax.sim.tasks import TASKS  # noqa: E402
 
 __all__ = ["Env", "State", "TASKS", "make"]
