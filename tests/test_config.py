@@ -44,6 +44,15 @@ def test_xla_flag_appended_without_clobbering_user_flags():
   assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
 
 
+def test_xla_flag_only_for_jaxlib_versions_that_know_it():
+  # jaxlib 0.11's XLA aborts on the unknown flag at backend start.
+  assert _xla_flags.default_flags((0, 10)) == ("--xla_cpu_use_fusion_emitters=false",)
+  assert _xla_flags.default_flags((0, 11)) == ()
+  env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+  _xla_flags.apply(env, flags=_xla_flags.default_flags((1, 2)))
+  assert env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=8"
+
+
 def test_import_sets_flag_in_a_fresh_process():
   code = ("import os, fisjax, jax; jax.numpy.zeros(1).block_until_ready(); "
           "print(os.environ['XLA_FLAGS'])")
