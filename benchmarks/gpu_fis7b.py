@@ -54,6 +54,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
@@ -77,6 +78,8 @@ def parse_args(argv=None):
   p.add_argument("--no-inference", action="store_true", help="skip fisjax inference")
   p.add_argument("--attention", default="xla", choices=("xla", "cudnn", "both"),
                  help="jax.nn.dot_product_attention implementation for fisjax inference")
+  p.add_argument("--fps", default="xla", choices=("xla", "pallas"),
+                 help="farthest point sampling: fisjax's (XLA) or the experimental Pallas kernel")
   p.add_argument("--train-depth", type=int, default=8, help="LLM blocks of the trained variant")
   p.add_argument("--train-batches", default="16,12,8,4",
                  help="batch sizes to try, largest first; the first that fits is timed")
@@ -103,8 +106,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fisjax import diffusion, sampling  # noqa: E402
-from fisjax.models import fis, init_rng, layers  # noqa: E402
+from fisjax.models import fis, init_rng, layers, pointcloud  # noqa: E402
 from fisjax.models.fis import FiSVLA  # noqa: E402
+from jax.experimental import pallas as pl  # noqa: E402
 
 RESULTS: dict = {}
 
@@ -340,6 +344,76 @@ def save():
   if ARGS.json:
     with open(ARGS.json, "w") as f:
       json.dump(RESULTS, f, indent=1, default=str)
+
+
+def fps_pallas(points, num_samples, valid=None, start=0, interpret=False):
+  """Experimental: farthest point sampling in ONE Pallas kernel (one program per cloud).
+
+  Same contract and result as ``fisjax.models.pointcloud.farthest_point_sample``; XLA runs that
+  as a while loop of ``M - 1`` iterations of several small kernels each, which at batch 1 is
+  launch-bound on the GPU. Selected by ``--fps pallas``; checked against the XLA version.
+  """
+  b, n, _ = points.shape
+  if valid is None:
+    valid = jnp.ones((b, n), bool)
+  n_pad = max(16, 1 << (n - 1).bit_length())
+  m_pad = max(16, 1 << (num_samples - 1).bit_length())
+  pts = jnp.pad(points.astype(jnp.float32), ((0, 0), (0, n_pad - n), (0, 1)))
+  xyz = jnp.moveaxis(pts, 2, 1)  # [B, 4, Np] (Triton blocks: powers of 2)
+  val = jnp.pad(valid, ((0, 0), (0, n_pad - n))).astype(jnp.int32)
+  first = jnp.where(valid[:, start], start, jnp.argmax(valid, axis=1)).astype(jnp.int32)
+
+  def kernel(xyz_ref, val_ref, first_ref, out_ref):
+    x = xyz_ref[0, 0, :]
+    y = xyz_ref[0, 1, :]
+    z = xyz_ref[0, 2, :]
+    v = val_ref[0, :] > 0
+    lanes = jax.lax.broadcasted_iota(jnp.int32, (n_pad,), 0)
+    slots = jax.lax.broadcasted_iota(jnp.int32, (m_pad,), 0)
+    f = first_ref[0]
+    dist = jnp.where(v, jnp.inf, -1.0).astype(jnp.float32)
+    out = jnp.where(slots == 0, f, 0)
+
+    def body(i, carry):
+      dist, out, last = carry
+      sel = lanes == last
+      lx = jnp.sum(jnp.where(sel, x, 0.0))
+      ly = jnp.sum(jnp.where(sel, y, 0.0))
+      lz = jnp.sum(jnp.where(sel, z, 0.0))
+      d = (x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2
+      dist = jnp.where(v, jnp.minimum(dist, d), dist)
+      best = jnp.max(dist)
+      nxt = jnp.min(jnp.where(dist == best, lanes, n_pad))
+      out = jnp.where(slots == i, nxt, out)
+      return dist, out, nxt
+
+    _, out, _ = jax.lax.fori_loop(1, num_samples, body, (dist, out, f))
+    out_ref[0, :] = out
+
+  out = pl.pallas_call(
+      kernel, grid=(b,),
+      in_specs=[pl.BlockSpec((1, 4, n_pad), lambda i: (i, 0, 0)),
+                pl.BlockSpec((1, n_pad), lambda i: (i, 0)),
+                pl.BlockSpec((1,), lambda i: (i,))],
+      out_specs=pl.BlockSpec((1, m_pad), lambda i: (i, 0)),
+      out_shape=jax.ShapeDtypeStruct((b, m_pad), jnp.int32), interpret=interpret)(xyz, val, first)
+  return out[:, :num_samples]
+
+
+def use_pallas_fps():
+  """Swaps fisjax's FPS for :func:`fps_pallas` after checking they agree on random clouds."""
+  interpret = jax.devices()[0].platform != "gpu"
+  rng = np.random.default_rng(0)
+  for n, m in ((1024, 256), (256, 128), (128, 64)):
+    pts = jnp.asarray(rng.uniform(-0.5, 0.5, (2, n, 3)).astype(np.float32))
+    valid = jnp.asarray(rng.uniform(size=(2, n)) > 0.1)
+    for v in (None, valid):
+      want = pointcloud.farthest_point_sample(pts, m, v)
+      got = fps_pallas(pts, m, v, interpret=interpret)
+      if not bool(jnp.all(want == got)):
+        raise RuntimeError(f"fps_pallas disagrees with farthest_point_sample (N={n}, M={m})")
+  pointcloud.farthest_point_sample = functools.partial(fps_pallas, interpret=interpret)
+  log("FPS: the Pallas kernel (checked equal to fisjax's on random clouds)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -696,6 +770,8 @@ def main():
   RESULTS["args"] = vars(ARGS)
   log(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
   chunks = [int(c) for c in ARGS.chunks.split(",")]
+  if ARGS.fps == "pallas":
+    use_pallas_fps()
 
   if not ARGS.no_reference:
     RESULTS["reference"] = reference_inference(chunks)
