@@ -101,6 +101,13 @@ ARGS = parse_args()
 check_packages(ARGS)
 
 import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+
+if not ARGS.tiny:
+  # fisjax adds --xla_cpu_use_fusion_emitters=false (for MJX on the CPU); the XLA of jax 0.11.2
+  # on the GPU machine does not know that flag and aborts at backend start. Unneeded here.
+  os.environ["XLA_FLAGS"] = " ".join(
+      f for f in os.environ.get("XLA_FLAGS", "").split()
+      if not f.startswith("--xla_cpu_use_fusion_emitters"))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -176,20 +183,22 @@ def random_bf16_params(config, seed: int = 0):
   names = [jax.tree_util.keystr(path) for path, _ in flat]
   shapes = [leaf.shape for _, leaf in flat]
 
-  def make(key):
-    # The cheap init PRNG: threefry bits for ~700 leaves compile for minutes (init_rng.py).
-    keys = jax.random.split(init_rng.init_key(key), len(shapes))
-    out = []
-    for name, shape, k in zip(names, shapes, keys):
-      x = 0.02 * jax.random.normal(k, shape, jnp.bfloat16)
-      if "norm" in name and name.endswith("['scale']"):
-        x = x + 1
-      out.append(x.astype(jnp.bfloat16))
-    return jax.tree_util.tree_unflatten(treedef, out)
-
   device = jax.devices()[0]
-  params = jax.jit(make, out_shardings=jax.sharding.SingleDeviceSharding(device))(
-      jax.random.PRNGKey(seed))
+  sharding = jax.sharding.SingleDeviceSharding(device)
+
+  # One small jitted draw per distinct (shape, kind), not one program over all ~700 leaves:
+  # that program took 112 s to compile on the H100 machine. The cheap init PRNG compiles fast
+  # (fisjax/models/init_rng.py).
+  @functools.partial(jax.jit, static_argnums=(1, 2), out_shardings=sharding)
+  def draw(key, shape, is_scale):
+    x = 0.02 * jax.random.normal(key, shape, jnp.bfloat16)
+    return (x + 1 if is_scale else x).astype(jnp.bfloat16)
+
+  base = init_rng.init_key(jax.random.PRNGKey(seed))
+  out = [draw(jax.random.fold_in(base, i), tuple(shape),
+              "norm" in name and name.endswith("['scale']"))
+         for i, (name, shape) in enumerate(zip(names, shapes))]
+  params = jax.tree_util.tree_unflatten(treedef, out)
   return jax.block_until_ready(params)
 
 
