@@ -1,10 +1,11 @@
-"""Shared pieces of the inference and eval tests: a small policy config, statistics, a real
-(short) training run through the trainer, observations, and a fast-compiling jit."""
+"""Shared pieces of the inference and eval tests: a small policy config, statistics,
+observations, a fast-compiling jit and a real (2-step) training run."""
 
 from __future__ import annotations
 
 import functools
 import os
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -60,50 +61,75 @@ def robot_obs(model_config, batch: int | None, seed: int = 0, instruction: str =
   return obs
 
 
-class SyntheticLoader:
-  """The loader interface the trainer needs (``norm_stats``, ``state``, ``restore``), with
-  batches of one dummy array: the test's loss only regularises the params."""
-
-  def __init__(self, batch_size: int, stats: dict):
-    self.batch_size, self.norm_stats, self.position = batch_size, stats, 0
-
-  def __iter__(self):
-    return self
-
-  def __next__(self):
-    self.position += 1
-    return {"x": np.full((self.batch_size, 1), self.position, np.float32)}
-
-  def state(self):
-    return {"position": self.position}
-
-  def restore(self, state):
-    self.position = int(state["position"])
-
-
-def l2_loss(params, model_config, batch, rng):
-  """A cheap loss of the real FiS params (its train step compiles in seconds): moves every
-  parameter, so a restored checkpoint differs from the init."""
-  del model_config, rng
-  sq = sum(jnp.mean(jnp.square(p - 0.01)) for p in jax.tree.leaves(params))
-  loss = sq + 0.0 * jnp.mean(batch["x"])
-  return loss, {"l_fast": sq, "l_slow": jnp.float32(0.0)}
-
-
-def train_run(workdir: str, config, steps: int = 2) -> dict:
-  """A real ``steps``-step training run of the FiS params through ``fisjax.training.train``."""
-  from fisjax.models import fis  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
-
-  config = config.copy_and_resolve_references()
-  config.data.batch_size = 2
-  for k, v in {"steps": steps, "warmup_steps": 1, "learning_rate": 1e-2, "log_every": 1,
-               "checkpoint_every": steps, "tensorboard": False, "ema_decay": 0.0,
-               "compilation_cache_dir": ""}.items():
-    config.train[k] = v
-  return trainer.train(config, workdir, init_fn=fis.init_params, loss_fn=l2_loss,
-                       loader=SyntheticLoader(2, norm_stats()), progress=False)
-
-
 def root() -> str:
   return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ------------------------------------------------------------------------------------------------
+# A real training run (real model, loss and RLDS loader), shared by the policy and eval tests.
+
+#: The config of the shared run: the micro policy model reading a hand-made sim dataset, with a
+#: sim section that renders the model's image size (so eval.py can roll it out).
+RUN_CONFIG = '''
+import os, sys
+sys.path.insert(0, {tests!r})
+import ml_collections
+import _policy_fixtures as pfx
+
+def get_config():
+  config = pfx.policy_config()
+  config.data.datasets = (ml_collections.ConfigDict(dict(
+      name="fisjax_sim", data_dir={data_dir!r}, weight=1.0, mapping="fisjax_sim", version="",
+      split="train", image_size=None)),)
+  config.data.batch_size = 2
+  config.data.prefetch = 0
+  config.data.build_if_missing = False
+  for k, v in dict(steps={steps}, warmup_steps=1, learning_rate=1e-3, log_every=1,
+                   checkpoint_every={steps}, tensorboard=False, ema_decay=0.0,
+                   compilation_cache_dir={cache!r}).items():
+    config.train[k] = v
+  config.sim.image_size = config.model.image_size
+  config.sim.num_points = config.model.pointcloud.num_points
+  config.eval.gifs_per_task = 1
+  return config
+'''
+
+
+def _fast_jit_train_step(step, state_shardings, mesh):
+  """``fisjax.training.train_step.jit_train_step`` at XLA's CPU optimisation level 0: the micro
+  model's real train step compiles in about a minute instead of several (same ops, same
+  numerics up to float32 rounding)."""
+  from fisjax.training import sharding  # noqa: PLC0415
+  return jax.jit(step, in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
+                 out_shardings=(state_shardings, sharding.replicated(mesh)), donate_argnums=(0,),
+                 compiler_options={"xla_backend_optimization_level": 0})
+
+
+def real_run(root: str, steps: int = 2) -> dict:
+  """``steps`` steps of ``fisjax.training.train`` with the real FiS loss on a hand-made RLDS
+  sim dataset (tests/_data_fixtures.py) at the micro model's sizes, in ``root``.
+
+  Returns ``{"workdir", "config_file", "config", "params"}`` (``params`` the trainer's final
+  in-memory params, on the host).
+  """
+  import _data_fixtures as dfx  # noqa: PLC0415
+  import training_toy  # noqa: PLC0415
+  from fisjax.data import rlds_writer  # noqa: PLC0415
+  from fisjax.training import train_step, trainer  # noqa: PLC0415
+
+  c = policy_config().model
+  image, points = c.image_size, c.pointcloud.num_points
+  data_dir = os.path.join(root, "data")
+  rlds_writer.write_rlds_dataset(
+      data_dir, DATASET, (dfx.sim_episode(i, image, points) for i in range(8)),
+      rlds_writer.sim_features(image_size=image, num_points=points))
+  config_file = os.path.join(root, "config.py")
+  with open(config_file, "w") as f:
+    f.write(RUN_CONFIG.format(tests=os.path.dirname(os.path.abspath(__file__)),
+                              data_dir=data_dir, steps=steps, cache=training_toy.XLA_CACHE))
+  config = fisjax.load_config(config_file)
+  workdir = os.path.join(root, "workdir")
+  with mock.patch.object(train_step, "jit_train_step", _fast_jit_train_step):
+    out = trainer.train(config, workdir, progress=False)
+  return {"workdir": workdir, "config_file": config_file, "config": config,
+          "params": jax.device_get(out["state"]["params"])}

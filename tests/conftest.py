@@ -56,3 +56,14 @@ class _TorchvisionSchemas(importlib.abc.MetaPathFinder):
 _SCHEMAS = None
 if "torchvision" not in sys.modules:
   sys.meta_path.insert(0, _TorchvisionSchemas())
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory):
+  """A real 2-step training run of the micro policy model (tests/_policy_fixtures.py), made once
+  per session for the policy and eval tests: ``{"workdir", "config_file", "config", "params"}``."""
+  import _policy_fixtures  # noqa: PLC0415  (imports JAX: only when a test asks for the run)
+  return _policy_fixtures.real_run(str(tmp_path_factory.mktemp("trained_run")))
