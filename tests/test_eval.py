@@ -1,0 +1,162 @@
+"""Evaluation: success counting against the sim's predicate, the summary's statistics, and
+eval.py end to end on a real training run."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import _policy_fixtures as pfx
+from fisjax.eval import report, rollout
+
+
+@flax.struct.dataclass
+class _State:
+  obs: dict
+  reward: jax.Array
+  done: jax.Array
+  metrics: dict
+  info: dict
+
+
+class _ScriptedEnv:
+  """An env whose success predicate is a hand-made table: episode ``b`` of reset number ``r``
+  satisfies it after decision ``t`` iff ``table[r][b, t]``. It freezes done episodes as
+  ``fisjax.sim.Env`` does (docs/design.md), so the predicate may turn false again after a
+  success without the episode noticing."""
+
+  class task:  # noqa: N801  (the attribute the rollout reads)
+    name = "scripted"
+    instructions = ("do it",)
+
+  cameras = ()
+  camera_names = ()
+
+  def __init__(self, tables, horizon):
+    self.tables, self.horizon, self.resets = tables, horizon, 0
+
+  def reset(self, keys):
+    b = keys.shape[0]
+    self.table = jnp.asarray(self.tables[self.resets])
+    self.resets += 1
+    zero = jnp.zeros((b,), jnp.float32)
+    return _State(obs={"state": jnp.zeros((b, 7))}, reward=zero, done=zero,
+                  metrics={"success": zero},
+                  info={"step": jnp.zeros((b,), jnp.int32),
+                        "instruction": jnp.zeros((b,), jnp.int32)})
+
+  def step(self, state, action):
+    assert action.shape == (state.done.shape[0], 7)
+    step = state.info["step"] + 1
+    success = self.table[jnp.arange(step.shape[0]), step - 1]
+    done = success | (step >= self.horizon)
+    new = _State(obs=state.obs, reward=success.astype(jnp.float32),
+                 done=done.astype(jnp.float32), metrics={"success": success.astype(jnp.float32)},
+                 info=dict(state.info, step=step))
+    frozen = state.done > 0
+    return jax.tree.map(
+        lambda old, cur: jnp.where(frozen.reshape((-1,) + (1,) * (cur.ndim - 1)), old, cur),
+        state, new)
+
+
+def test_success_counting_on_hand_made_trajectories():
+  horizon, episodes, seeds = 6, 5, 3
+  rng = np.random.default_rng(0)
+  tables = [rng.random((episodes, horizon)) < 0.15 for _ in range(seeds)]
+  tables[0][0] = False  # never succeeds: done at the horizon, a failure
+  tables[0][1] = [0, 0, 1, 0, 0, 0]  # succeeds at decision 3, then the predicate turns false
+  tables[0][2] = [0, 0, 0, 0, 0, 1]  # succeeds at the very last decision
+  env = _ScriptedEnv(tables, horizon)
+  controller = rollout.ScriptedController(lambda env, state: jnp.zeros((episodes, 7)))
+  result = rollout.rollout_task(env, controller, episodes=episodes, seeds=seeds,
+                                reset=env.reset, step=env.step)
+  # The reference: an episode succeeded iff the predicate held at some decision < horizon;
+  # it lasted until the first such decision, else the horizon.
+  hit = np.stack([t.any(axis=1) for t in tables])
+  first = np.stack([np.where(t.any(axis=1), t.argmax(axis=1) + 1, horizon) for t in tables])
+  np.testing.assert_array_equal(result.success, hit)
+  np.testing.assert_array_equal(result.length, first)
+  assert result.success[0, :3].tolist() == [False, True, True]
+
+  # The summary's statistics, by hand, for this task and a second, all-failing one.
+  none = rollout.TaskResult(task="other", success=np.zeros((seeds, episodes), bool),
+                            length=np.full((seeds, episodes), horizon))
+  summary = report.summarize([result, none], batch=episodes)
+  per_seed = hit.mean(axis=1)
+  task = summary["tasks"]["scripted"]
+  assert task["successes"] == int(hit.sum()) and task["episodes"] == seeds * episodes
+  np.testing.assert_allclose(task["success_rate"], hit.mean())
+  np.testing.assert_allclose(task["std_over_seeds"], per_seed.std())
+  np.testing.assert_allclose(summary["per_seed_mean"], per_seed / 2)
+  np.testing.assert_allclose(summary["mean_success"], hit.mean() / 2)
+  np.testing.assert_allclose(summary["std_over_seeds"], (per_seed / 2).std())
+  assert report.final_line(summary).startswith("mean success: ")
+
+
+@pytest.mark.slow
+def test_success_counting_matches_the_sim_predicate():
+  """close_box with hand-made action sequences: the expert's (succeeds), "hold still" (fails)
+  and the expert's first decisions then hold (fails). The rollout's count equals the task's
+  own ``success(data)`` predicate evaluated on states we step ourselves."""
+  import sim_cache  # noqa: PLC0415
+
+  env = sim_cache.env("close_box")
+  reset, step, expert = sim_cache.batched("close_box")
+  episodes = 4
+
+  def hand_made(env, state):
+    good, _ = expert(state)
+    hold = rollout.hold_action(episodes)
+    t = state.info["step"][:, None]
+    return jnp.where(jnp.array([[1], [1], [0], [0]]) | (t < 2), good, hold)
+
+  controller = rollout.ScriptedController(hand_made)
+  result = rollout.rollout_task(env, controller, episodes=episodes, seeds=1, seed=3,
+                                reset=reset, step=step)
+  # The reference: the same resets and actions, the task's predicate on every new state.
+  key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(3), 0), 0)
+  state = reset(jax.random.split(jax.random.split(key)[0], episodes))
+  succeeded = np.zeros(episodes, bool)
+  for _ in range(env.horizon):
+    alive = np.asarray(state.done) == 0
+    state = step(state, hand_made(env, state))
+    predicate = np.asarray(jax.vmap(env.task.success)(state.data))
+    succeeded |= alive & predicate
+  np.testing.assert_array_equal(result.success[0], succeeded)
+  assert succeeded.tolist() == [True, True, False, False]
+
+
+# ------------------------------------------------------------------------------------------------
+# eval.py end to end.
+
+
+@pytest.mark.slow
+def test_eval_py_end_to_end(trained_run, tmp_path):
+  out = tmp_path / "eval"
+  proc = subprocess.run(
+      [sys.executable, os.path.join(pfx.root(), "eval.py"), "--config",
+       trained_run["config_file"], "--workdir", trained_run["workdir"], "--episodes", "2",
+       "--seeds", "2", "--tasks", "close_box", "--out", str(out), "--progress=false"],
+      cwd=pfx.root(), capture_output=True, text=True, timeout=600,
+      env={**os.environ, "PYTHONPATH": pfx.root()})
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+  lines = proc.stdout.strip().splitlines()
+  assert any(line.startswith("|") and "close box" in line.lower() for line in lines), lines
+  results = json.loads((out / "results.json").read_text())
+  task = results["tasks"]["close_box"]
+  assert task["episodes"] == 4 and len(task["per_seed"]) == 2
+  assert lines[-1] == (f"mean success: {results['mean_success']:.3f} +- "
+                       f"{results['std_over_seeds']:.3f}"), lines[-1]
+  assert results["step"] == 2 and results["speed"]["control_hz"] > 0
+  for name in ("results.md", "success.png"):
+    assert (out / name).stat().st_size > 0
+  gifs = list((out / "gifs").glob("*.gif"))
+  assert len(gifs) == 1, gifs  # config.eval.gifs_per_task = 1
