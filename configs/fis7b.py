@@ -10,16 +10,17 @@ import os
 import ml_collections
 
 
-def _tiny():
+def _tiny(arg):
   path = os.path.join(os.path.dirname(__file__), "tiny.py")
   spec = importlib.util.spec_from_file_location("fisjax_config_tiny", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
-  return module.get_config()
+  return module.get_config(arg)
 
 
-def get_config():
-  config = _tiny()
+def get_config(arg: str | None = None):
+  """The 7B config; ``arg`` as in ``configs/tiny.py`` (``configs/fis7b.py:variant1``)."""
+  config = _tiny(arg)
   model = config.model
   model.image_size = 224
   model.dtype = "bfloat16"

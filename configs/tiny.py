@@ -2,6 +2,7 @@
 
     python train.py --config configs/tiny.py --workdir runs/tiny
     python eval.py  --config configs/tiny.py --workdir runs/tiny
+    python train.py --config configs/tiny.py:variant1 --workdir runs/tiny_v1   # input variant 1
 
 Every field is documented where it is defined; `configs/fis7b.py` starts from this file and
 changes only sizes. Units: metres, radians, pixels; images are uint8 RGB.
@@ -9,8 +10,25 @@ changes only sizes. Units: metres, radians, pixels; images are uint8 RGB.
 
 import ml_collections
 
+#: Which observations each system reads: ``(system1_inputs, system2_inputs)``. ``paper`` is
+#: FiS-VLA; ``variant1``-``variant3`` are the paper's input variants (appendix, "input variants
+#: of FiS-VLA"): 1 moves the point cloud to System 2; 2 also moves the state there; 3 gives the
+#: point cloud to both systems. Chosen by the config string: ``configs/tiny.py:variant1``.
+INPUT_VARIANTS = {
+    "paper": (("image", "point_cloud", "state"), ("image", "language")),
+    "variant1": (("image", "state"), ("image", "language", "point_cloud")),
+    "variant2": (("image",), ("image", "language", "point_cloud", "state")),
+    "variant3": (("image", "point_cloud", "state"), ("image", "language", "point_cloud")),
+}
 
-def get_config():
+
+def get_config(arg: str | None = None):
+  """The config; ``arg`` (the part after ``:`` in ``--config configs/tiny.py:<arg>``) names an
+  entry of :data:`INPUT_VARIANTS` (default ``paper``)."""
+  inputs = INPUT_VARIANTS.get(arg or "paper")
+  if inputs is None:
+    raise ValueError(f"configs/tiny.py:{arg}: unknown input variant; expected one of "
+                     f"{sorted(INPUT_VARIANTS)}")
   config = ml_collections.ConfigDict()
   config.seed = 0
 
@@ -24,9 +42,10 @@ def get_config():
   model.action_chunk = 1  # H: actions predicted per System 1 call
   model.s1_blocks = 2  # k: System 1 = the last k LLM blocks (shared with System 2)
   model.slow_fast_ratio = 4  # n: System 2 runs once per n System 1 steps
-  # Which observation each system sees (the paper's default; its variants 1-3 change these).
-  model.system1_inputs = ("image", "point_cloud", "state")
-  model.system2_inputs = ("image", "language")
+  # Which observation each system sees: the paper's default, or its input variants 1-3
+  # through the config string (INPUT_VARIANTS above). Subsets of ("image", "point_cloud",
+  # "state") for System 1; System 2 always has "language".
+  model.system1_inputs, model.system2_inputs = inputs
   # "fis" (the paper), "autoregressive" (OpenVLA-like: actions decoded from System 2 tokens), or
   # "separate_head" (CogACT-like: a diffusion head on System 2's final hidden state).
   model.variant = "fis"

@@ -61,13 +61,18 @@ def load_config(path: str | os.PathLike,
 
   Args:
     path: a config file such as ``configs/tiny.py``. A bare name such as ``"tiny"`` is looked up
-      in the ``configs/`` folder beside the package.
+      in the ``configs/`` folder beside the package. ``"<file>:<arg>"`` calls
+      ``get_config(arg)``, as ``--config configs/tiny.py:variant1`` does in ``train.py``.
     overrides: see :func:`apply_overrides`.
 
   Returns:
     The config, unlocked for further edits.
   """
   path = os.fspath(path)
+  args = ()
+  head, sep, tail = path.rpartition(":")
+  if sep and head and os.sep not in tail and not os.path.exists(path):
+    path, args = head, (tail,)
   if not os.path.exists(path) and os.sep not in path and not path.endswith(".py"):
     candidate = os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs", path + ".py")
     if os.path.exists(candidate):
@@ -80,7 +85,7 @@ def load_config(path: str | os.PathLike,
   spec.loader.exec_module(module)
   if not hasattr(module, "get_config"):
     raise AttributeError(f"config file {path!r} defines no get_config()")
-  config = module.get_config()
+  config = module.get_config(*args)
   if not isinstance(config, ml_collections.ConfigDict):
     raise TypeError(f"get_config() in {path!r} returned {type(config).__name__}, "
                     "expected ml_collections.ConfigDict")
