@@ -1,0 +1,137 @@
+"""Control frequency of one robot: the synchronous runner at 1:1 against the asynchronous one at 1:n.
+
+    python benchmarks/control_frequency.py --config configs/tiny.py
+    python benchmarks/control_frequency.py --config configs/tiny.py --steps 64 --ratio 4
+
+What is timed: ``Runner.act(obs)`` back to back on one fixed observation (the
+``fisjax.inference.runner`` API a real robot calls once per control step: validation, System 1
+every step, System 2 on its schedule), after a warm-up that compiles every piece. Rows, in one
+process and one run so that they compare as ratios on a noisy shared machine:
+
+- ``sync 1:1``: System 2 and System 1 every step, in turn (a plain VLA with a diffusion head).
+- ``sync 1:n``: the paper's schedule: System 2 every ``n`` steps, in the control thread.
+- ``async 1:n``: System 2 in a background thread (second device if there is one), System 1
+  never waits for it unless its latent would be older than ``max_staleness`` steps.
+
+Control Hz = ``act`` calls per second; actions/s = actions System 1 produced per second
+(``action_chunk`` per call). Random params of the config's shapes (speed does not depend on the
+values) and synthetic normalisation statistics.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+
+import datetime  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from absl import app, flags, logging  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
+_STEPS = flags.DEFINE_integer("steps", 48, "Timed control steps per row (a multiple of ratio).")
+_WARMUP = flags.DEFINE_integer("warmup", 8, "Untimed control steps per row (after compiling).")
+_RATIO = flags.DEFINE_integer("ratio", None, "n of the 1:n rows; default model.slow_fast_ratio.")
+_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions per row; the median is shown.")
+
+
+def synthetic_stats(model) -> dict:
+  """BOUNDS_Q99 statistics of plausible ranges (m, rad per step; gripper unnormalised)."""
+  mask = [True] * (model.action_dim - 1) + [False]
+  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}  # noqa: E731
+  return {"action": stat([-0.05] * 3 + [-0.2] * 3 + [0.0], [0.05] * 3 + [0.2] * 3 + [1.0]),
+          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0], [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
+
+
+def robot_obs(model, seed: int = 0) -> dict:
+  rng = np.random.default_rng(seed)
+  s = model.image_size
+  return {"images": {c: rng.integers(0, 256, (s, s, 3), np.uint8) for c in model.cameras},
+          "point_cloud": rng.uniform(-0.5, 0.5, (model.pointcloud.num_points, 3)).astype(
+              np.float32),
+          "state": rng.uniform(0.0, 0.5, (model.state_dim,)).astype(np.float32)}
+
+
+def time_runner(runner, obs, steps: int, warmup: int, repeats: int) -> dict:
+  runner.reset("close the box")
+  t0 = time.perf_counter()
+  for _ in range(warmup):
+    runner.act(obs)
+  warm_s = time.perf_counter() - t0
+  rates, s1_calls, waited, ages = [], 0, 0, []
+  for _ in range(repeats):
+    runner.reset("close the box")  # the schedule starts over; compiled functions are kept
+    for _ in range(warmup):  # async: let the background thread reach its steady state
+      runner.act(obs)
+    start = len(runner.log)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+      runner.act(obs)
+    rates.append(steps / (time.perf_counter() - t0))
+    log = runner.log[start:]
+    s1_calls += sum(e["system1"] for e in log)
+    waited += sum(e["waited"] for e in log)
+    ages += [e["step"] - e["latent_step"] for e in log if e["latent_step"] is not None]
+  hz = float(np.median(rates))
+  chunk = runner.loop.horizon
+  return {"control_hz": round(hz, 2),
+          "actions_per_s": round(hz * chunk * s1_calls / (steps * repeats), 2),
+          "system1_per_step": round(s1_calls / (steps * repeats), 3),
+          "waited_steps": waited, "max_latent_age": int(max(ages)) if ages else None,
+          "rates": [round(r, 2) for r in rates], "warmup_s": round(warm_s, 2)}
+
+
+def main(argv):
+  del argv
+  logging.set_verbosity(logging.WARNING)
+  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.inference.runner import Runner  # noqa: PLC0415
+
+  config = _CONFIG.value
+  m = config.model
+  n = int(_RATIO.value or m.slow_fast_ratio)
+  params = fisjax.init_params(config, jax.random.PRNGKey(0))
+  policy_fn = policy_lib.make_policy_fn(config, synthetic_stats(m))
+  obs = robot_obs(m)
+  rows = {}
+  for name, options in ((f"sync 1:1", dict(slow_fast_ratio=1)),
+                        (f"sync 1:{n}", dict(slow_fast_ratio=n)),
+                        (f"async 1:{n}", dict(slow_fast_ratio=n, asynchronous=True))):
+    with Runner(policy_fn, params, **options) as runner:
+      rows[name] = time_runner(runner, obs, _STEPS.value, _WARMUP.value, _REPEATS.value)
+      if runner.asynchronous:
+        rows[name]["max_staleness"] = runner.max_staleness
+    print(name, rows[name], flush=True)
+  base = rows["sync 1:1"]["control_hz"]
+  for r in rows.values():
+    r["speedup_vs_sync_1_1"] = round(r["control_hz"] / base, 2)
+  result = {
+      "date": datetime.date.today().isoformat(),
+      "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
+                 f"{os.cpu_count()} CPUs",
+      "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+      "jax": jax.__version__,
+      "command": " ".join(sys.argv),
+      "action_chunk": int(m.action_chunk),
+      "params": fisjax.count_params(params),
+      "rows": rows,
+  }
+  print(json.dumps(result, indent=1))
+  print("| runner | control Hz | actions/s | x sync 1:1 | max latent age | waits |")
+  print("|---|---|---|---|---|---|")
+  for name, r in rows.items():
+    print(f"| {name} | {r['control_hz']} | {r['actions_per_s']} | {r['speedup_vs_sync_1_1']} | "
+          f"{r['max_latent_age']} | {r['waited_steps']} |")
+
+
+if __name__ == "__main__":
+  app.run(main)
