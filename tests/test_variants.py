@@ -11,6 +11,8 @@ with ``policy_fn`` from an observation that holds only the keys the config reads
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,3 +120,22 @@ def test_variant_trains_a_step_and_acts(case):
   assert np.all(np.isfinite(np.asarray(actions)))
   assert set(np.unique(np.asarray(actions)[..., -1])) <= {0.0, 1.0}
   assert ControlLoop(pf).n == c.slow_fast_ratio  # the runner's System 2 period
+
+
+def test_input_variants_are_the_papers():
+  """Appendix, "input variants of FiS-VLA": (System 1 inputs, System 2 inputs)."""
+  expected = {
+      "": ({"image", "point_cloud", "state"}, {"language", "image"}),
+      ":variant1": ({"image", "state"}, {"language", "image", "point_cloud"}),
+      ":variant2": ({"image"}, {"language", "image", "point_cloud", "state"}),
+      ":variant3": ({"image", "point_cloud", "state"}, {"language", "image", "point_cloud"}),
+  }
+  for suffix, (s1, s2) in expected.items():
+    for name in ("tiny", "fis7b"):
+      c = fisjax.load_config(name + suffix).model
+      assert (set(c.system1_inputs), set(c.system2_inputs)) == (s1, s2), name + suffix
+  path = os.path.join(pfx.root(), "configs", "tiny.py")
+  assert fisjax.load_config(path + ":variant1").model.system1_inputs == ("image", "state")
+  with pytest.raises(ValueError, match=r"unknown input variant; expected one of \['paper', "
+                                       r"'variant1', 'variant2', 'variant3'\]"):
+    fisjax.load_config("tiny:variant4")
