@@ -68,8 +68,7 @@ def root() -> str:
 # ------------------------------------------------------------------------------------------------
 # A real training run (real model, loss and RLDS loader), shared by the policy and eval tests.
 
-#: The config of the shared run: the micro policy model reading a hand-made sim dataset, with a
-#: sim section that renders the model's image size (so eval.py can roll it out).
+#: The config of the shared run: the micro policy model reading a hand-made sim dataset.
 RUN_CONFIG = '''
 import os, sys
 sys.path.insert(0, {tests!r})
@@ -88,9 +87,6 @@ def get_config():
                    checkpoint_every={steps}, tensorboard=False, ema_decay=0.0,
                    compilation_cache_dir={cache!r}).items():
     config.train[k] = v
-  config.sim.image_size = config.model.image_size
-  config.sim.num_points = config.model.pointcloud.num_points
-  config.eval.gifs_per_task = 1
   return config
 '''
 

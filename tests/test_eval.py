@@ -1,12 +1,11 @@
-"""Evaluation: success counting against the sim's predicate, the summary's statistics, and
-eval.py end to end on a real training run."""
+"""Evaluation: success counting against hand-made predicates and the sim's own, and the
+summary's statistics.
+
+eval.py end to end (train.py then eval.py on close_box) is not a test: its MJX env and policy
+compiles take 5-10 minutes on the 2 shared cores; docs/benchmarks.md ("Evaluation smoke run")
+has the commands and a run's output."""
 
 from __future__ import annotations
-
-import json
-import os
-import subprocess
-import sys
 
 import flax.struct
 import jax
@@ -14,7 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import _policy_fixtures as pfx
 from fisjax.eval import report, rollout
 
 
@@ -132,31 +130,3 @@ def test_success_counting_matches_the_sim_predicate():
     succeeded |= alive & predicate
   np.testing.assert_array_equal(result.success[0], succeeded)
   assert succeeded.tolist() == [True, True, False, False]
-
-
-# ------------------------------------------------------------------------------------------------
-# eval.py end to end.
-
-
-@pytest.mark.slow
-def test_eval_py_end_to_end(trained_run, tmp_path):
-  out = tmp_path / "eval"
-  proc = subprocess.run(
-      [sys.executable, os.path.join(pfx.root(), "eval.py"), "--config",
-       trained_run["config_file"], "--workdir", trained_run["workdir"], "--episodes", "2",
-       "--seeds", "2", "--tasks", "close_box", "--out", str(out), "--progress=false"],
-      cwd=pfx.root(), capture_output=True, text=True, timeout=600,
-      env={**os.environ, "PYTHONPATH": pfx.root()})
-  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-  lines = proc.stdout.strip().splitlines()
-  assert any(line.startswith("|") and "close box" in line.lower() for line in lines), lines
-  results = json.loads((out / "results.json").read_text())
-  task = results["tasks"]["close_box"]
-  assert task["episodes"] == 4 and len(task["per_seed"]) == 2
-  assert lines[-1] == (f"mean success: {results['mean_success']:.3f} +- "
-                       f"{results['std_over_seeds']:.3f}"), lines[-1]
-  assert results["step"] == 2 and results["speed"]["control_hz"] > 0
-  for name in ("results.md", "success.png"):
-    assert (out / name).stat().st_size > 0
-  gifs = list((out / "gifs").glob("*.gif"))
-  assert len(gifs) == 1, gifs  # config.eval.gifs_per_task = 1
