@@ -66,11 +66,14 @@ def root() -> str:
 
 
 # ------------------------------------------------------------------------------------------------
-# A real training run (real model, loss and RLDS loader), shared by the policy and eval tests.
+# A real training run (real model, loss and RLDS loader), made once per test session.
 
-#: The config of the shared run: the micro policy model reading a hand-made sim dataset.
+#: Episodes of the shared run's hand-made sim dataset (tests/_data_fixtures.py sim_episode).
+RUN_EPISODES = 8
+
+#: The config of the shared run: the micro policy model reading that dataset.
 RUN_CONFIG = '''
-import os, sys
+import sys
 sys.path.insert(0, {tests!r})
 import ml_collections
 import _policy_fixtures as pfx
@@ -117,7 +120,7 @@ def real_run(root: str, steps: int = 2) -> dict:
   image, points = c.image_size, c.pointcloud.num_points
   data_dir = os.path.join(root, "data")
   rlds_writer.write_rlds_dataset(
-      data_dir, DATASET, (dfx.sim_episode(i, image, points) for i in range(8)),
+      data_dir, DATASET, (dfx.sim_episode(i, image, points) for i in range(RUN_EPISODES)),
       rlds_writer.sim_features(image_size=image, num_points=points))
   config_file = os.path.join(root, "config.py")
   with open(config_file, "w") as f:

@@ -64,6 +64,7 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def trained_run(tmp_path_factory):
   """A real 2-step training run of the micro policy model (tests/_policy_fixtures.py), made once
-  per session for the policy and eval tests: ``{"workdir", "config_file", "config", "params"}``."""
+  per session for the tests that need a trained workdir: ``{"workdir", "config_file", "config",
+  "params"}``."""
   import _policy_fixtures  # noqa: PLC0415  (imports JAX: only when a test asks for the run)
   return _policy_fixtures.real_run(str(tmp_path_factory.mktemp("trained_run")))

@@ -126,7 +126,9 @@ def test_load_policy_gives_the_in_memory_actions(trained_run):
   for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(trained_run["params"])):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   # The statistics are those of the dataset's actions and states (independent NumPy).
-  episodes = [dfx.sim_episode(i, 16, 32)["steps"] for i in range(8)]
+  c = config.model
+  episodes = [dfx.sim_episode(i, c.image_size, c.pointcloud.num_points)["steps"]
+              for i in range(pfx.RUN_EPISODES)]  # the run's dataset (pfx.real_run)
   mask = np.arange(7) < 6
   for part, values in (("action", [e["action"] for e in episodes]),
                        ("state", [e["observation"]["state"] for e in episodes])):
@@ -136,7 +138,6 @@ def test_load_policy_gives_the_in_memory_actions(trained_run):
     np.testing.assert_allclose(np.asarray(stats[pfx.DATASET][part]["q99"])[mask],
                                np.quantile(values, 0.99, axis=0)[mask], rtol=1e-4, atol=1e-5)
   # Same actions: the in-memory params and config with the data's statistics vs the restore.
-  c = config.model
   mine_fn = policy_lib.make_policy_fn(trained_run["config"], stats)
   obs = pfx.robot_obs(c, 2, seed=5, policy=mine_fn)
   key = jax.random.PRNGKey(7)
