@@ -7,10 +7,18 @@ that compile in a few seconds on two shared cores.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import fisjax
+
+#: ``jax.jit`` for tests: XLA's CPU backend at optimisation level 0. Measured on the 2 shared
+#: cores: the gradient of the micro model's loss compiles in 5.6 s instead of ~40 s and runs in
+#: 0.40 s instead of 0.37 s. Numerics are those of the same ops (float32 throughout).
+fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 
 def micro_config(**overrides):
@@ -80,3 +88,26 @@ def random_batch(model_config, batch: int, seed: int = 0) -> dict:
       "actions": rng.uniform(-1, 1, (batch, c.action_chunk, c.action_dim)).astype(np.float32),
       "action_mask": action_mask,
   }
+
+
+def random_params(config, seed: int = 0) -> dict:
+  """Random params of ``config``'s tree filled on the host (no init compile; tests only).
+
+  ``jax.eval_shape(fisjax.init_params)`` gives the tree; NumPy fills it: norm scales and layer
+  scales near 1, everything else N(0, 0.02) (biases included, so none are trivially zero) --
+  except the action head's last layer, whose zero init would hide System 1's signal.
+  """
+  shapes = jax.eval_shape(lambda r: fisjax.init_params(config, r), jax.random.key(0))
+  rng = np.random.default_rng(seed)
+
+  def fill(path, s):
+    name = jax.tree_util.keystr(path)
+    if name.endswith("['scale']") or "['ls" in name:
+      value = 1.0 + rng.normal(0, 0.1, s.shape)
+    elif "action_head" in name:
+      value = rng.normal(0, 0.2, s.shape)
+    else:
+      value = rng.normal(0, 0.02, s.shape)
+    return jnp.asarray(value, s.dtype)
+
+  return jax.tree_util.tree_map_with_path(fill, shapes)

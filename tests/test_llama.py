@@ -8,6 +8,8 @@ import ml_collections
 import numpy as np
 import pytest
 
+from _model_testing import fast_jit
+
 from fisjax.models import init_rng, layers, llama
 
 CFG = ml_collections.ConfigDict(dict(vocab_size=61, width=32, depth=3, heads=4, kv_heads=2,
@@ -69,7 +71,7 @@ def np_lm(params, tokens, valid, c):
 def model_and_params():
   model = llama.Llama(CFG)
   tokens = jnp.zeros((2, 9), jnp.int32)
-  params = model.init(init_rng.init_key(jax.random.key(0)), tokens)["params"]
+  params = fast_jit(model.init)(init_rng.init_key(jax.random.key(0)), tokens)["params"]
   # Random (not identity) norm scales, so a swapped or missing scale would show.
   rng = np.random.default_rng(0)
   params = jax.tree_util.tree_map_with_path(
@@ -81,7 +83,7 @@ def model_and_params():
 @pytest.fixture(scope="module")
 def lm_fn(model_and_params):
   model, _ = model_and_params
-  return jax.jit(lambda p, t, m: model.apply({"params": p}, t, m))
+  return fast_jit(lambda p, t, m: model.apply({"params": p}, t, m))
 
 
 def _tokens(seed, b=2, t=9):
@@ -143,7 +145,7 @@ def test_kv_cache_prefill_and_extend_equal_full_pass(model_and_params, lm_fn):
     return nn_apply(model, p, f)
 
   cache = llama.init_cache(CFG, b, t, CFG.depth, jnp.float32)
-  run = jax.jit(run, static_argnums=3)
+  run = fast_jit(run, static_argnums=3)
   logits, cache = run(params, cache, tokens[:, :5], 0)
   outs = [np.asarray(logits)]
   for i in range(5, t):
@@ -173,7 +175,7 @@ def test_block_ranges_compose(model_and_params):
 def test_bfloat16_compute_keeps_float32_params_and_softmax():
   model = llama.Llama(CFG, dtype=jnp.bfloat16)
   tokens = jnp.asarray(_tokens(5), jnp.int32)
-  params = model.init(init_rng.init_key(jax.random.key(1)), tokens)["params"]
+  params = fast_jit(model.init)(init_rng.init_key(jax.random.key(1)), tokens)["params"]
   assert all(a.dtype == jnp.float32 for a in jax.tree_util.tree_leaves(params))
   lo = model.apply({"params": params}, tokens)
   hi = llama.Llama(CFG).apply({"params": params}, tokens)

@@ -12,6 +12,8 @@ import ml_collections
 import numpy as np
 import pytest
 
+from _model_testing import fast_jit
+
 from fisjax.models import init_rng, vit
 
 MODEL = ml_collections.ConfigDict(dict(
@@ -98,9 +100,9 @@ def towers():
   out = {}
   for seed, kind in enumerate(("siglip", "dino")):
     tower = (vit.siglip_tower if kind == "siglip" else vit.dino_tower)(MODEL, jnp.float32)
-    params = jax.jit(tower.init)(init_rng.init_key(jax.random.key(seed)), images)["params"]
+    params = fast_jit(tower.init)(init_rng.init_key(jax.random.key(seed)), images)["params"]
     params = _randomise(params, seed + 10)
-    apply = jax.jit(lambda p, x, t=tower: t.apply({"params": p}, x))
+    apply = fast_jit(lambda p, x, t=tower: t.apply({"params": p}, x))
     out[kind] = (tower, params, apply)
   return images, out
 
@@ -140,7 +142,7 @@ def test_point_tokens_through_tower_blocks(towers):
   _, t = towers
   tower, params, _ = t["dino"]
   tokens = np.random.default_rng(1).normal(size=(2, 5, 16))
-  ours = np.asarray(jax.jit(lambda p, x: tower.apply({"params": p}, x,
+  ours = np.asarray(fast_jit(lambda p, x: tower.apply({"params": p}, x,
                                                      method=vit.ViT.encode_tokens))(
                                                          params, jnp.asarray(tokens,
                                                                              jnp.float32)))

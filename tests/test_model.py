@@ -1,0 +1,287 @@
+"""FiS wiring: weight sharing, parameter counts, prefix caching, causality, input validation."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fisjax
+from fisjax import losses
+from fisjax.models import fis
+from fisjax.models.fis import FiSVLA
+from fisjax.utils import param_breakdown
+from _model_testing import micro_config, random_batch, random_obs, random_params, fast_jit
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def micro():
+  config = micro_config()
+  c = config.model
+  params = random_params(config)
+  model = FiSVLA(c)
+  v = lambda p: {"params": p}
+
+  @fast_jit
+  def s2_fn(p, obs):
+    return model.apply(v(p), obs, method=FiSVLA.system2)
+
+  @fast_jit
+  def s1_fn(p, latent, mask, obs, t, x):
+    return model.apply(v(p), latent, mask, obs, t, x, method=FiSVLA.system1)
+
+  @fast_jit
+  def s1_cached_fn(p, latent, mask, obs, t, x):  # t [B, R], x [B, R, H, A]
+    prefix = model.apply(v(p), latent, mask, obs, t.shape[1] * (1 + x.shape[2]),
+                         method=FiSVLA.system1_prefix)
+    return model.apply(v(p), prefix, t, x, method=FiSVLA.system1_denoise)
+
+  obs = random_obs(c, 2, seed=1)
+  return dict(config=config, c=c, params=params, s2=s2_fn, s1=s1_fn, s1_cached=s1_cached_fn,
+              obs=obs)
+
+
+def _draws(c, b, r, seed):
+  rng = np.random.default_rng(seed)
+  t = jnp.asarray(rng.integers(0, c.diffusion.num_timesteps, (b, r)), jnp.int32)
+  x = jnp.asarray(rng.normal(size=(b, r, c.action_chunk, c.action_dim)), jnp.float32)
+  return t, x
+
+
+# --- 1. weight sharing ----------------------------------------------------------------------
+
+def test_system1_owns_no_transformer_params(micro):
+  params, c = micro["params"], micro["c"]
+  assert set(params) == {"vision", "projector", "point_tokenizer", "llm", "state_encoder",
+                         "timestep_embed", "action_embed", "action_head"}
+  blocks = set()  # every transformer block anywhere in the tree, by its path
+  for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]:
+    keys = [str(k.key) for k in path]
+    hits = [i for i, key in enumerate(keys) if key.startswith("block_")]
+    if hits:
+      blocks.add("/".join(keys[:hits[0] + 1]))
+  llm_blocks = {f"llm/block_{i}" for i in range(c.llm.depth)}
+  vit_blocks = {f"vision/{t}/block_{i}" for t in ("dino", "siglip") for i in range(2)}
+  assert blocks == llm_blocks | vit_blocks
+  # System 1's own parameters are the four small MLPs: 2 layers each.
+  for name in ("state_encoder", "timestep_embed", "action_embed", "action_head"):
+    assert sorted(params[name]) == ["fc1", "fc2"], name
+
+
+def test_system1_reads_the_last_k_blocks_of_system2(micro):
+  """Perturbing llm/block_{L-1} changes both systems; block_0 and lm_head never touch S1."""
+  c, params, obs = micro["c"], micro["params"], micro["obs"]
+  depth, k = c.llm.depth, c.s1_blocks
+  t, x = jnp.array([5, 60]), jnp.asarray(np.random.default_rng(2).normal(size=(2, 2, 7)),
+                                         jnp.float32)
+  s2 = micro["s2"](params, obs)
+  eps = micro["s1"](params, s2.latent, s2.latent_mask, obs, t, x)
+
+  def perturbed(name):
+    p = jax.tree_util.tree_map(lambda a: a, params)
+    p["llm"][name] = jax.tree_util.tree_map(lambda a: a * 1.5 + 0.01, p["llm"][name])
+    return p
+
+  for i in (depth - k, depth - 1):  # every block of System 1 is a block of System 2
+    p = perturbed(f"block_{i}")
+    s2p = micro["s2"](p, obs)
+    assert np.abs(np.asarray(s2p.logits - s2.logits)).max() > 1e-4
+    eps_p = micro["s1"](p, s2.latent, s2.latent_mask, obs, t, x)  # the same (old) latent
+    assert np.abs(np.asarray(eps_p - eps)).max() > 1e-5, i
+  # Blocks below L-k and the LM head are System 2 only: with the latent fixed, S1 is unchanged.
+  for name in ("block_0", "lm_head"):
+    p = perturbed(name)
+    eps_p = micro["s1"](p, s2.latent, s2.latent_mask, obs, t, x)
+    np.testing.assert_array_equal(np.asarray(eps_p), np.asarray(eps))
+
+
+def test_gradients_of_both_losses_reach_the_shared_blocks(micro):
+  c, params = micro["c"], micro["params"]
+  batch = random_batch(c, 2, seed=3)
+  rng = jax.random.key(1)
+
+  @fast_jit
+  def grads(p):  # d l_fast / dp and d l_slow / dp in one compile
+    terms = lambda q: (lambda m: jnp.stack([m["l_fast"], m["l_slow"]]))(
+        losses.fis_loss(q, c, batch, rng)[1])
+    return jax.jacrev(terms)(p)
+
+  g = grads(params)
+  g_fast = jax.tree_util.tree_map(lambda a: a[0], g)
+  g_slow = jax.tree_util.tree_map(lambda a: a[1], g)
+  norm = lambda g: float(sum(jnp.sum(jnp.square(a)) for a in jax.tree_util.tree_leaves(g)))
+  for i in range(c.llm.depth - c.s1_blocks, c.llm.depth):
+    assert norm(g_fast["llm"][f"block_{i}"]) > 0 and norm(g_slow["llm"][f"block_{i}"]) > 0
+  # And each loss reaches only what it uses.
+  assert norm(g_fast["llm"]["lm_head"]) == 0 and norm(g_slow["action_head"]) == 0
+  assert norm(g_slow["state_encoder"]) == 0 and norm(g_fast["state_encoder"]) > 0
+
+
+def test_param_count_does_not_depend_on_s1_blocks():
+  counts = []
+  for k in (1, 2, 4):
+    config = fisjax.load_config("tiny", {"model.s1_blocks": k, "model.llm.depth": 5})
+    shapes = jax.eval_shape(lambda r, cf=config: fisjax.init_params(cf, r), jax.random.key(0))
+    counts.append(fisjax.count_params(shapes))
+  assert counts[0] == counts[1] == counts[2], counts
+
+
+# --- 2. the paper's sizes ---------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_fis7b_parameter_count(capsys):
+  config = fisjax.load_config(os.path.join(ROOT, "configs", "fis7b.py"))
+  shapes = jax.eval_shape(lambda r: fisjax.init_params(config, r), jax.random.key(0))
+  total = fisjax.count_params(shapes)
+  with capsys.disabled():
+    print(f"\nfis7b parameters: {total:,}")
+    for name, n in sorted(param_breakdown(shapes, 2).items()):
+      print(f"  {name:32s} {n:>15,}")
+  assert 7.3e9 <= total <= 7.8e9, total
+  assert fisjax.count_params(shapes["llm"]) == 6_738_415_616  # LLaMA-2-7B exactly
+
+
+# --- 3. prefix caching and causality ---------------------------------------------------------
+
+def test_prefix_cached_denoising_equals_one_pass(micro):
+  c, params, obs = micro["c"], micro["params"], micro["obs"]
+  s2 = micro["s2"](params, obs)
+  r = 3
+  t, x = _draws(c, 2, r, seed=4)
+  cached = np.asarray(micro["s1_cached"](params, s2.latent, s2.latent_mask, obs, t, x))
+  for i in range(r):  # every repeat equals its own one-pass System 1 run
+    ref = np.asarray(micro["s1"](params, s2.latent, s2.latent_mask, obs, t[:, i], x[:, i]))
+    rel = np.abs(cached[:, i] - ref).max() / np.abs(ref).max()
+    assert rel <= 1e-5, (i, rel)
+
+
+def test_system1_is_causal_over_action_tokens(micro):
+  c, params, obs = micro["c"], micro["params"], micro["obs"]
+  s2 = micro["s2"](params, obs)
+  t, x = _draws(c, 2, 1, seed=5)
+  t, x = t[:, 0], x[:, 0]
+  x2 = x.at[:, -1].add(1.0)  # change the last action token only
+  a = np.asarray(micro["s1"](params, s2.latent, s2.latent_mask, obs, t, x))
+  b = np.asarray(micro["s1"](params, s2.latent, s2.latent_mask, obs, t, x2))
+  np.testing.assert_array_equal(a[:, :-1], b[:, :-1])
+  assert np.abs(a[:, -1] - b[:, -1]).max() > 1e-6
+
+
+def test_system1_never_sees_the_answer(micro):
+  """Target tokens (and how many there are) change neither the valid latent nor System 1."""
+  c, params = micro["c"], micro["params"]
+  n = 7
+  short = random_obs(c, 2, seed=6, lengths=[n, n], targets=[1, 1])  # prompt = n - 1 tokens
+  long = dict(short)
+  tokens, tm, tg = (np.array(short[k]) for k in ("tokens", "token_mask", "target_mask"))
+  tokens[:, n - 1:n + 3] = [[300, 301, 302, 2], [400, 401, 402, 2]]  # different answers
+  tm[:, :n + 3] = True
+  tg[:, n - 1:n + 3] = True
+  long.update(tokens=jnp.asarray(tokens), token_mask=jnp.asarray(tm),
+              target_mask=jnp.asarray(tg))
+  a, b = micro["s2"](params, short), micro["s2"](params, long)
+  np.testing.assert_array_equal(np.asarray(a.latent_mask), np.asarray(b.latent_mask))
+  t, x = _draws(c, 2, 1, seed=7)
+  ea = micro["s1"](params, a.latent, a.latent_mask, short, t[:, 0], x[:, 0])
+  eb = micro["s1"](params, b.latent, b.latent_mask, long, t[:, 0], x[:, 0])
+  np.testing.assert_allclose(np.asarray(ea), np.asarray(eb), rtol=1e-6, atol=1e-6)
+
+
+# --- 6. input validation ----------------------------------------------------------------------
+
+def _bad(obs, **changes):
+  out = {k: np.asarray(v) for k, v in obs.items()}
+  for k, v in changes.items():
+    if v is None:
+      out.pop(k)
+    else:
+      out[k] = v
+  return out
+
+
+def test_validate_obs_accepts_the_contract(micro):
+  c, obs = micro["c"], micro["obs"]
+  fis.validate_obs(obs, c, "s2", require_targets=True)
+  fis.validate_obs({k: obs[k] for k in ("images", "point_cloud", "state")}, c, "s1")
+
+
+@pytest.mark.parametrize("system,change,pattern", [
+    ("s1", dict(images=np.zeros((2, 1, 32, 32, 3), np.uint8)),
+     r"obs\['images'\]: expected shape \[B, 1, 16, 16, 3\] uint8.*got \[2, 1, 32, 32, 3\] uint8"),
+    ("s2", dict(images=np.zeros((2, 1, 16, 16, 3), np.float32)),
+     r"obs\['images'\]: expected shape \[B, 1, 16, 16, 3\] uint8.*got \[2, 1, 16, 16, 3\] float32"),
+    ("s1", dict(state=None),
+     r"obs\['state'\]: missing; expected shape \[B, 7\] float32, got keys"),
+    ("s2", dict(token_mask=None), r"obs\['token_mask'\]: missing; expected shape \[B, 12\] bool"),
+    ("s1", dict(point_cloud=np.zeros((2, 32, 4), np.float32)),
+     r"obs\['point_cloud'\]: expected shape \[B, 32, 3\] float32.*got \[2, 32, 4\] float32"),
+    ("s1", dict(point_cloud=np.full((2, 32, 3), np.nan, np.float32)),
+     r"obs\['point_cloud'\]: expected finite values of shape \[B, 32, 3\].*got shape \[2, 32, 3\]"
+     r" with 64 non-finite"),
+    ("s2", dict(tokens=np.zeros((2, 13), np.int32), token_mask=np.ones((2, 13), bool)),
+     r"obs\['tokens'\]: expected shape \[B, L\] int32 with L <= text.max_len=12, got \[2, 13\]"),
+    ("s2", dict(tokens=np.zeros((2, 12), np.int64)),
+     r"obs\['tokens'\]: expected shape \[B, L\] int32.*got \[2, 12\] int64"),
+    ("s1", dict(state=np.zeros((3, 7), np.float32)),
+     r"obs\['state'\]: expected shape \[B, 7\] float32 \(batch 2, .*got \[3, 7\] float32"),
+])
+def test_validate_obs_names_the_input_and_both_shapes(micro, system, change, pattern):
+  with pytest.raises(ValueError, match=pattern):
+    fis.validate_obs(_bad(micro["obs"], **change), micro["c"], system)
+
+
+def test_text_longer_than_the_context_is_an_error():
+  c = micro_config(**{"model.llm.max_seq_len": 14}).model  # 4 image tokens + 12 text > 14
+  obs = random_obs(c, 1)
+  with pytest.raises(ValueError, match=r"obs\['tokens'\]: expected shape \[B, L\] int32 with "
+                                       r"L <= 10 \(llm.max_seq_len=14.*got \[1, 12\] int32"):
+    fis.validate_obs(obs, c, "s2")
+
+
+def test_loss_validates_the_batch_in_eager_mode(micro):
+  batch = random_batch(micro["c"], 2)
+  batch["actions"] = batch["actions"][:, :1]
+  with pytest.raises(ValueError, match=r"batch\['actions'\]: expected shape \[B=2, 2, 7\] "
+                                       r"float32, got \[2, 1, 7\] float32"):
+    losses.fis_loss(micro["params"], micro["c"], batch, jax.random.key(0))
+
+
+# --- variants ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("s1_inputs,s2_inputs", [
+    (("image", "state"), ("image", "language", "point_cloud")),  # paper variant 1
+    (("image",), ("image", "language", "point_cloud", "state")),  # variant 2
+    (("image", "point_cloud", "state"), ("image", "language", "point_cloud")),  # variant 3
+])
+def test_input_variants_run(micro, s1_inputs, s2_inputs):
+  c = micro_config(system1_inputs=s1_inputs, system2_inputs=s2_inputs).model
+  batch = random_batch(c, 2)
+  key_of = {"image": "images", "point_cloud": "point_cloud", "state": "state"}
+  batch["s1_obs"] = {key_of[i]: batch["s1_obs"][key_of[i]] for i in s1_inputs}  # only these
+  # The same parameter tree as the default inputs: variants only re-route observations.
+  loss, _ = jax.eval_shape(lambda p: losses.fis_loss(p, c, batch, jax.random.key(0)),
+                           micro["params"])
+  assert loss.shape == ()
+  s2 = jax.eval_shape(lambda p: FiSVLA(c).apply({"params": p}, batch["s2_obs"],
+                                                method=FiSVLA.system2), micro["params"])
+  n_obs = 4 + (4 if "point_cloud" in s2_inputs else 0) + (1 if "state" in s2_inputs else 0)
+  assert s2.latent.shape == (2, n_obs + c.text.max_len, c.llm.width)
+
+
+@pytest.mark.parametrize("variant,own", [("autoregressive", set()),
+                                         ("separate_head", {"diffusion_head"})])
+def test_baseline_variants_params_and_loss(variant, own):
+  config = micro_config(variant=variant)
+  c = config.model
+  params = jax.eval_shape(lambda r: fisjax.init_params(config, r), jax.random.key(0))
+  assert own <= set(params) and not {"action_embed", "action_head"} & set(params)
+  batch = random_batch(c, 2)
+  loss, metrics = jax.eval_shape(lambda p: losses.fis_loss(p, c, batch, jax.random.key(0)),
+                                 params)
+  assert loss.shape == () and set(metrics) == {"loss", "l_fast", "l_slow",
+                                               "action_token_accuracy"}
