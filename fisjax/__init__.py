@@ -30,7 +30,8 @@ _LAZY = {
 }
 
 
-_SUBPACKAGES = ("weights",)  # `fisjax.weights.load_pretrained(...)` after a plain `import fisjax`
+# `fisjax.sim.make(...)`, `fisjax.weights.load_pretrained(...)`, ... after a plain `import fisjax`.
+_SUBPACKAGES = ("data", "eval", "inference", "models", "sim", "training", "weights")
 
 
 def __getattr__(name):
