@@ -80,7 +80,7 @@ class FrameOffHanger(base.Task):
   max_keyframes = 14
   recolourable = ("frame_top", "frame_bottom", "frame_left", "frame_right", "frame_picture",
                   "hanger_board")
-  distractor_regions = (((0.36, 0.18), (0.64, 0.3)), ((0.68, -0.05), (0.76, 0.3)))
+  distractor_regions = (((0.36, 0.18), (0.64, 0.3)), ((0.68, 0.1), (0.76, 0.3)))
   objects = f"""
     <body name="frame" pos="0.5 -0.14 {HANG_Z}">
       <freejoint name="frame"/>
