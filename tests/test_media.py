@@ -64,33 +64,28 @@ def test_bad_inputs(tmp_path):
 
 
 @pytest.mark.slow
-def test_move_to_pose_frames_ends_where_move_to_pose_does():
-  """The snapshots a GIF shows are of the same motion: the last one is move_to_pose's result,
-  and the gripper moves monotonically towards the target along the way."""
+def test_gif_snapshots_follow_the_motion_of_env_step():
+  """The snapshots a GIF shows are of env.step's own motion: the last is the step's end state
+  (env.step compiled by tests/sim_cache.py, shared with the env tests), and the gripper closes
+  in on the keyframe along the way."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
 
   import sim_cache  # pylint: disable=import-outside-toplevel
 
   env = sim_cache.env("close_box")
-  ctl = env.controller
-  state = jax.jit(env.reset)(jax.random.key(0))
-  model = env.model_for(state.info)
-  pos, rot = ctl.ee_pose(state.data)
-  target = pos + jnp.array([0.05, -0.04, -0.06])
-
-  @jax.jit
-  def both(data):
-    whole = ctl.move_to_pose(model, data, target, rot, jnp.float32(1.0))
-    last, frames = ctl.move_to_pose_frames(model, data, target, rot, jnp.float32(1.0), 3)
-    return whole, last, frames
-
-  whole, last, frames = both(state.data)
-  np.testing.assert_allclose(last.qpos, whole.qpos, atol=1e-6)
-  np.testing.assert_allclose(frames.qpos[-1], whole.qpos, atol=1e-6)
-  assert frames.qpos.shape == (3, *whole.qpos.shape)
-  dist = [float(jnp.linalg.norm(ctl.ee_pose(jax.tree.map(lambda x, i=i: x[i], frames))[0] - target))
-          for i in range(3)]
-  assert dist[0] > dist[1] > dist[2] and dist[2] < 0.01
+  reset, step, expert = sim_cache.batched("close_box")
+  state = reset(jax.random.split(jax.random.key(0), 4))  # tests/test_sim_env.py's batch
+  action, _ = expert(state)
+  after = step(state, action)
+  frames = jax.jit(jax.vmap(lambda s, a: media.keyframe_snapshots(env, s, a, 3)))(state, action)
+  assert frames.qpos.shape == (4, 3, after.data.qpos.shape[-1])
+  np.testing.assert_allclose(frames.qpos[:, -1], after.data.qpos, atol=1e-5)
+  tcp = np.stack([np.asarray(jax.vmap(lambda d: env.controller.ee_pose(d)[0])(
+      jax.tree.map(lambda x, i=i: x[:, i], frames))) for i in range(3)], axis=1)
+  target = np.asarray(jax.vmap(env.controller.ee_pose)(state.data)[0]) + np.asarray(action[:, :3])
+  dist = np.linalg.norm(tcp - target[:, None], axis=-1)  # [4 episodes, 3 frames]
+  assert (dist[:, 0] > dist[:, 1]).all() and (dist[:, 1] > dist[:, 2]).all()
   with pytest.raises(ValueError, match="num_frames must be an integer in 1..35, got 0"):
-    ctl.move_to_pose_frames(model, state.data, target, rot, 1.0, 0)
+    env.controller.move_to_pose_frames(env.model_for(state.info), state.data, target[0],
+                                       jnp.eye(3), 1.0, 0)

@@ -105,6 +105,20 @@ def save_gif(frames: Iterable, path, fps: float = 10.0, scale: int = 1) -> None:
                  loop=0)
 
 
+def keyframe_snapshots(env, state, action, num_frames: int):
+  """``num_frames`` ``mjx.Data`` snapshots (stacked) along the motion that
+  ``env.step(state, action)`` makes in keyframe mode with ``control="ee"``: the same controller
+  call as the env's, on the same sanitised action; the last one is the step's end state."""
+  from fisjax.sim.controller import euler_to_mat  # pylint: disable=import-outside-toplevel
+
+  action, _, _ = env._sanitise(state.data, action)  # pylint: disable=protected-access
+  pos, rot = env.controller.ee_pose(state.data)
+  _, snapshots = env.controller.move_to_pose_frames(
+      env.model_for(state.info), state.data, pos + action[:3], euler_to_mat(action[3:6]) @ rot,
+      action[-1], num_frames)
+  return snapshots
+
+
 def expert_frames(env, rng, frames_per_keyframe: int = 4, hold_last: int = 4,
                   max_keyframes: int | None = None) -> np.ndarray:
   """Front-camera frames of the scripted expert's episode from ``env.reset(rng)``.
@@ -125,8 +139,6 @@ def expert_frames(env, rng, frames_per_keyframe: int = 4, hold_last: int = 4,
   import jax  # pylint: disable=import-outside-toplevel
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
 
-  from fisjax.sim.controller import euler_to_mat  # pylint: disable=import-outside-toplevel
-
   if env.mode != "keyframe" or env.control != "ee" or not env.cameras:
     raise ValueError(f"env: expected a keyframe-mode, control='ee' env with a camera, got "
                      f"mode={env.mode!r}, control={env.control!r}, cameras={env.camera_names}")
@@ -138,16 +150,9 @@ def expert_frames(env, rng, frames_per_keyframe: int = 4, hold_last: int = 4,
 
   def keyframe(state):
     action, _ = env.expert(state)
-    new = env.step(state, action)
-    # The motion env.step just made, replayed with snapshots: the same controller call as
-    # Env._apply's (keyframe, ee), on the same sanitised action.
-    action, _, _ = env._sanitise(state.data, action)  # pylint: disable=protected-access
+    snapshots = keyframe_snapshots(env, state, action, frames_per_keyframe)
     model = env.model_for(state.info)
-    pos, rot = env.controller.ee_pose(state.data)
-    _, snapshots = env.controller.move_to_pose_frames(
-        model, state.data, pos + action[:3], euler_to_mat(action[3:6]) @ rot, action[-1],
-        frames_per_keyframe)
-    return new, jax.vmap(lambda d: render(model, d, state.info))(snapshots)
+    return env.step(state, action), jax.vmap(lambda d: render(model, d, state.info))(snapshots)
 
   state = jax.jit(env.reset)(rng)
   frames = [np.asarray(state.obs["image"])[None]]
