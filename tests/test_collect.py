@@ -169,8 +169,8 @@ def test_successful_episodes_keeps_successes_and_their_valid_prefix():
   got = collect_lib.successful_episodes(out)
   np.testing.assert_array_equal(got["lengths"], [3, 2])
   np.testing.assert_array_equal(got["steps/action"][:, 0], [0, 1, 2, 10, 11])
-  np.testing.assert_array_equal(got["steps/obs/state"], out["steps"]["obs"]["state"][[0, 0, 0, 2, 2],
-                                                                                     [0, 1, 2, 0, 1]])
+  state = out["steps"]["obs"]["state"]
+  np.testing.assert_array_equal(got["steps/obs/state"], state[[0, 0, 0, 2, 2], [0, 1, 2, 0, 1]])
   np.testing.assert_array_equal(got["instruction"], [2, 1])
   np.testing.assert_array_equal(got["extrinsics"][1], np.eye(4) * 2)
   assert (int(got["attempts"]), int(got["successes"])) == (3, 2)

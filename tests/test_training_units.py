@@ -165,7 +165,8 @@ def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
   assert kwargs["settings"] == collect_lib.Settings(seed=5, mode="keyframe", image_size=32,
                                                     num_points=64)
   assert kwargs["name"] == "fisjax_sim"
-  assert "7 successful episodes per task" in lines[0] and "config.data.episodes_per_task" in lines[0]
+  assert "7 successful episodes per task" in lines[0]
+  assert "config.data.episodes_per_task" in lines[0]
   config.data.datasets[0].version = "2.0.0"
   with pytest.raises(trainer.UnavailableError, match=r"version '2.0.0'.*writes version 1.0.0"):
     trainer.ensure_dataset(config, log=lambda *_: None)

@@ -1,7 +1,8 @@
 """Collects the scripted experts' demonstrations into the sim RLDS dataset.
 
     python -m fisjax.sim.collect --tasks all --episodes 100 --out data
-    python -m fisjax.sim.collect --tasks close_box,phone_on_base --episodes 20 --batch 8 --out /tmp/d
+    python -m fisjax.sim.collect --tasks close_box,phone_on_base --episodes 20 --batch 8 \
+        --out /tmp/d
 
 writes ``<out>/fisjax_sim/1.0.0`` (docs/design.md, "The sim dataset"), which
 ``configs/tiny.py``'s data section reads. The environments run in vmapped batches: one jitted
