@@ -26,7 +26,8 @@ centre), on the table (below 2 cm) and at rest (under 5 cm/s).
 
 Expert (gripper closed, pointing down, its pads' flat front facing the pan): go above a point
 behind the dirt on the line from the dirt to the pan's centre, lower the pads to 4 mm over the
-table, push the dirt half way, then (re-aimed from where the dirt is then) onto the pan's centre.
+table, push the dirt half way, step back behind it where it is then (it drifts sideways on the
+pads) and push it, re-aimed, onto the pan's floor 1.5 cm past its centre.
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ _WALL_HEIGHT, _WALL = 0.025, 0.004
 REGION = (0.045, 0.05)
 #: TCP height while sweeping (m): the fingertips 4 mm above the table.
 _SWEEP_Z = pushing.PAD_TIP + 0.004
+#: The expert aims the pile this far past the floor's centre, towards the back wall (m).
+_AIM_DEEPER = 0.015
 _PAN_RGBA = "0.25 0.45 0.75 1"
 
 
@@ -69,7 +72,7 @@ class SweepToDustpan(base.Task):
                   "push the dirt into the dustpan", "clean the dirt up into the dustpan",
                   "sweep the mess into the pan")
   plan = ("get behind the dirt", "sweep the dirt towards the dustpan", "sweep it into the pan")
-  waypoint_phases = (0, 0, 1, 2)
+  waypoint_phases = (0, 0, 1, 2, 2)
   max_keyframes = 8
   recolourable = ("dirt", "dustpan_floor", "dustpan_back", "dustpan_left", "dustpan_right",
                   "dustpan_handle")
@@ -115,11 +118,11 @@ class SweepToDustpan(base.Task):
     speed = jnp.linalg.norm(data.qvel[self._dirt_v:self._dirt_v + 3])
     return inside & (speed < 0.05)
 
-  def _behind(self, data, target, gap):
+  def _behind(self, data, target, goal, gap):
     """TCP pose that has the pads' front ``gap`` m behind the dirt, were it at ``target`` [3],
-    on the line from the dirt's current position to the pan's centre, facing along it."""
+    on the line from the dirt's current position to ``goal`` [3], facing along it."""
     dirt_pos = data.xpos[self._dirt]
-    line = (data.xpos[self._pan] - dirt_pos).at[2].set(0.0)
+    line = (goal - dirt_pos).at[2].set(0.0)
     line = line / jnp.maximum(jnp.linalg.norm(line), 1e-6)
     # The pads' flat front is their TCP x face: turn TCP x along the line (a half turn is the
     # same pusher, so the yaw stays within [-pi/2, pi/2)).
@@ -131,13 +134,18 @@ class SweepToDustpan(base.Task):
     return pos.at[2].set(_SWEEP_Z), rot
 
   def waypoints(self, data):
-    dirt_pos, pan_pos = data.xpos[self._dirt], data.xpos[self._pan]
-    start, rot = self._behind(data, dirt_pos, 0.02)
-    half, rot_half = self._behind(data, (dirt_pos + pan_pos) / 2, 0.0)
-    end, rot_end = self._behind(data, pan_pos, 0.0)
-    # Recomputed from the state at every decision: the last push re-aims from where the dirt is.
+    dirt_pos = data.xpos[self._dirt]
+    # Aim past the floor's centre, towards the back wall: a pile that drifts sideways on the
+    # pads stops a little short of where the pads end.
+    goal = data.xpos[self._pan] + data.xmat[self._pan] @ jnp.array([_AIM_DEEPER, 0.0, 0.0])
+    start, rot = self._behind(data, dirt_pos, goal, 0.02)
+    half, rot_half = self._behind(data, (dirt_pos + goal) / 2, goal, 0.0)
+    end, rot_end = self._behind(data, goal, goal, 0.0)
+    # Recomputed from the state at every decision: after the first half of the sweep the pads
+    # step back behind the pile where it is then (it drifts sideways on them), re-aimed.
     return base.stack_waypoints(
         (start + jnp.array([0.0, 0.0, 0.1]), rot, 0.0),  # above, behind the dirt, closed
         (start, rot, 0.0),                              # down to the table
         (half, rot_half, 0.0),                          # sweep half way
-        (end, rot_end, 0.0))                            # onto the pan's centre
+        (self._behind(data, dirt_pos, goal, 0.01)[0], rot, 0.0),  # re-aim behind it
+        (end, rot_end, 0.0))                            # onto the pan's floor
