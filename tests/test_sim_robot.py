@@ -153,11 +153,11 @@ def test_keyframe_ik_reaches_target_poses():
   reset, step, _ = sim_cache.batched("close_box")
   state = reset(jax.random.split(jax.random.key(0), 4))
   # Targets clear of the box (the lid is the only thing the gripper could touch), each one keyframe
-  # away from home within Franka's joint velocity limits (2.175 rad/s for joints 1-4: a move
-  # needing ~1.2 rad of the shoulder, e.g. to (0.6, -0.32, 0.3) turned by 0.8 rad, takes longer
-  # than one keyframe's 0.7 s).
-  targets = np.array([[0.35, 0.2, 0.15], [0.55, -0.22, 0.25], [0.3, -0.2, 0.45], [0.5, 0.3, 0.2]])
-  target_rpy = np.array([[0.2, -0.1, 0.5], [0.0, 0.2, -0.5], [-0.25, 0.0, 0.0], [0.1, 0.2, 1.0]])
+  # away from home: the servos move a saturated shoulder joint at ~1.1 rad/s (panda._DAMPING), so
+  # a move needing ~1.2 rad of it, e.g. to (0.6, -0.32, 0.3) turned by 0.8 rad, is not finished
+  # within one keyframe's 0.7 s (it ends 8 cm short).
+  targets = np.array([[0.35, 0.2, 0.15], [0.55, -0.22, 0.25], [0.3, -0.2, 0.45], [0.5, 0.25, 0.2]])
+  target_rpy = np.array([[0.2, -0.1, 0.5], [0.0, 0.2, -0.5], [-0.25, 0.0, 0.0], [0.1, 0.2, 0.8]])
   pos, rot = jax.vmap(env.controller.ee_pose)(state.data)
   rot_target = Rotation.from_euler("xyz", target_rpy).as_matrix() @ C.GRASP_ROT
   delta = Rotation.from_matrix(rot_target) * Rotation.from_matrix(np.asarray(rot)).inv()

@@ -68,11 +68,13 @@ FINGER_MASS = 0.015
 # Position servos: stiffness kp (N m/rad) per arm joint, with the real torque limits. Chosen so
 # the arm tracks a keyframe over a few tenths of a second without oscillating at the timestep.
 _KP = (4500.0, 4500.0, 3500.0, 3500.0, 1000.0, 1000.0, 500.0)
-# Joint damping (N m s/rad). Under a saturated servo a joint moves at most torque limit / damping:
-# 87 / 40 = 2.175 rad/s for joints 1-4 and 12 / 5 = 2.4 rad/s (datasheet 2.61) for 5-7, Franka's
-# joint velocity limits. (With 80 the shoulder topped out at 1.1 rad/s and a long keyframe was
-# still 8 cm short of its target when the next one began.)
-_DAMPING = (40.0, 40.0, 40.0, 40.0, 5.0, 5.0, 3.0)
+# Joint damping (N m s/rad). A saturated servo moves its joint at most at torque limit / damping:
+# 87 / 80 = 1.1 rad/s for joints 1-2 (Franka's limit is 2.175 rad/s), so a keyframe that needs
+# more than ~0.8 rad of the shoulder is not finished within one keyframe's 0.7 s. Halving it
+# (Franka's velocity limits) was tried: the IK then tracks long keyframes to < 5 mm, but the
+# harder accelerations shake the watering can in its grasp (water_plants' expert fell from
+# 64/64 to 73/128), so the experts' dynamics are kept until they are re-tuned for it.
+_DAMPING = (80.0, 80.0, 60.0, 60.0, 6.0, 6.0, 3.0)
 # The gripper's servo acts on the mean finger position (a tendon): 70 N is the Franka Hand's
 # continuous grasp force.
 _GRIP_KP = 1000.0
