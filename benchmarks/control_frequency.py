@@ -27,9 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
 
-import datetime  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -115,12 +113,7 @@ def main(argv):
   for r in rows.values():
     r["speedup_vs_sync_1_1"] = round(r["control_hz"] / base, 2)
   result = {
-      "date": datetime.date.today().isoformat(),
-      "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
-                 f"{os.cpu_count()} CPUs",
-      "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
-      "jax": jax.__version__,
-      "command": " ".join(sys.argv),
+      **fisjax.utils.run_info(),
       "action_chunk": int(m.action_chunk),
       "params": fisjax.count_params(params),
       "rows": rows,

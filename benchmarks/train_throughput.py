@@ -25,9 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
 
-import datetime  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -114,12 +112,7 @@ def main(argv):
   best, median = min(times), float(np.median(times))
   tokens = sequence_lengths(config.model)
   result = {
-      "date": datetime.date.today().isoformat(),
-      "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
-                 f"{os.cpu_count()} CPUs",
-      "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
-      "jax": jax.__version__,
-      "command": " ".join(sys.argv),
+      **fisjax.utils.run_info(),
       "mesh": dict(mesh.shape),
       "batch_size": batch_size,
       "dtype": config.model.dtype,

@@ -2,8 +2,25 @@
 
 from __future__ import annotations
 
+import datetime
+import os
+import platform
+import sys
+
 import jax
 import numpy as np
+
+
+def run_info() -> dict[str, str]:
+  """Where and how a benchmark ran: date, machine, JAX devices and version, the command line."""
+  return {
+      "date": datetime.date.today().isoformat(),
+      "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
+                 f"{os.cpu_count()} CPUs",
+      "devices": f"{jax.device_count()} x {jax.devices()[0].device_kind}",
+      "jax": jax.__version__,
+      "command": " ".join(sys.argv),
+  }
 
 
 def count_params(params) -> int:
