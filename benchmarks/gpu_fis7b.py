@@ -76,14 +76,19 @@ def parse_args(argv=None):
   p.add_argument("--no-reference", action="store_true", help="skip the PyTorch reference")
   p.add_argument("--no-train", action="store_true", help="skip the training benchmark")
   p.add_argument("--no-inference", action="store_true", help="skip fisjax inference")
-  p.add_argument("--attention", default="xla", choices=("xla", "cudnn", "both"),
-                 help="jax.nn.dot_product_attention implementation for fisjax inference")
-  p.add_argument("--fps", default="xla", choices=("xla", "pallas"),
-                 help="farthest point sampling: fisjax's (XLA) or the experimental Pallas kernel")
+  p.add_argument("--variants", default="xla",
+                 help="fisjax inference variants, comma-separated, each '+'-joined options: "
+                      "attention 'xla' or 'cudnn' (jax.nn.dot_product_attention), 'pallas' "
+                      "(the experimental one-kernel FPS), 'nopack' (point tokens through the "
+                      "towers in their own pass); e.g. xla,xla+pallas,cudnn+pallas. The first "
+                      "runs every chunk, its pieces and --profile; the others chunk 1 only")
   p.add_argument("--train-depth", type=int, default=8, help="LLM blocks of the trained variant")
   p.add_argument("--train-batches", default="16,12,8,4",
                  help="batch sizes to try, largest first; the first that fits is timed")
   p.add_argument("--train-steps", type=int, default=6, help="timed train steps")
+  p.add_argument("--profile", default="",
+                 help="directory: also measure the per-call dispatch cost and trace System 1 / "
+                      "System 2 calls with jax.profiler, printing the busiest GPU kernels")
   p.add_argument("--json", default="", help="write all results to this file")
   return p.parse_args(argv)
 
@@ -240,28 +245,67 @@ def use_attention(impl: str):
 use_attention.original = layers.attention
 
 
-def fisjax_inference(params, chunk: int, attn: str, pieces: bool = True) -> dict:
-  mc = model_config(chunk).model
+def parse_variant(text: str) -> dict:
+  opts = set(text.split("+"))
+  unknown = opts - {"xla", "cudnn", "pallas", "nopack"}
+  if unknown or len(opts & {"xla", "cudnn"}) > 1:
+    sys.exit(f"gpu_fis7b: --variants entry {text!r}: expected '+'-joined options from xla|cudnn, "
+             "pallas, nopack")
+  return {"name": text, "attention": "cudnn" if "cudnn" in opts else "xla",
+          "fps": "pallas" if "pallas" in opts else "xla", "pack": "nopack" not in opts}
+
+
+def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True) -> dict:
+  config = model_config(chunk)
+  config.model.vision.pack_points = variant["pack"]
+  mc = config.model
   model = FiSVLA(mc)
-  log(f"\nfisjax inference (chunk {chunk}, {attn} attention): {ARGS.prompt_len} prompt tokens, "
-      f"{num_vision_tokens(mc)} vision tokens, {mc.pointcloud.num_groups[-1]} point tokens")
+  attn = variant["attention"]
+  log(f"\nfisjax inference (chunk {chunk}, variant {variant['name']}: {attn} attention, "
+      f"{variant['fps']} FPS, points {'packed beside the image' if variant['pack'] else 'apart'}"
+      f"): {ARGS.prompt_len} prompt tokens, {num_vision_tokens(mc)} vision tokens, "
+      f"{mc.pointcloud.num_groups[-1]} point tokens")
   use_attention(attn)
+  use_fps(variant["fps"])
   obs = [random_obs(mc, seed, ARGS.prompt_len) for seed in range(2)]
   key = jax.random.PRNGKey(1)
   s2 = jax.jit(lambda p, o: sampling.system2_fn(p, mc, o))
   s1 = jax.jit(lambda p, k, o, aux: sampling.system1_fn(p, mc, k, o, aux))
-  r = {}
-  r["system2"] = jax_timed("System 2 refresh", s2, params, obs[0])
+  both = jax.jit(lambda p, k, o: sampling.refresh_fn(p, mc, k, o))
+  r = {"variant": variant}
+  r["system2"] = jax_timed("System 2 refresh (latent: blocks 0..L-k)", s2, params, obs[0])
   aux = s2(params, obs[0])
   r["system1"] = jax_timed("System 1 call (vision+points+prefix+4 DDIM)", s1, params, key,
                            obs[1], aux)
+  r["refresh"] = jax_timed("refreshing step: S2 + S1 on one obs, vision once", both, params,
+                           key, obs[0])
   actions = s1(params, key, obs[1], aux)
   if not bool(jnp.all(jnp.isfinite(actions))):
     raise RuntimeError("fisjax System 1 gave non-finite actions")
 
   if pieces:
     r.update(fisjax_pieces(params, model, mc, chunk, obs, aux, key))
-  return fisjax_loop(r, params, s1, s2, mc, chunk, obs, key)
+  if pieces and ARGS.profile:
+    r["dispatch"] = dispatch_cost(params)
+    apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)  # noqa: E731
+    prefix_fn = jax.jit(lambda p, aux, o: apply(p, aux["latent"], aux["latent_mask"], o,
+                                                1 + chunk, method=FiSVLA.system1_prefix))
+    vision = jax.jit(lambda p, im: apply(p, im, method=FiSVLA.encode_images))
+    points = jax.jit(lambda p, x: apply(p, x, method=FiSVLA.encode_points))
+    r["profile"] = profile_calls({
+        "system2": lambda: s2(params, obs[0]),
+        "system1": lambda: s1(params, key, obs[1], aux),
+        "s1_prefix": lambda: prefix_fn(params, aux, obs[1]),
+        "vision": lambda: vision(params, obs[1]["images"]),
+        "points": lambda: points(params, obs[1]["point_cloud"]),
+    }, os.path.join(ARGS.profile, f"{attn}_chunk{chunk}"))
+    denoise = jax.jit(lambda p, pre, t, x: apply(p, pre, t, x, method=FiSVLA.system1_denoise))
+    pre = prefix_fn(params, aux, obs[1])
+    t = jnp.full((1,), 75, jnp.int32)
+    x_t = jax.random.normal(key, (1, chunk, mc.action_dim), jnp.float32)
+    r["profile"].update(profile_calls({"denoise_step": lambda: denoise(params, pre, t, x_t)},
+                                      os.path.join(ARGS.profile, f"{attn}_chunk{chunk}")))
+  return fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key)
 
 
 def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
@@ -275,6 +319,9 @@ def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
   points = jax.jit(lambda p, x: apply(p, x, method=FiSVLA.encode_points))
   r["points"] = jax_timed("  point tokens (tokenizer + both towers)", points, params,
                           obs[1]["point_cloud"])
+  packed = jax.jit(lambda p, im, x: apply(p, im, x, method=FiSVLA.encode_images_and_points))
+  r["packed"] = jax_timed("  image + point tokens packed in one tower pass", packed, params,
+                          obs[1]["images"], obs[1]["point_cloud"])
   tokenizer = jax.jit(lambda p, x: apply(p, x, None, method=lambda m, x, k: m.point_tokenizer(
       x, k)))
   r["point_tokenizer"] = jax_timed("    of which the point tokenizer (FPS/kNN)", tokenizer,
@@ -319,33 +366,115 @@ def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
   return r
 
 
-def fisjax_loop(r, params, s1, s2, mc, chunk, obs, key) -> dict:
-  """The control loop as deployed: S2 every n steps, S1 every step, each waits for its actions."""
+# --------------------------------------------------------------------------------------------
+# Where the time goes: dispatch cost and a profiler trace.
+
+
+def dispatch_cost(params) -> dict:
+  """The host cost of one jitted call: a trivial function of one leaf, given the whole params
+  tree (System 1's jit takes the whole tree) or only that leaf."""
+  leaf = params["llm"]["final_norm"]["scale"]
+  r = {"params_leaves": len(jax.tree_util.tree_leaves(params))}
+  r["call_one_leaf"] = jax_timed("jit call: one leaf in, scalar out", jax.jit(lambda x: x[0] + 1),
+                                 leaf)
+  r["call_full_tree"] = jax_timed(f"jit call: all {r['params_leaves']} leaves in, scalar out",
+                                  jax.jit(lambda p: p["llm"]["final_norm"]["scale"][0] + 1),
+                                  params)
+  return r
+
+
+def trace_kernels(log_dir: str) -> dict:
+  """GPU kernels of the newest perfetto trace under ``log_dir`` (:func:`jax.profiler.trace`
+  with ``create_perfetto_trace=True``): ``{name: [total ms, calls]}``."""
+  import glob  # noqa: PLC0415
+  import gzip  # noqa: PLC0415
+
+  files = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+  if not files:
+    return {}
+  with gzip.open(files[-1]) as f:
+    data = json.load(f)
+  events = data["traceEvents"] if isinstance(data, dict) else data
+  procs = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  totals: dict = {}
+  if not any("GPU" in n for n in procs.values()):
+    log(f"  (no GPU process in the trace; processes: {sorted(set(procs.values()))})")
+  for e in events:
+    if e.get("ph") == "X" and "GPU" in procs.get(e["pid"], "") and e.get("dur", 0) > 0:
+      t = totals.setdefault(e["name"], [0.0, 0])
+      t[0] += e["dur"] / 1e3
+      t[1] += 1
+  return totals
+
+
+def profile_calls(calls: dict, log_dir: str, reps: int = 5, top: int = 12) -> dict:
+  """For each ``name -> thunk``: ``reps`` synced calls under :func:`jax.profiler.trace` (one
+  trace per name), then per call the host wall time, the summed GPU kernel time and the number
+  of kernels, and the ``top`` kernels. Wall >> kernel time means the GPU waits on the host
+  (dispatch, launches); kernel time near wall means the kernels themselves are slow."""
+  out = {}
+  for name, fn in calls.items():
+    jax.block_until_ready(fn())
+    d = os.path.join(log_dir, name)
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+      t0 = time.perf_counter()
+      for _ in range(reps):
+        jax.block_until_ready(fn())
+      wall = (time.perf_counter() - t0) * 1e3 / reps
+    kernels = trace_kernels(d)
+    gpu_ms = sum(v[0] for v in kernels.values()) / reps
+    count = sum(v[1] for v in kernels.values()) / reps
+    log(f"  profile {name:<12s}: wall {wall:7.3f} ms/call (traced), GPU kernels {gpu_ms:7.3f} "
+        f"ms in {count:.0f} kernels/call")
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1][0])[:top]
+    for k, (ms, n) in ranked:
+      log(f"      {ms / reps:8.3f} ms {n / reps:6.1f}x  {k[:100]}")
+    out[name] = {"wall_ms": wall, "gpu_ms": gpu_ms, "kernels_per_call": count,
+                 "top": [{"name": k, "ms": ms / reps, "calls": n / reps} for k, (ms, n) in ranked]}
+  return out
+
+
+def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
+  """The control loop as deployed: every n-th step refreshes (System 2 and System 1 on the
+  newest obs, vision once: ``both``), the others run System 1 on the cached latent; each step
+  waits for its actions. Also the loop with System 2 and System 1 as separate calls."""
   n = mc.slow_fast_ratio
   steps = max(n, ARGS.loop_steps - ARGS.loop_steps % n)
 
-  def loop():
+  def loop(fused: bool):
     aux_ = None
     out = None
     for i in range(steps):
-      if i % n == 0:
-        aux_ = s2(params, obs[i % 2])
-      out = s1(params, jax.random.fold_in(key, i), obs[(i + 1) % 2], aux_)
+      k = jax.random.fold_in(key, i)
+      if i % n == 0 and fused:
+        out, aux_ = both(params, k, obs[i % 2])
+      else:
+        if i % n == 0:
+          aux_ = s2(params, obs[i % 2])
+        out = s1(params, k, obs[i % 2], aux_)
       jax.block_until_ready(out)
     return out
 
-  sizes = (s1._cache_size(), s2._cache_size())
-  loop_r = timed(loop, jax.block_until_ready, 1, max(3, ARGS.iters // 10))
-  if (s1._cache_size(), s2._cache_size()) != sizes:
+  fns = (s1, s2, both)
+  sizes = [f._cache_size() for f in fns]
+  per = lambda lr: {k: (v / steps if k != "n" else v) for k, v in lr.items()}  # noqa: E731
+  r["loop_step"] = per(timed(lambda: loop(True), jax.block_until_ready, 1,
+                             max(3, ARGS.iters // 10)))
+  r["loop_step_separate"] = per(timed(lambda: loop(False), jax.block_until_ready, 1,
+                                      max(3, ARGS.iters // 10)))
+  if [f._cache_size() for f in fns] != sizes:
     raise RuntimeError("control loop recompiled System 1 or System 2")
-  r["loop_step"] = {k: (v / steps if k != "n" else v) for k, v in loop_r.items()}
-  r["step_amortised_ms"] = r["system1"]["ms"] + r["system2"]["ms"] / n
+  r["step_amortised_ms"] = (r["refresh"]["ms"] + (n - 1) * r["system1"]["ms"]) / n
   r["hz"] = 1e3 / r["loop_step"]["ms"]
   r["actions_per_s"] = chunk * r["hz"]
-  log(f"  control step, measured loop (1:{n})              {r['loop_step']['ms']:8.3f} ms "
+  log(f"  control step, measured loop (1:{n}, fused refresh)   {r['loop_step']['ms']:8.3f} ms "
       f"= {r['hz']:.1f} Hz, {r['actions_per_s']:.0f} actions/s")
-  log(f"  control step, S1 + S2/{n} from the medians        {r['step_amortised_ms']:8.3f} ms")
+  log(f"  control step, measured loop (S2, S1 apart)      {r['loop_step_separate']['ms']:8.3f} ms")
+  log(f"  control step, (refresh + {n - 1} x S1) / {n} from the medians  "
+      f"{r['step_amortised_ms']:8.3f} ms")
   use_attention("xla")
+  use_fps("xla")
   return r
 
 
@@ -360,7 +489,7 @@ def fps_pallas(points, num_samples, valid=None, start=0, interpret=False):
 
   Same contract and result as ``fisjax.models.pointcloud.farthest_point_sample``; XLA runs that
   as a while loop of ``M - 1`` iterations of several small kernels each, which at batch 1 is
-  launch-bound on the GPU. Selected by ``--fps pallas``; checked against the XLA version.
+  launch-bound on the GPU. Selected by ``--variants xla+pallas``; checked against the XLA version.
   """
   b, n, _ = points.shape
   if valid is None:
@@ -409,9 +538,26 @@ def fps_pallas(points, num_samples, valid=None, start=0, interpret=False):
   return out[:, :num_samples]
 
 
+def use_fps(impl: str) -> None:
+  """Points fisjax's FPS at its own (``xla``) or at :func:`fps_pallas` (checked first)."""
+  if impl == "xla":
+    pointcloud.farthest_point_sample = use_fps.original
+  elif not use_fps.checked:
+    use_pallas_fps()
+    use_fps.checked = True
+  else:
+    pointcloud.farthest_point_sample = functools.partial(
+        fps_pallas, interpret=jax.devices()[0].platform != "gpu")
+
+
+use_fps.original = pointcloud.farthest_point_sample
+use_fps.checked = False
+
+
 def use_pallas_fps():
   """Swaps fisjax's FPS for :func:`fps_pallas` after checking they agree on random clouds."""
   interpret = jax.devices()[0].platform != "gpu"
+  pointcloud.farthest_point_sample = use_fps.original
   rng = np.random.default_rng(0)
   for n, m in ((1024, 256), (256, 128), (128, 64)):
     pts = jnp.asarray(rng.uniform(-0.5, 0.5, (2, n, 3)).astype(np.float32))
@@ -779,8 +925,7 @@ def main():
   RESULTS["args"] = vars(ARGS)
   log(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
   chunks = [int(c) for c in ARGS.chunks.split(",")]
-  if ARGS.fps == "pallas":
-    use_pallas_fps()
+  variants = [parse_variant(v) for v in ARGS.variants.split(",")]
 
   if not ARGS.no_reference:
     RESULTS["reference"] = reference_inference(chunks)
@@ -790,18 +935,18 @@ def main():
     params = random_bf16_params(model_config(1))
     log(f"\nrandom bf16 params: {fisjax.count_params(params) / 1e9:.2f} B, made on {dev} in "
         f"{time.perf_counter() - t0:.1f} s")
-    attns = ["xla", "cudnn"] if ARGS.attention == "both" else [ARGS.attention]
-    for attn in attns:
-      for i, chunk in enumerate(chunks):
+    for vi, variant in enumerate(variants):
+      for i, chunk in enumerate(chunks if vi == 0 else chunks[:1]):
         try:
-          RESULTS[f"fisjax_{attn}_chunk{chunk}"] = fisjax_inference(params, chunk, attn,
-                                                                    pieces=i == 0)
+          RESULTS[f"fisjax_{variant['name']}_chunk{chunk}"] = fisjax_inference(
+              params, chunk, variant, pieces=vi == 0 and i == 0)
           save()
         except Exception as e:  # noqa: BLE001  e.g. cuDNN refusing a shape: report, go on
-          if attn == "xla":
+          if vi == 0:
             raise
-          log(f"  {attn} attention failed: {type(e).__name__}: {str(e)[:300]}")
+          log(f"  variant {variant['name']} failed: {type(e).__name__}: {str(e)[:400]}")
           use_attention("xla")
+          use_fps("xla")
     del params
   if not ARGS.no_train:
     RESULTS["train"] = fisjax_training()
@@ -819,11 +964,14 @@ def summary():
     rc = ref.get(f"chunk{int(key.rsplit('chunk', 1)[1])}", {})
     rows.append((f"{key} System 2 refresh", r["system2"]["ms"], ref.get("system2", {}).get("ms")))
     rows.append((f"{key} System 1 call", r["system1"]["ms"], rc.get("system1", {}).get("ms")))
+    rows.append((f"{key} refreshing step (S2+S1)", r["refresh"]["ms"], None))
     rows.append((f"{key} control step (loop)", r["loop_step"]["ms"],
                  rc.get("loop_step", {}).get("ms")))
-  log(f"{'what':<44s} {'fisjax ms':>10s} {'ref ms':>10s} {'ref/fisjax':>10s}")
+    rows.append((f"{key} control step (S2, S1 apart)", r["loop_step_separate"]["ms"],
+                 rc.get("loop_step", {}).get("ms")))
+  log(f"{'what':<52s} {'fisjax ms':>10s} {'ref ms':>10s} {'ref/fisjax':>10s}")
   for name, a, b in rows:
-    log(f"{name:<44s} {a:10.3f} {(b if b else float('nan')):10.3f} "
+    log(f"{name:<52s} {a:10.3f} {(b if b else float('nan')):10.3f} "
         f"{(f'{b / a:.2f}x' if b else '-'):>10s}")
   for chunk in chunks:
     for key in sorted(k for k in RESULTS if k.startswith("fisjax_") and

@@ -65,6 +65,10 @@ def get_config(arg: str | None = None):
   # Only the blocks up to it are built.
   model.vision.feature_layer = -2
   model.vision.norm_eps = 1e-6  # LayerNorm epsilon of both towers (SigLIP and DINOv2: 1e-6)
+  # When a system reads both the image and the point cloud, the point tokens run through the
+  # towers in the same pass as the image patches (packed, block-diagonal attention; equal up to
+  # float rounding): every tower weight is read once per call instead of twice.
+  model.vision.pack_points = True
 
   model.pointcloud = ml_collections.ConfigDict()
   model.pointcloud.num_points = 256  # points per cloud fed to the tokenizer

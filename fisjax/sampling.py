@@ -4,14 +4,16 @@ Three pure functions (jit them with the config closed over, e.g.
 ``jax.jit(functools.partial(system1_fn, model_config=config.model))``):
 
 - :func:`system2_fn` ``(params, model_config, obs, rng=None) -> aux``: the slow VLM pass;
-  ``aux = {"latent", "latent_mask", "cognition"}`` is what System 1 needs, to be cached by the
-  runner for ``slow_fast_ratio`` control steps.
+  ``aux = {"latent", "latent_mask"}`` (plus ``"cognition"`` for ``separate_head``) is what
+  System 1 needs, to be cached by the runner for ``slow_fast_ratio`` control steps.
 - :func:`system1_fn` ``(params, model_config, rng, obs, aux) -> actions [B, H, A]``: System 1's
   prefix ``[latent | image | points | state]`` runs once through the k shared blocks into a KV
   cache; each of the diffusion steps (``diffusion.sampler``, ``diffusion.sample_timesteps``, 4
   DDIM steps by default) then runs only the k blocks on the ``1 + H`` changing tokens.
+- :func:`refresh_fn` ``(params, model_config, rng, obs) -> (actions, aux)``: both systems on
+  the same observation with the vision towers run once for both (a refreshing control step).
 - :func:`sample_actions` ``(params, model_config, rng, obs, latent=None) -> (actions, aux)``:
-  both; pass a previous ``aux`` as ``latent`` to skip System 2.
+  :func:`refresh_fn`, or with a previous ``aux`` as ``latent`` System 1 alone.
 
 Actions are normalised (``[-1, 1]`` for the BOUNDS_Q99 dims, as trained); un-normalising,
 clipping and binarising the gripper is the policy's job (docs/design.md). No clipping happens
@@ -30,8 +32,6 @@ import jax.numpy as jnp
 
 from fisjax import diffusion
 from fisjax.models.fis import FiSVLA
-
-AUX_KEYS = ("latent", "latent_mask", "cognition")
 
 
 def sampling_schedule(model_config) -> diffusion.Schedule:
@@ -58,11 +58,25 @@ def system2_fn(params, model_config, obs, rng=None) -> dict:
     rng: PRNG key, needed only for ``pointcloud.random_centres``.
 
   Returns:
-    ``{"latent": [B, T2, D], "latent_mask": [B, T2] bool, "cognition": [B, D]}``.
+    ``{"latent": [B, T2, D], "latent_mask": [B, T2] bool}``, plus ``"cognition"`` [B, D] (the
+    final-normed last hidden state) for ``variant="separate_head"``. For ``"fis"`` only blocks
+    ``0 .. L-k-1`` run: the latent is all System 1 reads.
   """
   rngs = {"points": rng} if rng is not None else {}
-  s2 = FiSVLA(model_config).apply({"params": params}, obs, method=FiSVLA.system2, rngs=rngs)
+  model = FiSVLA(model_config)
+  if model_config.variant == "fis":
+    # System 1 reads only the latent: the last k blocks and the LM head are not run.
+    latent, latent_mask = model.apply({"params": params}, obs, method=FiSVLA.system2_latent,
+                                      rngs=rngs)
+    return {"latent": latent, "latent_mask": latent_mask}
+  s2 = model.apply({"params": params}, obs, method=FiSVLA.system2, rngs=rngs)
   return {"latent": s2.latent, "latent_mask": s2.latent_mask, "cognition": s2.cognition}
+
+
+def aux_keys(model_config) -> tuple[str, ...]:
+  """The keys of :func:`system2_fn`'s aux: ``cognition`` only for ``separate_head``."""
+  extra = ("cognition",) if model_config.variant == "separate_head" else ()
+  return ("latent", "latent_mask") + extra
 
 
 def system1_fn(params, model_config, rng, obs, aux) -> jax.Array:
@@ -82,24 +96,57 @@ def system1_fn(params, model_config, rng, obs, aux) -> jax.Array:
   model = FiSVLA(c)
   variables = {"params": params}
   k_noise, k_pts = jax.random.split(rng)
-  h, a = c.action_chunk, c.action_dim
   b = aux["latent_mask"].shape[0]
   if c.variant == "fis":
-    prefix = model.apply(variables, aux["latent"], aux["latent_mask"], obs, 1 + h,
+    prefix = model.apply(variables, aux["latent"], aux["latent_mask"], obs, 1 + c.action_chunk,
                          method=FiSVLA.system1_prefix, rngs={"points": k_pts})
-
-    def eps_fn(x_t, model_t):
-      return model.apply(variables, prefix, model_t, x_t, method=FiSVLA.system1_denoise)
-  elif c.variant == "separate_head":
+    return _denoise_on_prefix(params, c, k_noise, prefix, b)
+  if c.variant == "separate_head":
     def eps_fn(x_t, model_t):
       return model.apply(variables, aux["cognition"], model_t, x_t,
                          method=FiSVLA.separate_head)
-  else:
-    raise ValueError("system1_fn: variant 'autoregressive' has no System 1; use "
-                     "sample_actions, which decodes System 2's action tokens")
+    return _sample(c, eps_fn, k_noise, b)
+  raise ValueError("system1_fn: variant 'autoregressive' has no System 1; use "
+                   "sample_actions, which decodes System 2's action tokens")
+
+
+def refresh_fn(params, model_config, rng, obs):
+  """System 2 and System 1 on the same observation, in one program: ``(actions, aux)``.
+
+  What a control step that refreshes the latent runs: equal to :func:`system2_fn` then
+  :func:`system1_fn` on ``obs`` (``variant="fis"``), but the vision towers and the point
+  tokens run once for both systems (``FiSVLA.refresh``). Other variants fall back to the two
+  calls.
+
+  Returns:
+    (actions [B, H, A] float32 normalised, aux as :func:`system2_fn` returns it).
+  """
+  c = model_config
+  k2, k1 = jax.random.split(rng)
+  if c.variant != "fis":
+    aux = system2_fn(params, c, obs, k2)
+    return system1_fn(params, c, k1, obs, aux), aux
+  k_noise, k_pts = jax.random.split(k1)
+  latent, latent_mask, prefix = FiSVLA(c).apply(
+      {"params": params}, obs, 1 + c.action_chunk, method=FiSVLA.refresh,
+      rngs={"points": k_pts})
+  actions = _denoise_on_prefix(params, c, k_noise, prefix, latent_mask.shape[0])
+  return actions, {"latent": latent, "latent_mask": latent_mask}
+
+
+def _denoise_on_prefix(params, c, k_noise, prefix, b: int) -> jax.Array:
+  model = FiSVLA(c)
+
+  def eps_fn(x_t, model_t):
+    return model.apply({"params": params}, prefix, model_t, x_t, method=FiSVLA.system1_denoise)
+  return _sample(c, eps_fn, k_noise, b)
+
+
+def _sample(c, eps_fn, k_noise, b: int) -> jax.Array:
   schedule = sampling_schedule(c)
-  return diffusion.sample(schedule, eps_fn, k_noise, (b, h, a), sampler=c.diffusion.sampler,
-                          eta=c.diffusion.ddim_eta, unroll=schedule.num_timesteps <= 10)
+  return diffusion.sample(schedule, eps_fn, k_noise, (b, c.action_chunk, c.action_dim),
+                          sampler=c.diffusion.sampler, eta=c.diffusion.ddim_eta,
+                          unroll=schedule.num_timesteps <= 10)
 
 
 def autoregressive_actions(params, model_config, obs, rng=None) -> jax.Array:
@@ -151,13 +198,15 @@ def sample_actions(params, model_config, rng, obs, latent=None):
     latent: None to run System 2 now, or the ``aux`` of an earlier call to reuse its latent.
 
   Returns:
-    (actions [B, H, A] float32 normalised, aux ``{"latent", "latent_mask", "cognition"}``).
+    (actions [B, H, A] float32 normalised, aux as :func:`system2_fn` returns it).
   """
   k2, k1 = jax.random.split(rng)
   if model_config.variant == "autoregressive":
     return autoregressive_actions(params, model_config, obs, k2), {}
-  aux = system2_fn(params, model_config, obs, k2) if latent is None else latent
-  missing = [k for k in AUX_KEYS if k not in aux]
+  if latent is None:
+    return refresh_fn(params, model_config, rng, obs)
+  aux = latent
+  missing = [k for k in aux_keys(model_config) if k not in aux]
   if missing:
     raise ValueError(f"sample_actions: latent is missing {missing}; pass the aux dict that "
                      "system2_fn / sample_actions returned")

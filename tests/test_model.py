@@ -160,6 +160,49 @@ def test_prefix_cached_denoising_equals_one_pass(micro):
     assert rel <= 1e-5, (i, rel)
 
 
+def test_point_tokens_packed_beside_the_image_equal_separate_passes(micro):
+  """The packed pass of the towers (block-diagonal attention) against the two separate passes
+  that the HF/timm parity tests check, with two views so that every segment boundary counts."""
+  c, params, obs = micro["c"], micro["params"], micro["obs"]
+  model = FiSVLA(c)
+  apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)  # noqa: E731
+  images = jnp.concatenate([obs["images"], obs["images"][:, :, ::-1]], axis=1)  # [B, 2, S, S, 3]
+  packed = jax.jit(lambda p, im, x: apply(p, im, x, method=FiSVLA.encode_images_and_points))
+  img, pts = packed(params, images, obs["point_cloud"])
+  want_img = jax.jit(lambda p, im: apply(p, im, method=FiSVLA.encode_images))(params, images)
+  want_pts = jax.jit(lambda p, x: apply(p, x, method=FiSVLA.encode_points))(
+      params, obs["point_cloud"])
+  assert img.shape == want_img.shape and pts.shape == want_pts.shape
+  for got, want in ((img, want_img), (pts, want_pts)):
+    got, want = np.asarray(got), np.asarray(want)
+    assert np.abs(got - want).max() / np.abs(want).max() <= 1e-5
+
+
+def test_system2_latent_is_system2s_latent(micro):
+  c, params, obs = micro["c"], micro["params"], micro["obs"]
+  s2 = micro["s2"](params, obs)
+  latent, mask = jax.jit(lambda p, o: FiSVLA(c).apply({"params": p}, o,
+                                                      method=FiSVLA.system2_latent))(params, obs)
+  np.testing.assert_array_equal(np.asarray(mask), np.asarray(s2.latent_mask))
+  np.testing.assert_allclose(np.asarray(latent), np.asarray(s2.latent), rtol=1e-6, atol=1e-6)
+
+
+def test_refresh_equals_system2_then_system1(micro):
+  """The fused refreshing step (encoders once for both systems) against the two calls."""
+  from fisjax import sampling
+  c, params, obs = micro["c"], micro["params"], micro["obs"]
+  rng = jax.random.PRNGKey(3)
+  actions, aux = jax.jit(lambda p, o: sampling.refresh_fn(p, c, rng, o))(params, obs)
+  k2, k1 = jax.random.split(rng)
+  want_aux = jax.jit(lambda p, o: sampling.system2_fn(p, c, o, k2))(params, obs)
+  want = jax.jit(lambda p, o, a: sampling.system1_fn(p, c, k1, o, a))(params, obs, want_aux)
+  assert set(aux) == set(want_aux) == {"latent", "latent_mask"}
+  np.testing.assert_allclose(np.asarray(aux["latent"]), np.asarray(want_aux["latent"]),
+                             rtol=1e-5, atol=1e-6)
+  want = np.asarray(want)
+  assert np.abs(np.asarray(actions) - want).max() / np.abs(want).max() <= 1e-5
+
+
 def test_system1_is_causal_over_action_tokens(micro):
   c, params, obs = micro["c"], micro["params"], micro["obs"]
   s2 = micro["s2"](params, obs)

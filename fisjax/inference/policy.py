@@ -38,8 +38,9 @@ turns the simulator's ``State.obs`` into this format.
 
 The output: ``actions [(B,) H, A]`` float32 in the robot's units (BOUNDS_Q99 un-normalised,
 clipped to the data's ``[q01, q99]`` range on the normalised dimensions, gripper binarised at
-0.5: 1 open, 0 closed) and ``aux``, System 2's output (``latent``, ``latent_mask``,
-``cognition``; batch axis as the obs), which ``latent=aux`` feeds back to skip System 2.
+0.5: 1 open, 0 closed) and ``aux``, System 2's output (``latent``, ``latent_mask``, and
+``cognition`` for ``separate_head``; batch axis as the obs), which ``latent=aux`` feeds back to
+skip System 2.
 
 Validation: :meth:`PolicyFn.check_obs` raises a ``ValueError`` naming the key, the expected and
 the received shape and dtype (missing camera, wrong image size or dtype, ...) and, on concrete
@@ -316,7 +317,8 @@ class PolicyFn:
     return jax.vmap(lambda k, p, v: geometry.sample_points(k, p, v, n))(keys, points, valid)
 
   def system2(self, params, model_obs: dict, rng: jax.Array) -> dict:
-    """The slow pass: ``aux`` (``latent`` [B, T2, D], ``latent_mask``, ``cognition``); ``{}``
+    """The slow pass: ``aux`` (``latent`` [B, T2, D], ``latent_mask``; ``cognition`` for
+    ``separate_head``: :func:`fisjax.sampling.system2_fn`); ``{}``
     for the autoregressive baseline, which has no latent."""
     if self.model_config.variant == "autoregressive":
       return {}
@@ -328,6 +330,13 @@ class PolicyFn:
     if self.model_config.variant == "autoregressive":
       return sampling.autoregressive_actions(params, self.model_config, model_obs, rng)
     return sampling.system1_fn(params, self.model_config, rng, model_obs, aux)
+
+  def refresh(self, params, model_obs: dict, rng: jax.Array):
+    """Both systems on the same observation, the encoders run once for both
+    (:func:`fisjax.sampling.refresh_fn`): ``(chunk [B, H, A] NORMALISED, aux)``."""
+    if self.model_config.variant == "autoregressive":
+      return sampling.autoregressive_actions(params, self.model_config, model_obs, rng), {}
+    return sampling.refresh_fn(params, self.model_config, rng, model_obs)
 
   def postprocess(self, actions: jax.Array) -> jax.Array:
     """Normalised [..., A] -> robot units: clip to [-1, 1] where normalised, un-normalise,
@@ -359,16 +368,18 @@ class PolicyFn:
              **self.tokenize(obs["instruction"])}
     batched = self.check_obs(obs)
     rng = jax.random.PRNGKey(0) if rng is None else rng
-    k_obs, k2, k1 = jax.random.split(rng, 3)
+    k_obs, k_act = jax.random.split(rng)
     model_obs = self.model_obs(obs, k_obs)
     if latent is None:
-      aux = self.system2(params, model_obs, k2)
+      chunk, aux = self.refresh(params, model_obs, k_act)
     else:
       aux = dict(latent) if batched else jax.tree.map(lambda x: jnp.asarray(x)[None], dict(latent))
-      missing = [k for k in sampling.AUX_KEYS if k not in aux]
+      missing = [k for k in sampling.aux_keys(self.model_config) if k not in aux]
       if missing and self.model_config.variant != "autoregressive":
         raise ValueError(f"latent: missing {missing}; pass the aux that policy_fn returned")
-    actions = self.postprocess(self.system1(params, model_obs, aux, k1))
+      # System 1's key inside refresh_fn: the same rng with a reused latent gives the same chunk.
+      chunk = self.system1(params, model_obs, aux, jax.random.split(k_act)[1])
+    actions = self.postprocess(chunk)
     if not batched:
       actions = actions[0]
       aux = jax.tree.map(lambda x: x[0], aux)

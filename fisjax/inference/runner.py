@@ -30,7 +30,9 @@ Two drivers share this logic:
 The "policy" the loop drives is anything with :class:`~fisjax.inference.policy.PolicyFn`'s
 pieces: ``model_obs(obs, rng)``, ``system2(params, model_obs, rng) -> aux``,
 ``system1(params, model_obs, aux, rng) -> [B, H, A]`` normalised, ``postprocess(actions)``,
-``check_obs(obs)``, ``tokenize(text)`` and a ``model_config`` (tests plug in stubs).
+``check_obs(obs)``, ``tokenize(text)`` and a ``model_config`` (tests plug in stubs), and
+optionally ``refresh(params, model_obs, rng) -> (chunk, aux)``, both systems on one observation
+with the encoders run once, which the synchronous loop then uses at refreshing steps.
 """
 
 from __future__ import annotations
@@ -194,15 +196,20 @@ class ControlLoop:
     model_obs = self.policy.model_obs(obs, k_obs)
 
     def run_system1(state):
+      both = getattr(self.policy, "refresh", None)
+
       def refresh():
-        return self.policy.system2(params, model_obs, k2), state.step
+        if both is not None:  # the encoders run once for both systems
+          chunk, aux = both(params, model_obs, k1)
+          return chunk, aux, state.step
+        aux = self.policy.system2(params, model_obs, k2)
+        return self.policy.system1(params, model_obs, aux, k1), aux, state.step
 
       def keep():
-        return state.aux, state.latent_step
+        return self.policy.system1(params, model_obs, state.aux, k1), state.aux, state.latent_step
 
       ran2 = self.needs_system2(state)
-      aux, latent_step = jax.lax.cond(ran2, refresh, keep)
-      chunk = self.policy.system1(params, model_obs, aux, k1)
+      chunk, aux, latent_step = jax.lax.cond(ran2, refresh, keep)
       return self.with_chunk(state, chunk, aux, latent_step), ran2
 
     ran1 = jnp.asarray(self.needs_system1(state))

@@ -173,9 +173,11 @@ class FiSVLA(nn.Module):
   Methods (apply with ``method=FiSVLA.<name>``; pass ``rngs={"points": key}`` when
   ``pointcloud.random_centres``):
     system2(obs) -> S2Output
+    system2_latent(obs) -> (latent, latent_mask): System 2 up to block L-k, for inference
     system1(latent, latent_mask, obs, timesteps, noisy_actions) -> eps [B, H, A] (one pass)
     system1_prefix(latent, latent_mask, obs, suffix_len) -> S1Prefix
     system1_denoise(prefix, timesteps, noisy_actions) -> eps (suffix only, on the cache)
+    refresh(obs, suffix_len) -> (latent, latent_mask, S1Prefix): both systems on one obs
     separate_head(cognition, timesteps, noisy_actions) -> eps ("separate_head" variant)
     s2_prefill(obs, decode_len) / s2_decode_step(cache, tokens, positions) ("autoregressive")
     init_all(obs, timesteps, noisy_actions): touches every parameter (for init)
@@ -213,29 +215,51 @@ class FiSVLA(nn.Module):
     dino_in, siglip_in = self.point_tokenizer(points, rng)
     return self.projector(self.vision.encode_tokens(dino_in, siglip_in))
 
+  def encode_images_and_points(self, images: jax.Array, points: jax.Array):
+    """:meth:`encode_images` and :meth:`encode_points` with the point tokens packed beside the
+    image patches in one pass of each tower and of the projector (``vit.ViT.encode_packed``;
+    equal up to float rounding): -> ([B, V * patches, D], [B, G, D])."""
+    rng = self.make_rng("points") if self.config.pointcloud.random_centres else None
+    dino_in, siglip_in = self.point_tokenizer(points, rng)
+    feats, point_feats = self.vision.encode_packed(images, dino_in, siglip_in)
+    n = feats.shape[1]
+    out = self.projector(jnp.concatenate([feats, point_feats.astype(feats.dtype)], axis=1))
+    return out[:, :n], out[:, n:]
+
   def encode_state(self, state: jax.Array) -> jax.Array:
     """[B, S] float32 -> [B, 1, D] state token."""
     return self.state_encoder(state)[:, None]
 
-  def _observation_tokens(self, obs, inputs) -> jax.Array:
-    """Tokens of the non-text observations a system reads, in the order image, points, state."""
-    parts = []
-    if "image" in inputs:
-      parts.append(self.encode_images(obs["images"]))
-    if "point_cloud" in inputs:
-      parts.append(self.encode_points(obs["point_cloud"]))
+  def _encode(self, obs, inputs) -> dict:
+    """``{input name: tokens [B, n, D]}`` of the non-text observations in ``inputs``."""
+    out = {}
+    if ("image" in inputs and "point_cloud" in inputs
+        and self.config.vision.get("pack_points", True)):
+      out["image"], out["point_cloud"] = self.encode_images_and_points(obs["images"],
+                                                                       obs["point_cloud"])
+    else:
+      if "image" in inputs:
+        out["image"] = self.encode_images(obs["images"])
+      if "point_cloud" in inputs:
+        out["point_cloud"] = self.encode_points(obs["point_cloud"])
     if "state" in inputs:
-      parts.append(self.encode_state(obs["state"]))
-    b = _batch_size(obs)
+      out["state"] = self.encode_state(obs["state"])
+    return out
+
+  def _observation_tokens(self, obs, inputs, encoded: dict | None = None) -> jax.Array:
+    """Tokens of the non-text observations a system reads, in the order image, points, state;
+    from ``encoded`` (:meth:`_encode` of a superset of ``inputs``) when given."""
+    enc = self._encode(obs, inputs) if encoded is None else encoded
+    parts = [enc[name] for name in ("image", "point_cloud", "state") if name in inputs]
     if not parts:
-      return jnp.zeros((b, 0, self.config.llm.width), self.dtype)
+      return jnp.zeros((_batch_size(obs), 0, self.config.llm.width), self.dtype)
     return jnp.concatenate([p.astype(self.dtype) for p in parts], axis=1)
 
   # --- System 2 -----------------------------------------------------------------------------
 
-  def _s2_sequence(self, obs):
+  def _s2_sequence(self, obs, encoded=None):
     """(x [B, T2, D], valid [B, T2], positions [B, T2], number of non-text tokens)."""
-    pre = self._observation_tokens(obs, self.config.system2_inputs)
+    pre = self._observation_tokens(obs, self.config.system2_inputs, encoded)
     text = self.llm.embed_tokens(obs["tokens"]).astype(self.dtype)
     b, n_pre = pre.shape[:2]
     x = jnp.concatenate([pre, text], axis=1)
@@ -256,25 +280,39 @@ class FiSVLA(nn.Module):
     """
     c = self.config
     depth, k = c.llm.depth, c.s1_blocks
-    x, valid, positions, n_pre = self._s2_sequence(obs)
-    mask = layers.causal_mask(valid)
-    latent, _ = self.llm.run_blocks(x, positions, mask, 0, depth - k)
+    latent, latent_mask, (positions, mask, n_pre) = self._s2_latent(obs)
     h, _ = self.llm.run_blocks(latent, positions, mask, depth - k, depth)
     logits = self.llm.logits(h[:, n_pre:])
-    b = x.shape[0]
-    target = obs.get("target_mask")
-    if target is None:
-      target = jnp.zeros_like(obs["token_mask"])
-    latent_mask = valid & ~jnp.concatenate([_zeros_bool(b, n_pre), target], axis=1)
     last = jnp.maximum(jnp.sum(latent_mask, axis=1) - 1, 0)
     normed = self.llm.normed(jnp.take_along_axis(h, last[:, None, None], axis=1)[:, 0])
     return S2Output(latent=latent, latent_mask=latent_mask, logits=logits, cognition=normed)
 
+  def system2_latent(self, obs) -> tuple[jax.Array, jax.Array]:
+    """Only what System 1 reads from System 2: ``(latent [B, T2, D], latent_mask [B, T2])``.
+
+    Runs blocks ``0 .. L-k-1``; the last k blocks, the LM head and the cognition feature of
+    :meth:`system2` are not computed (at inference System 1 is those k blocks).
+    """
+    latent, latent_mask, _ = self._s2_latent(obs)
+    return latent, latent_mask
+
+  def _s2_latent(self, obs, encoded=None):
+    """(latent, latent_mask, (positions, mask, number of non-text tokens)) of System 2."""
+    c = self.config
+    x, valid, positions, n_pre = self._s2_sequence(obs, encoded)
+    mask = layers.causal_mask(valid)
+    latent, _ = self.llm.run_blocks(x, positions, mask, 0, c.llm.depth - c.s1_blocks)
+    target = obs.get("target_mask")
+    if target is None:
+      target = jnp.zeros_like(obs["token_mask"])
+    latent_mask = valid & ~jnp.concatenate([_zeros_bool(x.shape[0], n_pre), target], axis=1)
+    return latent, latent_mask, (positions, mask, n_pre)
+
   # --- System 1 -----------------------------------------------------------------------------
 
-  def _s1_prefix(self, latent, latent_mask, obs):
+  def _s1_prefix(self, latent, latent_mask, obs, encoded=None):
     """(x, valid, positions, position of the first suffix token) of the S1 prefix."""
-    pre = self._observation_tokens(obs, self.config.system1_inputs)
+    pre = self._observation_tokens(obs, self.config.system1_inputs, encoded)
     b, t2 = latent_mask.shape
     n_pre = pre.shape[1]
     x = jnp.concatenate([latent.astype(self.dtype), pre], axis=1)
@@ -320,26 +358,44 @@ class FiSVLA(nn.Module):
                                c.llm.depth - c.s1_blocks, c.llm.depth)
     return self._action_out(h[:, -c.action_chunk:])
 
-  def system1_prefix(self, latent, latent_mask, obs, suffix_len: int) -> S1Prefix:
+  def system1_prefix(self, latent, latent_mask, obs, suffix_len: int,
+                     encoded: dict | None = None) -> S1Prefix:
     """Runs System 1's prefix once, leaving ``suffix_len`` free cache slots.
 
     Args:
       latent, latent_mask, obs: as :meth:`system1`.
       suffix_len: static; ``R * (1 + H)`` for ``R`` suffixes per example (R = 1 in sampling,
         ``repeated_diffusion_steps`` in training).
+      encoded: observation tokens already computed (see :meth:`refresh`), or None.
 
     Returns:
       :class:`S1Prefix`.
     """
     c = self.config
     k = c.s1_blocks
-    x, valid, positions, start = self._s1_prefix(latent, latent_mask, obs)
+    x, valid, positions, start = self._s1_prefix(latent, latent_mask, obs, encoded)
     b, p = valid.shape
     cache = llama.init_cache(c.llm, b, p + suffix_len, k, self.dtype)
     cache = llama.write_valid(cache, valid)
     mask = llama.cache_mask(cache.valid, 0, p)
     _, cache = self.llm.run_blocks(x, positions, mask, c.llm.depth - k, c.llm.depth, cache)
     return S1Prefix(cache=cache, position=start, length=p)
+
+  def refresh(self, obs, suffix_len: int):
+    """System 2's latent and System 1's prefix on the SAME observation, each encoder run once.
+
+    At a control step where System 2 refreshes, both systems read the newest image: the vision
+    towers (and the point tokens, packed beside it) run once for both, not once each.
+
+    Returns:
+      ``(latent [B, T2, D], latent_mask [B, T2], S1Prefix)``, equal to :meth:`system2_latent`
+      then :meth:`system1_prefix` on ``obs``.
+    """
+    c = self.config
+    encoded = self._encode(obs, tuple(c.system1_inputs) + tuple(c.system2_inputs))
+    latent, latent_mask, _ = self._s2_latent(obs, encoded)
+    return latent, latent_mask, self.system1_prefix(latent, latent_mask, obs, suffix_len,
+                                                    encoded)
 
   def system1_denoise(self, prefix: S1Prefix, timesteps, noisy_actions) -> jax.Array:
     """System 1's noise prediction for one or several suffixes on a cached prefix.

@@ -71,12 +71,13 @@ class ViTAttention(nn.Module):
   dtype: jnp.dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """[B, T, W] -> [B, T, W]; ``mask`` [B or 1, T, T] bool (None: all tokens see all)."""
     b, t, _ = x.shape
     hd = self.width // self.heads
     q, k, v = (layers.dense(self.width, self.dtype, name)(x).reshape(b, t, self.heads, hd)
                for name in ("q", "k", "v"))
-    out = layers.attention(q, k, v, mask=None).reshape(b, t, self.width)
+    out = layers.attention(q, k, v, mask=mask).reshape(b, t, self.width)
     return layers.dense(self.width, self.dtype, "o")(out)
 
 
@@ -91,7 +92,7 @@ class ViTBlock(nn.Module):
   dtype: jnp.dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     def scaled(h, name):
       if self.layer_scale_init is None:
         return h
@@ -100,7 +101,7 @@ class ViTBlock(nn.Module):
       return h * gamma.astype(self.dtype)
 
     h = layers.layer_norm(self.eps, self.dtype, "norm1")(x)
-    x = x + scaled(ViTAttention(self.width, self.heads, self.dtype, name="attn")(h), "ls1")
+    x = x + scaled(ViTAttention(self.width, self.heads, self.dtype, name="attn")(h, mask), "ls1")
     h = layers.layer_norm(self.eps, self.dtype, "norm2")(x)
     h = layers.MLP((self.mlp_dim, self.width), act=self.act, dtype=self.dtype, name="mlp")(h)
     return x + scaled(h, "ls2")
@@ -165,9 +166,9 @@ class ViT(nn.Module):
       setattr(self, f"block_{i}", ViTBlock(self.width, self.heads, self.mlp_dim, self.act,
                                            self.eps, self.layer_scale_init, self.dtype))
 
-  def _blocks(self, x: jax.Array) -> jax.Array:
+  def _blocks(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     for i in range(self.n_blocks):
-      x = getattr(self, f"block_{i}")(x)
+      x = getattr(self, f"block_{i}")(x, mask)
     return x
 
   def _with_prefix(self, x: jax.Array, class_pos: jax.Array | None) -> jax.Array:
@@ -181,6 +182,22 @@ class ViT(nn.Module):
       prefix.append(jnp.broadcast_to(self.reg_tokens, (n, self.num_registers, self.width)))
     return jnp.concatenate([p.astype(self.dtype) for p in prefix] + [x], axis=1)
 
+  def _image_sequence(self, images: jax.Array) -> jax.Array:
+    """[N, S, S, 3] uint8 -> [N, num_prefix + num_patches, width]: what the blocks read."""
+    n = images.shape[0]
+    x = images.astype(jnp.float32) / 255.0
+    x = (x - jnp.asarray(self.mean, jnp.float32)) / jnp.asarray(self.std, jnp.float32)
+    x = self.patch_embed(x.astype(self.dtype)).reshape(n, self.num_patches, self.width)
+    pos = self.pos_embed.astype(self.dtype)
+    if self.class_token:
+      return self._with_prefix(x + pos[:, 1:], class_pos=pos[:, :1])
+    return self._with_prefix(x + pos, class_pos=None)
+
+  def _token_sequence(self, tokens: jax.Array) -> jax.Array:
+    """[N, G, width] non-image tokens -> [N, num_prefix + G, width] (see :meth:`encode_tokens`)."""
+    class_pos = self.pos_embed[:, :1] if self.class_token else None
+    return self._with_prefix(tokens.astype(self.dtype), class_pos=class_pos)
+
   def __call__(self, images: jax.Array) -> jax.Array:
     """Patch features of images.
 
@@ -190,16 +207,7 @@ class ViT(nn.Module):
     Returns:
       [N, num_patches, width] (compute dtype): patch tokens of the feature layer, row-major.
     """
-    n = images.shape[0]
-    x = images.astype(jnp.float32) / 255.0
-    x = (x - jnp.asarray(self.mean, jnp.float32)) / jnp.asarray(self.std, jnp.float32)
-    x = self.patch_embed(x.astype(self.dtype)).reshape(n, self.num_patches, self.width)
-    pos = self.pos_embed.astype(self.dtype)
-    if self.class_token:
-      x = self._with_prefix(x + pos[:, 1:], class_pos=pos[:, :1])
-    else:
-      x = self._with_prefix(x + pos, class_pos=None)
-    return self._blocks(x)[:, self.num_prefix:]
+    return self._blocks(self._image_sequence(images))[:, self.num_prefix:]
 
   def encode_tokens(self, tokens: jax.Array) -> jax.Array:
     """Runs non-image tokens (e.g. point tokens) through the same blocks.
@@ -214,9 +222,35 @@ class ViT(nn.Module):
     Returns:
       [N, G, width] (compute dtype): the tokens at the feature layer.
     """
-    class_pos = self.pos_embed[:, :1] if self.class_token else None
-    x = self._with_prefix(tokens.astype(self.dtype), class_pos=class_pos)
-    return self._blocks(x)[:, self.num_prefix:]
+    return self._blocks(self._token_sequence(tokens))[:, self.num_prefix:]
+
+  def encode_packed(self, images: jax.Array, tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:meth:`__call__` of every view and :meth:`encode_tokens` in ONE pass of the blocks.
+
+    The sequences ``[prefix | view 0] ... [prefix | view V-1] [prefix | tokens]`` of an example
+    are packed into one and attend only within themselves (a block-diagonal mask), so the
+    result equals the separate calls up to float rounding, while every weight is read once and
+    every matrix product runs on all the tokens together: on a GPU at batch 1 the towers are
+    bound by weight reads and kernel launches, not by FLOPs.
+
+    Args:
+      images: [B, V, image_size, image_size, 3] uint8.
+      tokens: [B, G, width].
+
+    Returns:
+      ([B, V, num_patches, width], [B, G, width]) in the compute dtype.
+    """
+    b, v = images.shape[:2]
+    xi = self._image_sequence(images.reshape((b * v,) + images.shape[2:]))
+    li = xi.shape[1]
+    xt = self._token_sequence(tokens)
+    x = jnp.concatenate([xi.reshape(b, v * li, self.width), xt], axis=1)
+    segment = jnp.concatenate([jnp.repeat(jnp.arange(v), li),
+                               jnp.full((xt.shape[1],), v)])
+    mask = (segment[:, None] == segment[None, :])[None]  # [1, T, T]
+    y = self._blocks(x, mask)
+    feats = y[:, :v * li].reshape(b, v, li, self.width)[:, :, self.num_prefix:]
+    return feats, y[:, v * li + self.num_prefix:]
 
 
 def siglip_tower(model_config, dtype, name: str = "siglip") -> ViT:
@@ -272,3 +306,13 @@ class DinoSigLIP(nn.Module):
     """Point tokens through both towers' blocks: [B, G, Wd], [B, G, Ws] -> [B, G, Wd + Ws]."""
     return jnp.concatenate([self.dino.encode_tokens(dino_tokens),
                             self.siglip.encode_tokens(siglip_tokens)], axis=-1)
+
+  def encode_packed(self, images: jax.Array, dino_tokens: jax.Array,
+                    siglip_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:meth:`__call__` and :meth:`encode_tokens` in one pass of each tower
+    (:meth:`ViT.encode_packed`): -> ([B, V * num_patches, Wd + Ws], [B, G, Wd + Ws])."""
+    (di, dt), (si, st) = (self.dino.encode_packed(images, dino_tokens),
+                          self.siglip.encode_packed(images, siglip_tokens))
+    feats = jnp.concatenate([di, si], axis=-1)
+    b, v, p, w = feats.shape
+    return feats.reshape(b, v * p, w), jnp.concatenate([dt, st], axis=-1)
