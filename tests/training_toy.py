@@ -133,13 +133,19 @@ def params_of(workdir, step=None):
 def _kill_during_save(step):
   """SIGKILLs this process while orbax writes checkpoint ``step``: right after the JSON item
   ``data`` is written into the step's temporary directory, before the rename that commits it."""
+  import inspect  # noqa: PLC0415
   import signal  # noqa: PLC0415
   from orbax.checkpoint import handlers  # noqa: PLC0415
   original = handlers.JsonCheckpointHandler._save_fn  # noqa: SLF001
   assert callable(original), "orbax changed: JsonCheckpointHandler._save_fn is gone"
 
-  def save_fn(self, item, directory):
+  # orbax 0.12's _save_fn is a coroutine function: calling it only makes the coroutine, and the
+  # step's directory may not exist yet. Kill after the JSON file is really on disk (killing at
+  # the call made the "partial save is left behind" check flaky under load).
+  async def save_fn(self, item, directory):
     result = original(self, item, directory)
+    if inspect.isawaitable(result):
+      result = await result
     path = str(directory)
     # e.g. W/checkpoints/4.orbax-checkpoint-tmp/data.orbax-checkpoint-tmp
     if f"/{step}.orbax-checkpoint-tmp" in path and os.path.basename(path).startswith("data"):
