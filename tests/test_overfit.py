@@ -1,13 +1,14 @@
 """The tiny model over-fits one fixed batch: L_fast falls at least 10x (issue 2).
 
 The real train step (fisjax/training: fis_loss, AdamW, clipping, warmup + cosine) on configs/tiny.py
-at the test's micro sizes (tests/_model_testing.py) and one fixed batch of the data contract.
-"Fixed" includes the loss's randomness (diffusion timesteps and noise): the batch is then a
-fixed regression problem that a model which learns must drive far below its initial ~1 (an
-action head that predicts eps = 0 scores E[eps^2] = 1). Measured on 2 CPU cores: 10x in about
-60 steps (then on to ~1e-7). With fresh noise and timesteps every step, as in training, the same
-run only reaches ~2x in 300 steps (~0.45): eps-prediction at small t needs the memorised action
-to a precision of sqrt(1 - alpha_bar_t), which takes far longer. Stops once 10x is reached.
+at the test's micro sizes (tests/_model_testing.py) and one fixed batch of the data contract, with
+FRESH diffusion timesteps and noise at every step, as in training. The untrained action head
+predicts eps ~ 0 and scores E[eps^2] ~ 1; a model that memorises the batch drives L_fast towards
+0, but only slowly: eps-prediction at small t needs the memorised action to a precision of
+sqrt(1 - alpha_bar_t). What makes it fast is the official recipe's own knob,
+``repeated_diffusion_steps`` (noise draws per sample and step): measured on 2 CPU cores at
+lr 3e-3, L_fast after 300 steps is 0.45 with 3 draws (2.2x; 10x takes ~500 steps), 0.049 with 8
+(20x), 0.027 with 16 (37x; 10x by step ~150). The test uses 16 and stops once 10x is reached.
 """
 
 from __future__ import annotations
@@ -29,17 +30,14 @@ WINDOW = 5  # steps averaged on each side
 
 @pytest.mark.slow
 def test_tiny_overfits_one_batch():
-  config = micro_config()
+  config = micro_config(**{"diffusion.repeated_diffusion_steps": 16})
   for k, v in {"steps": MAX_STEPS, "warmup_steps": 10, "learning_rate": 3e-3,
                "ema_decay": 0.0}.items():
     config.train[k] = v
   mesh = sharding.make_mesh(config.train.mesh)
   optimizer = optimizer_lib.make_optimizer(config.train)
-  def fixed_noise_loss(params, model_config, batch, rng):
-    del rng  # the same timesteps and noise every step: part of the fixed batch
-    return losses.fis_loss(params, model_config, batch, jax.random.PRNGKey(1))
-
-  step = fast_jit(train_step.make_train_step(config, fixed_noise_loss, optimizer, mesh))
+  # losses.fis_loss draws new timesteps and noise from each step's rng.
+  step = fast_jit(train_step.make_train_step(config, losses.fis_loss, optimizer, mesh))
   state = fast_jit(lambda r: train_step.init_train_state(config, fis.init_params, optimizer, r))(
       jax.random.PRNGKey(0))
   batch = random_batch(config.model, 4, seed=0)
