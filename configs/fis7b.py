@@ -59,4 +59,6 @@ def get_config(arg: str | None = None):
   config.sim.num_points = 1024
   config.data.batch_size = 256
   config.train.learning_rate = 2e-5
+  config.train.warmup_steps = 100
+  config.train.steps = 2000  # set for the data at hand; tiny's 800 suits its own run only
   return config

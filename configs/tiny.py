@@ -129,7 +129,9 @@ def get_config(arg: str | None = None):
   )
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
-  data.batch_size = 32  # global batch; each of P processes gets batch_size / P samples
+  # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~12 min on
+  # 2 CPU cores (0.89 s a step; batch 32 is 2.0 s a step for the same 16 samples/s).
+  data.batch_size = 16
   data.shuffle_seed = 0  # seeds shuffling, System 2 offsets j, mixture draws, augmentation
   # Episodes decoded into memory at once per dataset and host: a smaller shard stays in memory
   # for the whole run; a larger one streams through blocks of this many episodes.
@@ -144,9 +146,11 @@ def get_config(arg: str | None = None):
   # ----------------------------------------------------------------------------------------------
   # Training (fisjax/training).
   train = config.train = ml_collections.ConfigDict()
-  train.steps = 2000  # optimizer updates (each of data.batch_size samples, the global batch)
-  train.learning_rate = 3e-4  # peak of the schedule: linear warmup, then cosine decay
-  train.warmup_steps = 100  # linear warmup from 0 over this many steps
+  train.steps = 800  # optimizer updates (each of data.batch_size samples, the global batch)
+  # Peak of the schedule: linear warmup, then cosine decay. 1e-3 for the tiny model's short
+  # run (fis7b: 2e-5, as OpenVLA / FiS-VLA fine-tune).
+  train.learning_rate = 1e-3
+  train.warmup_steps = 50  # linear warmup from 0 over this many steps
   train.end_learning_rate = 0.0  # the cosine reaches this at train.steps
   train.adam_b1 = 0.9  # AdamW betas and epsilon (the optax / PyTorch defaults, as OpenVLA)
   train.adam_b2 = 0.999
@@ -157,7 +161,7 @@ def get_config(arg: str | None = None):
   train.ema_decay = 0.0  # 0 disables the EMA of params; e.g. 0.999 keeps ema_params in the state
   train.log_every = 20  # steps between metrics.jsonl / TensorBoard records (window means)
   train.tensorboard = True  # also write TensorBoard event files into the workdir
-  train.checkpoint_every = 500  # steps between checkpoints (and one at the end)
+  train.checkpoint_every = 200  # steps between checkpoints (and one at the end)
   train.keep_checkpoints = 3  # most recent checkpoints kept on disk
   # Device mesh: "data" replicates params, "fsdp" shards them (and both split the batch).
   train.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))  # -1: all remaining devices
