@@ -111,3 +111,35 @@ def random_params(config, seed: int = 0) -> dict:
     return jnp.asarray(value, s.dtype)
 
   return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def overfit_history(draws: int, steps: int, lr: float = 3e-3,
+                    schedule: str = "squaredcos_cap_v2", stop=None) -> np.ndarray:
+  """L_fast per step of the real train step (fis_loss, AdamW, clipping, warmup + cosine) on one
+  fixed random batch of 4 at the micro sizes, with fresh diffusion timesteps and noise every
+  step and ``draws`` of them per sample (``repeated_diffusion_steps``). ``stop(history)`` ends
+  the run early when it returns True. Used by tests/test_overfit.py and benchmarks/overfit.py.
+  """
+  from fisjax import losses  # noqa: PLC0415
+  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax.training import optimizer as optimizer_lib  # noqa: PLC0415
+  from fisjax.training import sharding, train_step  # noqa: PLC0415
+
+  config = micro_config(**{"diffusion.repeated_diffusion_steps": draws,
+                           "diffusion.schedule": schedule})
+  for k, v in {"steps": steps, "warmup_steps": 10, "learning_rate": lr, "ema_decay": 0.0}.items():
+    config.train[k] = v
+  mesh = sharding.make_mesh(config.train.mesh)
+  optimizer = optimizer_lib.make_optimizer(config.train)
+  # losses.fis_loss draws new timesteps and noise from each step's rng.
+  step = fast_jit(train_step.make_train_step(config, losses.fis_loss, optimizer, mesh))
+  state = fast_jit(lambda r: train_step.init_train_state(config, fis.init_params, optimizer, r))(
+      jax.random.PRNGKey(0))
+  batch = random_batch(config.model, 4, seed=0)
+  history = []
+  for _ in range(steps):
+    state, metrics = step(state, batch)
+    history.append(float(metrics["l_fast"]))
+    if stop is not None and stop(history):
+      break
+  return np.asarray(history)

@@ -13,16 +13,10 @@ lr 3e-3, L_fast after 300 steps is 0.45 with 3 draws (2.2x; 10x takes ~500 steps
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
 
-from _model_testing import micro_config, random_batch
-from _policy_fixtures import fast_jit
-from fisjax import losses
-from fisjax.models import fis
-from fisjax.training import optimizer as optimizer_lib
-from fisjax.training import sharding, train_step
+from _model_testing import overfit_history
 
 MAX_STEPS = 300
 WINDOW = 5  # steps averaged on each side
@@ -30,23 +24,10 @@ WINDOW = 5  # steps averaged on each side
 
 @pytest.mark.slow
 def test_tiny_overfits_one_batch():
-  config = micro_config(**{"diffusion.repeated_diffusion_steps": 16})
-  for k, v in {"steps": MAX_STEPS, "warmup_steps": 10, "learning_rate": 3e-3,
-               "ema_decay": 0.0}.items():
-    config.train[k] = v
-  mesh = sharding.make_mesh(config.train.mesh)
-  optimizer = optimizer_lib.make_optimizer(config.train)
-  # losses.fis_loss draws new timesteps and noise from each step's rng.
-  step = fast_jit(train_step.make_train_step(config, losses.fis_loss, optimizer, mesh))
-  state = fast_jit(lambda r: train_step.init_train_state(config, fis.init_params, optimizer, r))(
-      jax.random.PRNGKey(0))
-  batch = random_batch(config.model, 4, seed=0)
-  history = []
-  for i in range(MAX_STEPS):
-    state, metrics = step(state, batch)
-    history.append(float(metrics["l_fast"]))
-    if i >= 2 * WINDOW and np.mean(history[-WINDOW:]) * 10 <= np.mean(history[:WINDOW]):
-      break
+  def reached(h):
+    return len(h) > 2 * WINDOW and np.mean(h[-WINDOW:]) * 10 <= np.mean(h[:WINDOW])
+
+  history = overfit_history(draws=16, steps=MAX_STEPS, lr=3e-3, stop=reached)
   first, last = np.mean(history[:WINDOW]), np.mean(history[-WINDOW:])
   print(f"\nL_fast {first:.4f} (first {WINDOW} steps) -> {last:.4f} (steps "
         f"{len(history) - WINDOW + 1}-{len(history)}): {first / last:.1f}x in {len(history)} steps")
