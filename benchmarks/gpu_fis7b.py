@@ -123,6 +123,7 @@ from fisjax.models.fis import FiSVLA  # noqa: E402
 from jax.experimental import pallas as pl  # noqa: E402
 
 RESULTS: dict = {}
+PIECES: dict = {}  # jitted pieces kept for the profile (no second compile)
 
 
 def log(*a):
@@ -287,24 +288,13 @@ def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True) -> 
     r.update(fisjax_pieces(params, model, mc, chunk, obs, aux, key))
   if pieces and ARGS.profile:
     r["dispatch"] = dispatch_cost(params)
-    apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)  # noqa: E731
-    prefix_fn = jax.jit(lambda p, aux, o: apply(p, aux["latent"], aux["latent_mask"], o,
-                                                1 + chunk, method=FiSVLA.system1_prefix))
-    vision = jax.jit(lambda p, im: apply(p, im, method=FiSVLA.encode_images))
-    points = jax.jit(lambda p, x: apply(p, x, method=FiSVLA.encode_points))
+    denoise, prefix, t, x_t = PIECES["denoise"]
     r["profile"] = profile_calls({
         "system2": lambda: s2(params, obs[0]),
         "system1": lambda: s1(params, key, obs[1], aux),
-        "s1_prefix": lambda: prefix_fn(params, aux, obs[1]),
-        "vision": lambda: vision(params, obs[1]["images"]),
-        "points": lambda: points(params, obs[1]["point_cloud"]),
-    }, os.path.join(ARGS.profile, f"{attn}_chunk{chunk}"))
-    denoise = jax.jit(lambda p, pre, t, x: apply(p, pre, t, x, method=FiSVLA.system1_denoise))
-    pre = prefix_fn(params, aux, obs[1])
-    t = jnp.full((1,), 75, jnp.int32)
-    x_t = jax.random.normal(key, (1, chunk, mc.action_dim), jnp.float32)
-    r["profile"].update(profile_calls({"denoise_step": lambda: denoise(params, pre, t, x_t)},
-                                      os.path.join(ARGS.profile, f"{attn}_chunk{chunk}")))
+        "refresh": lambda: both(params, key, obs[0]),
+        "denoise_step": lambda: denoise(params, prefix, t, x_t),
+    }, os.path.join(ARGS.profile, f"{variant['name']}_chunk{chunk}"))
   return fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key)
 
 
@@ -336,6 +326,7 @@ def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
   denoise = jax.jit(lambda p, pre, t, x: apply(p, pre, t, x, method=FiSVLA.system1_denoise))
   r["denoise_step"] = jax_timed("  one denoising step (cached prefix)", denoise, params, prefix,
                                 t, x_t)
+  PIECES["denoise"] = (denoise, prefix, t, x_t)
   schedule = sampling.sampling_schedule(c)
 
   def sample(p, pre, k):
@@ -927,27 +918,33 @@ def main():
   chunks = [int(c) for c in ARGS.chunks.split(",")]
   variants = [parse_variant(v) for v in ARGS.variants.split(",")]
 
-  if not ARGS.no_reference:
-    RESULTS["reference"] = reference_inference(chunks)
-    save()
+  # Order: fisjax's first variant, the reference, the other variants, training; results are
+  # saved after each, so a run cut short by its time limit still reports what it finished.
+  params = None
   if not ARGS.no_inference:
     t0 = time.perf_counter()
     params = random_bf16_params(model_config(1))
     log(f"\nrandom bf16 params: {fisjax.count_params(params) / 1e9:.2f} B, made on {dev} in "
         f"{time.perf_counter() - t0:.1f} s")
-    for vi, variant in enumerate(variants):
-      for i, chunk in enumerate(chunks if vi == 0 else chunks[:1]):
-        try:
-          RESULTS[f"fisjax_{variant['name']}_chunk{chunk}"] = fisjax_inference(
-              params, chunk, variant, pieces=vi == 0 and i == 0)
-          save()
-        except Exception as e:  # noqa: BLE001  e.g. cuDNN refusing a shape: report, go on
-          if vi == 0:
-            raise
-          log(f"  variant {variant['name']} failed: {type(e).__name__}: {str(e)[:400]}")
-          use_attention("xla")
-          use_fps("xla")
-    del params
+  for vi, variant in enumerate(variants if params is not None else []):
+    if vi == 1 and not ARGS.no_reference:
+      RESULTS["reference"] = reference_inference(chunks)
+      save()
+    for i, chunk in enumerate(chunks if vi == 0 else chunks[:1]):
+      try:
+        RESULTS[f"fisjax_{variant['name']}_chunk{chunk}"] = fisjax_inference(
+            params, chunk, variant, pieces=vi == 0 and i == 0)
+        save()
+      except Exception as e:  # noqa: BLE001  e.g. cuDNN refusing a shape: report, go on
+        if vi == 0:
+          raise
+        log(f"  variant {variant['name']} failed: {type(e).__name__}: {str(e)[:400]}")
+        use_attention("xla")
+        use_fps("xla")
+  if "reference" not in RESULTS and not ARGS.no_reference:
+    RESULTS["reference"] = reference_inference(chunks)
+    save()
+  del params
   if not ARGS.no_train:
     RESULTS["train"] = fisjax_training()
   save()
