@@ -76,6 +76,8 @@ def parse_args(argv=None):
   p.add_argument("--no-reference", action="store_true", help="skip the PyTorch reference")
   p.add_argument("--no-train", action="store_true", help="skip the training benchmark")
   p.add_argument("--no-inference", action="store_true", help="skip fisjax inference")
+  p.add_argument("--no-pieces", action="store_true",
+                 help="skip timing System 1's and System 2's pieces alone (saves ~1 min of compiles)")
   p.add_argument("--variants", default="xla",
                  help="fisjax inference variants, comma-separated, each '+'-joined options: "
                       "attention 'xla' or 'cudnn' (jax.nn.dot_product_attention), 'pallas' "
@@ -256,7 +258,8 @@ def parse_variant(text: str) -> dict:
           "fps": "pallas" if "pallas" in opts else "xla", "pack": "nopack" not in opts}
 
 
-def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True) -> dict:
+def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True,
+                     profile: bool = False) -> dict:
   config = model_config(chunk)
   config.model.vision.pack_points = variant["pack"]
   mc = config.model
@@ -286,15 +289,16 @@ def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True) -> 
 
   if pieces:
     r.update(fisjax_pieces(params, model, mc, chunk, obs, aux, key))
-  if pieces and ARGS.profile:
+  if profile and ARGS.profile:
     r["dispatch"] = dispatch_cost(params)
-    denoise, prefix, t, x_t = PIECES["denoise"]
-    r["profile"] = profile_calls({
-        "system2": lambda: s2(params, obs[0]),
-        "system1": lambda: s1(params, key, obs[1], aux),
-        "refresh": lambda: both(params, key, obs[0]),
-        "denoise_step": lambda: denoise(params, prefix, t, x_t),
-    }, os.path.join(ARGS.profile, f"{variant['name']}_chunk{chunk}"))
+    calls = {"system2": lambda: s2(params, obs[0]),
+             "system1": lambda: s1(params, key, obs[1], aux),
+             "refresh": lambda: both(params, key, obs[0])}
+    if pieces:
+      denoise, prefix, t, x_t = PIECES["denoise"]
+      calls["denoise_step"] = lambda: denoise(params, prefix, t, x_t)
+    r["profile"] = profile_calls(calls, os.path.join(ARGS.profile,
+                                                     f"{variant['name']}_chunk{chunk}"))
   return fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key)
 
 
@@ -933,7 +937,8 @@ def main():
     for i, chunk in enumerate(chunks if vi == 0 else chunks[:1]):
       try:
         RESULTS[f"fisjax_{variant['name']}_chunk{chunk}"] = fisjax_inference(
-            params, chunk, variant, pieces=vi == 0 and i == 0)
+            params, chunk, variant, pieces=vi == 0 and i == 0 and not ARGS.no_pieces,
+            profile=vi == 0 and i == 0)
         save()
       except Exception as e:  # noqa: BLE001  e.g. cuDNN refusing a shape: report, go on
         if vi == 0:
