@@ -6,12 +6,16 @@
 One run measures, on the same device:
 
 1. fisjax inference (``configs/fis7b.py``, random bf16 weights made on the device, batch 1):
-   System 2 refresh (``sampling.system2_fn``: vision towers + all LLM blocks over
-   ``[vision tokens | prompt]``), System 1 call (``sampling.system1_fn``: fresh vision of the
-   newest image, point tokens through both towers, the prefix through the last ``s1_blocks``
-   blocks into a KV cache, then 4 DDIM steps on the ``1 + H`` changing tokens), their pieces, and
-   the control loop as a robot runs it (System 2 every ``slow_fast_ratio`` steps, System 1 every
-   step, each step waiting for its actions), for action chunks 1 and 8.
+   System 2 refresh (``sampling.system2_fn``: vision towers + the LLM blocks before System 1's
+   over ``[vision tokens | prompt]``), System 1 call (``sampling.system1_fn``: fresh vision of
+   the newest image with the point tokens packed beside it in the towers, the prefix through the
+   last ``s1_blocks`` blocks into a KV cache, then 4 DDIM steps on the ``1 + H`` changing
+   tokens), a refreshing step (``sampling.refresh_fn``: both on one obs, vision once), their
+   pieces, and the control loop as a robot runs it (a refreshing step every ``slow_fast_ratio``
+   steps, System 1 alone at the others, each step waiting for its actions; also with System 2
+   and System 1 as separate calls), for action chunks 1 and 8. ``--variants`` adds runs with
+   other options (cuDNN attention, the Pallas FPS, points in their own tower pass), each against
+   the first in the same process; ``--profile`` adds where the time goes.
 2. The reference built as the official code builds it (CloudEngineHub/Fast-in-Slow,
    ``FiSvla.predict_action`` / ``PrismaticVLM``): PyTorch eager, bf16, timm
    ``vit_large_patch14_reg4_dinov2`` and ``vit_so400m_patch14_siglip_224`` (features of the
