@@ -127,6 +127,17 @@ def uniform(rng: jax.Array, low, high) -> jax.Array:
   return jax.random.uniform(rng, low.shape, minval=low, maxval=high)
 
 
+def place_hinged(data: mjx.Data, layout: Layout, rng: jax.Array, body: int, hinge_qadr: int,
+                 xy_low, xy_high, max_yaw: float, open_range) -> tuple[mjx.Data, Layout]:
+  """The randomisation of the hinged tasks: ``body`` on the table (z = 0) at a uniform xy in
+  ``[xy_low, xy_high]`` (m) and yaw in ``[-max_yaw, max_yaw]`` (rad), its hinge (qpos address
+  ``hinge_qadr``) open by a uniform angle in ``open_range`` (rad). Returns ``(data, layout)``."""
+  k_pos, k_yaw, k_open = jax.random.split(rng, 3)
+  xy = uniform(k_pos, xy_low, xy_high)
+  layout = layout.place(body, jnp.array([xy[0], xy[1], 0.0]), uniform(k_yaw, -max_yaw, max_yaw))
+  return data.replace(qpos=data.qpos.at[hinge_qadr].set(uniform(k_open, *open_range))), layout
+
+
 def yaw_quat(yaw: jax.Array) -> jax.Array:
   """[4] quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
   yaw = jnp.asarray(yaw, jnp.float32)

@@ -79,12 +79,8 @@ class CloseBox(base.Task):
     return data.qpos[self._lid]
 
   def randomise(self, data, layout, rng):
-    k_pos, k_yaw, k_lid = jax.random.split(rng, 3)
-    xy = base.uniform(k_pos, (0.45, -0.15), (0.55, 0.15))
-    layout = layout.place(self._box, jnp.array([xy[0], xy[1], 0.0]),
-                          base.uniform(k_yaw, -0.3, 0.3))
-    data = data.replace(qpos=data.qpos.at[self._lid].set(base.uniform(k_lid, 0.6, 1.1)))
-    return data, layout
+    return base.place_hinged(data, layout, rng, self._box, self._lid, (0.45, -0.15),
+                             (0.55, 0.15), 0.3, (0.6, 1.1))
 
   def success(self, data):
     return self.lid_angle(data) < CLOSED_ANGLE

@@ -97,12 +97,8 @@ class CloseFridge(base.Task):
     return data.qpos[self._door]
 
   def randomise(self, data, layout, rng):
-    k_pos, k_yaw, k_open = jax.random.split(rng, 3)
-    xy = base.uniform(k_pos, (0.4, -0.1), (0.48, 0.1))
-    layout = layout.place(self._fridge, jnp.array([xy[0], xy[1], 0.0]),
-                          base.uniform(k_yaw, -0.3, 0.3))
-    angle = base.uniform(k_open, *OPEN_RANGE)
-    return data.replace(qpos=data.qpos.at[self._door].set(angle)), layout
+    return base.place_hinged(data, layout, rng, self._fridge, self._door, (0.4, -0.1),
+                             (0.48, 0.1), 0.3, OPEN_RANGE)
 
   def success(self, data):
     return self.door_angle(data) < CLOSED_ANGLE

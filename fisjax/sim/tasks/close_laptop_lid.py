@@ -83,12 +83,8 @@ class CloseLaptopLid(base.Task):
     return data.qpos[self._screen]
 
   def randomise(self, data, layout, rng):
-    k_pos, k_yaw, k_open = jax.random.split(rng, 3)
-    xy = base.uniform(k_pos, (0.47, -0.12), (0.57, 0.12))
-    layout = layout.place(self._laptop, jnp.array([xy[0], xy[1], 0.0]),
-                          base.uniform(k_yaw, -0.3, 0.3))
-    angle = base.uniform(k_open, *OPEN_RANGE)
-    return data.replace(qpos=data.qpos.at[self._screen].set(angle)), layout
+    return base.place_hinged(data, layout, rng, self._laptop, self._screen, (0.47, -0.12),
+                             (0.57, 0.12), 0.3, OPEN_RANGE)
 
   def success(self, data):
     return self.screen_angle(data) < CLOSED_ANGLE

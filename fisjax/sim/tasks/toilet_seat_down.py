@@ -93,12 +93,8 @@ class ToiletSeatDown(base.Task):
     return data.qpos[self._seat]
 
   def randomise(self, data, layout, rng):
-    k_pos, k_yaw, k_open = jax.random.split(rng, 3)
-    xy = base.uniform(k_pos, (0.48, -0.15), (0.58, 0.15))
-    layout = layout.place(self._toilet, jnp.array([xy[0], xy[1], 0.0]),
-                          base.uniform(k_yaw, -0.35, 0.35))
-    angle = base.uniform(k_open, *OPEN_RANGE)
-    return data.replace(qpos=data.qpos.at[self._seat].set(angle)), layout
+    return base.place_hinged(data, layout, rng, self._toilet, self._seat, (0.48, -0.15),
+                             (0.58, 0.15), 0.35, OPEN_RANGE)
 
   def success(self, data):
     return self.seat_angle(data) < CLOSED_ANGLE
