@@ -10,6 +10,7 @@ import functools
 
 import fisjax  # noqa: F401  (sets the MJX XLA flag before JAX starts)
 import jax
+import numpy as np
 
 from fisjax import sim
 
@@ -34,3 +35,10 @@ def expert_rollout(task: str, rng: jax.Array, batch: int, mode: str = "keyframe"
     action, _ = expert(state)
     state = step(state, action)
   return first, state
+
+
+def assert_solved(first, last) -> None:
+  """The success predicate is False in every first state, True and done in every last one."""
+  np.testing.assert_array_equal(first.metrics["success"], 0.0)
+  np.testing.assert_array_equal(last.metrics["success"], 1.0)
+  np.testing.assert_array_equal(last.done, 1.0)

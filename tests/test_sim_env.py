@@ -113,8 +113,6 @@ def test_nan_and_out_of_range_actions_are_flagged_not_propagated(close_box):
 @pytest.mark.parametrize("task", ["close_box", "phone_on_base"])
 def test_success_predicate_false_at_reset_true_after_expert(task):
   first, last = sim_cache.expert_rollout(task, jax.random.key(7), BATCH)
-  np.testing.assert_array_equal(first.metrics["success"], 0.0)
-  np.testing.assert_array_equal(last.metrics["success"], 1.0)
-  np.testing.assert_array_equal(last.done, 1.0)
+  sim_cache.assert_solved(first, last)
   env = sim_cache.env(task)
   assert int(last.info["phase"].max()) == len(env.task.plan) - 1

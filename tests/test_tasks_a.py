@@ -174,9 +174,7 @@ def test_sweep_success_region():
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_succeeds_keyframe(task):
   first, last = sim_cache.expert_rollout(task, jax.random.key(11), BATCH)
-  np.testing.assert_array_equal(first.metrics["success"], 0.0)
-  np.testing.assert_array_equal(last.metrics["success"], 1.0)
-  np.testing.assert_array_equal(last.done, 1.0)
+  sim_cache.assert_solved(first, last)
   env = sim_cache.env(task)
   assert int(last.info["phase"].max()) == len(env.task.plan) - 1
   assert len(env.task.plan) == max(env.task.waypoint_phases) + 1

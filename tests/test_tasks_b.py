@@ -76,9 +76,7 @@ def test_tasks_are_registered_with_text():
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_solves_from_random_states(task):
   env, first, last = rollout(task)
-  np.testing.assert_array_equal(first.metrics["success"], 0.0)
-  np.testing.assert_array_equal(last.metrics["success"], 1.0)
-  np.testing.assert_array_equal(last.done, 1.0)
+  sim_cache.assert_solved(first, last)
   # It went through every phase of the plan, and no state became NaN.
   assert int(last.info["phase"].min()) == len(env.task.plan) - 1
   assert np.isfinite(np.asarray(last.data.qpos)).all()
