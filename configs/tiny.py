@@ -182,6 +182,8 @@ def get_config(arg: str | None = None):
   sim.domain = ml_collections.ConfigDict(dict(colours=False, lighting=False, distractors=0))
 
   evaluation = config.eval = ml_collections.ConfigDict()
+  # Episodes per seed, run as one vmapped batch. Also the dataset collection's batch: eval.py
+  # then loads the env programs that train.py's collection compiled (the compilation cache).
   evaluation.episodes = 20
   evaluation.seeds = 3
   evaluation.tasks = "all"

@@ -35,3 +35,30 @@ def param_breakdown(params, depth: int = 1) -> dict[str, int]:
     key = "/".join(str(getattr(p, "key", getattr(p, "idx", p))) for p in path[:depth])
     out[key] = out.get(key, 0) + int(np.prod(leaf.shape, dtype=np.int64))
   return out
+
+
+_CACHE_EVENTS = {"/jax/compilation_cache/cache_hits": "hits",
+                 "/jax/compilation_cache/cache_misses": "misses"}
+_cache_counts = {"hits": 0, "misses": 0}
+_cache_listening = False
+
+
+def _count_cache_event(event: str, **kwargs) -> None:
+  del kwargs
+  if event in _CACHE_EVENTS:
+    _cache_counts[_CACHE_EVENTS[event]] += 1
+
+
+def compilation_cache_counts() -> dict[str, int]:
+  """``{"hits", "misses"}`` of JAX's persistent compilation cache in this process so far.
+
+  Counted from the first call of this function on (it registers a ``jax.monitoring``
+  listener), so call it once before the work to measure and take the difference after. A miss
+  is a program that was compiled (and, taking over ``jax_persistent_cache_min_compile_time_secs``,
+  written); programs compiled with the cache off count as neither.
+  """
+  global _cache_listening
+  if not _cache_listening:
+    jax.monitoring.register_event_listener(_count_cache_event)
+    _cache_listening = True
+  return dict(_cache_counts)

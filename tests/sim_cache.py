@@ -23,8 +23,7 @@ def env(task: str, mode: str = "keyframe", control: str = "ee") -> sim.Env:
 @functools.lru_cache(maxsize=None)
 def batched(task: str, mode: str = "keyframe"):
   """(reset, step, expert), each ``jax.jit(jax.vmap(...))`` of the env's method."""
-  e = env(task, mode)
-  return jax.jit(jax.vmap(e.reset)), jax.jit(jax.vmap(e.step)), jax.jit(jax.vmap(e.expert))
+  return tuple(sim.batched(env(task, mode)))[1:]
 
 
 def expert_rollout(task: str, rng: jax.Array, batch: int, mode: str = "keyframe"):

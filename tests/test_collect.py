@@ -15,8 +15,11 @@ import jax
 import numpy as np
 import pytest
 
+import fisjax
 import sim_cache
 from fisjax.data import rlds
+from fisjax.eval import rollout as rollout_lib
+from fisjax import sim
 from fisjax.sim import collect as collect_lib
 from fisjax.sim import tasks as tasks_lib
 
@@ -156,6 +159,36 @@ def test_interrupted_run_is_incomplete_then_resumes_to_the_same_data(collected, 
   # A finished dataset is left alone.
   assert collect_lib.collect(TASK, episodes, str(tmp_path), settings=SETTINGS, progress=False,
                              log=lambda *_: None)["stats"] == {}
+
+
+def _first_difference(a: str, b: str) -> str:
+  for i, (x, y) in enumerate(zip(a.splitlines(), b.splitlines())):
+    if x != y:
+      return f"line {i}: {x[:300]!r} != {y[:300]!r}"
+  return f"lengths {len(a)} != {len(b)}"
+
+
+@pytest.mark.slow
+def test_eval_builds_the_collections_env_programs(collected):
+  """eval's env, built from the config as evaluate() builds it, lowers to the collection's step
+  program, text for text: JAX's persistent compilation cache, keyed on the program, then hands
+  eval.py the env programs that train.py's collection compiled (docs/benchmarks.md,
+  "Evaluation", has the cross-process measurement). Both are traced here, one after the other:
+  a program's private-function names follow its process's trace history (fisjax.sim.warm_up)."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
+      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
+      "model.pointcloud.num_points": 32, "eval.episodes": BATCH})
+  settings = collect_lib.settings_from_config(config)
+  assert settings == SETTINGS  # the collection's batch is eval.episodes
+  collected_step = sim.batched(collect_lib.make_env(TASK, settings)).step
+  eval_step = sim.batched(rollout_lib.make_env(TASK, config)).step
+  state = collect_lib._batched(TASK, SETTINGS).reset(collect_lib.episode_keys(TASK, 0, SETTINGS))
+  args = (state, rollout_lib.hold_action(BATCH))
+  a = collected_step._fn.lower(*args).as_text()
+  b = eval_step._fn.lower(*args).as_text()
+  assert "tensor<4x16x16x3xui8>" in a  # the whole program, camera included
+  assert a == b, _first_difference(a, b)
 
 
 def test_successful_episodes_keeps_successes_and_their_valid_prefix():

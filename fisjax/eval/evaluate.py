@@ -7,8 +7,10 @@
 Tasks: ``"all"`` evaluates every task the sim has implemented and reports the others as skipped
 (with the reason); naming a task that is not implemented is an error before anything compiles.
 The envs of upcoming tasks are built and compiled in background threads
-(``compile_workers``) while the current task rolls out: XLA compiles one program on one core,
-so on a multi-core machine the compiles of several tasks overlap each other and the rollouts.
+(``compile_workers``, default one) while the current task rolls out. With the compilation
+cache on and ``episodes`` equal to the collection's batch, the env programs are loaded: the
+dataset collection (``train.py``) compiled and cached them, and one thread traces them in the
+order the collection did (:func:`fisjax.sim.warm_up` says why the order matters).
 """
 
 from __future__ import annotations
@@ -18,12 +20,14 @@ import datetime
 import os
 import platform
 import sys
+import threading
 import time
 from typing import Any, Sequence
 
 import jax
 import numpy as np
 
+from fisjax import utils
 from fisjax.eval import report as report_lib
 from fisjax.eval import rollout as rollout_lib
 
@@ -56,16 +60,24 @@ def resolve_tasks(tasks: str | Sequence[str]) -> tuple[list[str], dict[str, str]
   return [t for t in names if t in implemented], skipped
 
 
+#: Held by whatever traces: the env preparation thread and the policy's first control step.
+#: One trace at a time keeps each env program's trace order that of the dataset collection,
+#: so that the compilation cache serves collection's programs (see fisjax.sim.warm_up).
+_TRACE_LOCK = threading.Lock()
+
+
 def _prepare_env(task: str, config, episodes: int) -> dict:
   """Builds a task's env and compiles its batched reset and step (warm-up calls)."""
   t0 = time.perf_counter()
+  from fisjax import sim  # noqa: PLC0415
+
   env = rollout_lib.make_env(task, config)
-  reset = rollout_lib.CountingJit(jax.vmap(env.reset))
-  step = rollout_lib.CountingJit(jax.vmap(env.step))
-  state = reset(jax.random.split(jax.random.PRNGKey(0), episodes))
-  hold = rollout_lib.hold_action(episodes, env.action_dim)
-  state = step(state, hold)
-  jax.block_until_ready(step(state, hold))  # a step's output fed back may compile once more
+  # The same programs as the dataset collection's (sim.batched): with the compilation cache on
+  # and episodes == the collection batch, these load instead of compiling.
+  fns = sim.batched(env)
+  with _TRACE_LOCK:
+    sim.warm_up(fns, episodes)
+  reset, step = fns.reset, fns.step
   return {"env": env, "reset": reset, "step": step, "compile_s": time.perf_counter() - t0}
 
 
@@ -77,7 +89,7 @@ def machine_info() -> dict:
 
 def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None = None,
              seeds: int | None = None, tasks: str | Sequence[str] | None = None,
-             seed: int = 0, record: int | None = None, compile_workers: int = 2,
+             seed: int = 0, record: int | None = None, compile_workers: int = 1,
              progress: bool = True, method: str | None = None, meta: dict | None = None,
              log=print) -> dict:
   """Rolls ``policy`` out on the requested tasks and (if ``out_dir``) writes the report.
@@ -91,7 +103,9 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     episodes, seeds, tasks, record: default ``config.eval.episodes``, ``.seeds``, ``.tasks``,
       ``.gifs_per_task``.
     seed: base PRNG seed of resets and policy noise.
-    compile_workers: background threads compiling upcoming tasks' envs (0: compile in turn).
+    compile_workers: background threads preparing upcoming tasks' envs (0: in turn). One
+      thread traces them in the collection's order; with more, their compiles (cache misses)
+      overlap, but their traces are serialised by a lock in an order of their own.
     progress: a tqdm bar over control steps.
     method: the row name of the table.
     meta: extra entries for ``results.json``.
@@ -112,11 +126,13 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     raise ValueError("eval: none of the requested tasks is implemented in fisjax.sim yet")
 
   t_start = time.perf_counter()
+  cache_before = utils.compilation_cache_counts()
   policy_fn = policy.policy_fn(dataset=_sim_dataset(policy))
   loop_options = {"temporal_ensemble": bool(ev.temporal_ensemble)}
   if "ensemble_weight" in ev:
     loop_options["ensemble_weight"] = float(ev.ensemble_weight)
-  controller = rollout_lib.PolicyController(policy_fn, policy.params, **loop_options)
+  controller = rollout_lib.PolicyController(policy_fn, policy.params, trace_lock=_TRACE_LOCK,
+                                            **loop_options)
 
   pool = None
   if compile_workers > 0:
@@ -173,7 +189,13 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
                 "sample_timesteps": mc.diffusion.sample_timesteps},
       "sim": config.sim.to_dict(),
       "temporal_ensemble": loop_options["temporal_ensemble"],
+      # Programs loaded from the persistent compilation cache (e.g. the env programs of the
+      # dataset collection) and programs compiled.
+      "compilation_cache": {k: v - cache_before[k]
+                            for k, v in utils.compilation_cache_counts().items()},
   }
+  cc = info["compilation_cache"]
+  log(f"eval: compilation cache: {cc['hits']} programs loaded, {cc['misses']} compiled")
   info.update(meta or {})
   summary = report_lib.summarize(results, batch=episodes, skipped=skipped, meta=info,
                                  all_tasks=sim_tasks.TASKS)

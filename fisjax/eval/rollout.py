@@ -15,6 +15,7 @@ one that reaches the horizon first is done with the flag 0).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from typing import Any, Callable
@@ -25,22 +26,7 @@ import numpy as np
 
 from fisjax.inference.policy import from_sim_obs
 from fisjax.inference.runner import ControlLoop
-
-
-class CountingJit:
-  """``jax.jit(fn)`` that counts its traces, so a caller can tell calls that compiled."""
-
-  def __init__(self, fn: Callable, **jit_kwargs):
-    self.traces = 0
-
-    def traced(*args):
-      self.traces += 1
-      return fn(*args)
-
-    self._fn = jax.jit(traced, **jit_kwargs)
-
-  def __call__(self, *args):
-    return self._fn(*args)
+from fisjax.sim.env import CountingJit, batched
 
 
 def _timed(fn, counter, *args):
@@ -109,11 +95,15 @@ class PolicyController:
   Args:
     policy: a :class:`~fisjax.inference.policy.PolicyFn`.
     params: its params.
+    trace_lock: a lock held during the control step's first calls (its trace and compile).
     **loop_options: :class:`ControlLoop` options.
   """
 
-  def __init__(self, policy, params, **loop_options):
+  def __init__(self, policy, params, trace_lock=None, **loop_options):
     self.policy, self.params = policy, params
+    # Held while the control step traces (its first calls), so that no env program traces in
+    # another thread at the same time (see fisjax.sim.warm_up).
+    self._trace_lock = trace_lock
     self.loop = ControlLoop(policy, **loop_options)
 
     def init(params, sim_obs, prompt, rng, cameras):
@@ -127,10 +117,17 @@ class PolicyController:
     self.step_fn = CountingJit(step, static_argnums=4)
 
   def init(self, env, state, prompt, rng):
-    return self._init(self.params, state.obs, prompt, rng, tuple(env.camera_names))
+    with self._tracing():
+      return self._init(self.params, state.obs, prompt, rng, tuple(env.camera_names))
 
   def act(self, env, carry, state, prompt):
-    return self.step_fn(self.params, carry, state.obs, prompt, tuple(env.camera_names))
+    with self._tracing():
+      return self.step_fn(self.params, carry, state.obs, prompt, tuple(env.camera_names))
+
+  def _tracing(self):
+    if self._trace_lock is None or self.step_fn.traces > 0:
+      return contextlib.nullcontext()
+    return self._trace_lock
 
   @property
   def traces(self) -> int:
@@ -152,12 +149,14 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
     seed: seed ``s`` of task ``task_index`` resets from
       ``fold_in(fold_in(PRNGKey(seed), s), task_index)``.
     record: episodes of the first seed whose frames are kept (for GIFs; needs a camera).
-    reset, step: ``jax.jit(jax.vmap(env.reset/step))`` to reuse (default: compiled here).
+    reset, step: ``jax.jit(jax.vmap(env.reset/step))`` to reuse (default: ``sim.batched(env)``'s,
+      compiled here).
     on_step: called after every control step (progress bars).
     on_seed: called after each seed with ``(seed, success [episodes])``.
   """
-  reset = reset or CountingJit(jax.vmap(env.reset))
-  step = step or CountingJit(jax.vmap(env.step))
+  if reset is None or step is None:
+    fns = batched(env)
+    reset, step = reset or fns.reset, step or fns.step
   policy = getattr(controller, "policy", None)
   instructions = tuple(env.task.instructions)
   prompts = policy.tokenize(list(instructions)) if policy is not None else None

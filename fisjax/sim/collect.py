@@ -5,9 +5,10 @@
         --out /tmp/d
 
 writes ``<out>/fisjax_sim/1.0.0`` (docs/design.md, "The sim dataset"), which
-``configs/tiny.py``'s data section reads. The environments run in vmapped batches: one jitted
-call resets ``--batch`` environments and rolls the expert out for the task's horizon under
-``lax.scan`` (one compile per task). Only successful episodes are kept, ``--episodes`` per task.
+``configs/tiny.py``'s data section reads. The environments run in vmapped batches of ``--batch``:
+the env's jitted batched reset, expert and step (:func:`fisjax.sim.batched`, the programs that
+evaluation runs too) alternate for at most the task's horizon. Only successful episodes are kept,
+``--episodes`` per task.
 
 An episode of ``T`` steps holds, at step ``t``, the observation before the ``t``-th action, that
 action (the expert's), the plan text of the expert's phase, and the reward of the transition
@@ -85,9 +86,12 @@ class Settings:
 
 
 def settings_from_config(config, **overrides) -> Settings:
-  """The :class:`Settings` of a config's ``sim`` section (``configs/tiny.py``)."""
+  """The :class:`Settings` of a config's ``sim`` section (``configs/tiny.py``), with
+  ``config.eval.episodes`` as the batch."""
   sim, domain = config.sim, config.sim.domain
-  values = dict(seed=int(config.seed), mode=str(sim.mode), image_size=int(sim.image_size),
+  # The batch is evaluation's (config.eval.episodes, one seed's episodes at once): collection
+  # and eval.py then run the same env programs, which the compilation cache shares.
+  values = dict(batch=int(config.eval.episodes), seed=int(config.seed), mode=str(sim.mode), image_size=int(sim.image_size),
                 num_points=int(sim.num_points), colours=bool(domain.colours),
                 lighting=bool(domain.lighting), distractors=int(domain.distractors))
   values.update(overrides)
@@ -129,27 +133,51 @@ def make_env(task: str, settings: Settings) -> env_lib.Env:
 
 
 @functools.lru_cache(maxsize=None)
-def _rollout_fn(task: str, settings: Settings):
-  """``jit(rngs [B] -> per-step arrays [B, horizon, ...] and per-episode arrays [B, ...])``."""
-  env = make_env(task, settings)
-  camera = env.cameras[0]
+def _batched(task: str, settings: Settings) -> env_lib.Batched:
+  fns = env_lib.batched(make_env(task, settings))
+  env_lib.warm_up(fns, settings.batch)  # in evaluation's order (see warm_up)
+  return fns
 
-  def one(rng):
-    first = env.reset(rng)
 
-    def body(state, _):
-      action, phase = env.expert(state)
-      new = env.step(state, action)
-      out = {"obs": {k: state.obs[k] for k in _OBS_KEYS}, "action": action, "phase": phase,
-             "reward": new.reward, "valid": state.done == 0}
-      return new, out
+@functools.lru_cache(maxsize=None)
+def _extrinsics_fn(task: str, settings: Settings):
+  return jax.jit(jax.vmap(make_env(task, settings).cameras[0].extrinsics))
 
-    last, steps = jax.lax.scan(body, first, None, length=env.horizon)
-    return {"steps": steps, "success": last.metrics["success"] > 0,
-            "instruction": first.info["instruction"],
-            "extrinsics": camera.extrinsics(first.data)}
 
-  return jax.jit(jax.vmap(one))
+def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
+  """One batch of expert episodes, as host arrays.
+
+  The env's batched reset, step and expert (:func:`fisjax.sim.batched`) alternate in a Python
+  loop for at most the task's horizon, stopping once every episode is done. They are the
+  programs ``eval.py`` runs, so with the compilation cache on (``train.py`` turns it on before
+  collecting) an evaluation at the collection's batch size loads them instead of compiling.
+
+  Args:
+    rngs: [batch] reset keys (:func:`episode_keys`).
+
+  Returns:
+    ``steps`` (``obs/<key>``, ``action``, ``phase``, ``reward``, ``valid``; each [B, T, ...], T
+    <= horizon, ``valid`` marking the steps taken before the episode was done), ``success`` [B],
+    ``instruction`` [B], ``extrinsics`` [B, 4, 4] (the first camera's, at reset).
+  """
+  env, reset, step, expert = _batched(task, settings)
+  state = reset(rngs)
+  first = {"instruction": state.info["instruction"],
+           "extrinsics": _extrinsics_fn(task, settings)(state.data)}
+  steps = []
+  for _ in range(env.horizon):
+    action, phase = expert(state)
+    new = step(state, action)
+    done = np.asarray(state.done) > 0
+    steps.append(jax.device_get({"obs": {k: state.obs[k] for k in _OBS_KEYS},
+                                 "action": action, "phase": phase, "reward": new.reward}))
+    steps[-1]["valid"] = ~done
+    state = new
+    if np.all(np.asarray(state.done) > 0):
+      break
+  stacked = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *steps)
+  return {"steps": stacked, "success": np.asarray(state.metrics["success"]) > 0,
+          **jax.device_get(first)}
 
 
 def episode_keys(task: str, shard: int, settings: Settings) -> jax.Array:
@@ -361,8 +389,7 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
               f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
               f"({successes / attempts:.1%}); {episodes} successes need more than "
               f"{MAX_ATTEMPTS_PER_EPISODE} attempts each. Fix the task's expert.")
-        rollout = _rollout_fn(task, settings)
-        out_k = jax.device_get(rollout(episode_keys(task, len(shards), settings)))
+        out_k = rollout(task, settings, episode_keys(task, len(shards), settings))
         shard = successful_episodes(out_k)
         write_shard(_shard_path(stage, task, len(shards)), shard)
         shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
@@ -412,7 +439,9 @@ def main(argv=None) -> int:
   parser.add_argument("--config", default=os.path.join(os.path.dirname(__file__), "..", "..",
                                                        "configs", "tiny.py"),
                       help="config whose sim section gives mode, image size, points, domain")
-  parser.add_argument("--batch", type=int, default=16, help="environments per jitted rollout")
+  parser.add_argument("--batch", type=int, default=None,
+                      help="environments per vmapped batch; default the config's eval.episodes "
+                           "(eval.py then reuses the compiled env programs)")
   parser.add_argument("--seed", type=int, default=None, help="default: the config's seed")
   parser.add_argument("--mode", choices=env_lib.MODES, default=None,
                       help="default: the config's sim.mode (keyframe in configs/tiny.py)")

@@ -12,6 +12,9 @@ batch of episodes can run for a fixed number of steps.
 
 from __future__ import annotations
 
+import functools
+from typing import Callable, NamedTuple
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -327,3 +330,73 @@ class Env:
 def make(task: str, **options) -> Env:
   """``Env(task, **options)``: see :class:`Env` for the options."""
   return Env(task, **options)
+
+
+class CountingJit:
+  """``jax.jit(fn)`` that counts its traces, so a caller can tell the calls that compiled.
+
+  The jitted function keeps ``fn``'s name: the compiled program is ``jit_<name>``, the same
+  whichever module builds it (JAX's persistent compilation cache keys on the program).
+  """
+
+  def __init__(self, fn: Callable, **jit_kwargs):
+    self.traces = 0
+
+    @functools.wraps(fn)
+    def traced(*args):
+      self.traces += 1
+      return fn(*args)
+
+    self._fn = jax.jit(traced, **jit_kwargs)
+
+  def __call__(self, *args):
+    return self._fn(*args)
+
+
+class Batched(NamedTuple):
+  """An env's batched functions, each ``jax.jit(jax.vmap(...))`` (a :class:`CountingJit`).
+
+  Attributes:
+    env: the :class:`Env`.
+    reset: rngs [B, 2] (or [B] typed keys) -> :class:`State` with a leading axis B.
+    step: (State [B], action [B, A]) -> State [B].
+    expert: State [B] -> (action [B, 7] float32, plan phase [B] int32).
+  """
+  env: Env
+  reset: CountingJit
+  step: CountingJit
+  expert: CountingJit
+
+
+def batched(env: Env) -> Batched:
+  """The batched reset, step and expert of ``env``.
+
+  Collection (:mod:`fisjax.sim.collect`), evaluation (:mod:`fisjax.eval`) and the tests all
+  build them here, so that equal envs at equal batch sizes give the same programs: with JAX's
+  persistent compilation cache on (``config.train.compilation_cache_dir``, which ``train.py``
+  and ``eval.py`` both use), ``eval.py`` loads the env programs that the dataset collection in
+  ``train.py`` compiled instead of compiling them again (an MJX step with the camera takes
+  30-60 s to compile on a CPU core). The functions are built, not compiled: each compiles on its
+  first call.
+  """
+  return Batched(env, CountingJit(jax.vmap(env.reset)), CountingJit(jax.vmap(env.step)),
+                 CountingJit(jax.vmap(env.expert)))
+
+
+def warm_up(fns: Batched, batch: int) -> None:
+  """Compiles (or loads) ``fns``' reset, step and expert at batch size ``batch``, in that order,
+  on throwaway inputs.
+
+  Collection and evaluation both call this before their first episode of a task. JAX names a
+  program's private functions by the order in which its traces meet them, and those names are
+  part of the persistent compilation cache's key: two processes only share an env's programs
+  when they trace them in the same order (measured: tracing two tasks' envs in two threads at
+  once, or the expert between reset and step, made some programs miss).
+  """
+  state = fns.reset(jax.random.split(jax.random.PRNGKey(0), batch))
+  hold = jnp.tile(jnp.concatenate([jnp.zeros(fns.env.action_dim - 1), jnp.ones(1)]),
+                  (batch, 1))
+  state = fns.step(state, hold)
+  jax.block_until_ready(fns.step(state, hold))  # a step's output fed back may compile once more
+  if fns.env.control == "ee":
+    jax.block_until_ready(fns.expert(state))
