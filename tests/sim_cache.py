@@ -22,8 +22,20 @@ def env(task: str, mode: str = "keyframe", control: str = "ee") -> sim.Env:
 
 @functools.lru_cache(maxsize=None)
 def batched(task: str, mode: str = "keyframe"):
-  """(reset, step, expert), each ``jax.jit(jax.vmap(...))`` of the env's method."""
-  return tuple(sim.batched(env(task, mode)))[1:]
+  """(reset, step, expert), each ``jax.jit(jax.vmap(...))`` of the env's method (sim.batched).
+
+  ``reset`` takes typed keys (``jax.random.key``) or raw ones (``PRNGKey``, as the collector and
+  the evaluation give) and always runs on raw ones: one compiled reset, and one step, serve both
+  kinds of caller (each extra pair is ~40 s of compiling).
+  """
+  fns = sim.batched(env(task, mode))
+
+  def reset(keys):
+    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+      keys = jax.random.key_data(keys)  # the same bits: the same episodes
+    return fns.reset(keys)
+
+  return reset, fns.step, fns.expert
 
 
 def expert_rollout(task: str, rng: jax.Array, batch: int, mode: str = "keyframe"):
