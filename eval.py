@@ -36,8 +36,8 @@ _STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest
 _EMA = flags.DEFINE_bool("ema", False, "Evaluate the EMA params.")
 _SEED = flags.DEFINE_integer("seed", 0, "Base seed of the resets and the policy's noise.")
 _COMPILE_WORKERS = flags.DEFINE_integer(
-    "compile_workers", 1, "Threads preparing upcoming tasks' envs during rollouts (0: none; "
-    "one keeps the collection's trace order, so the compilation cache serves its programs).")
+    "compile_workers", 0, "Threads preparing upcoming tasks' envs during rollouts (0: each "
+    "in turn, the fastest on 2 cores when the env programs come from the compilation cache).")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
 
 

@@ -159,11 +159,12 @@ def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
   config.data.build_if_missing = True
   config.data.episodes_per_task = 7
   config.sim.image_size, config.sim.num_points, config.seed = 32, 64, 5
+  config.eval.episodes = 12  # also the collection's batch: eval.py reuses its env programs
   trainer.ensure_dataset(config, log=lines.append)
   (args, kwargs), = calls
   assert args == ("all", 7, str(tmp_path / "nowhere"))
-  assert kwargs["settings"] == collect_lib.Settings(seed=5, mode="keyframe", image_size=32,
-                                                    num_points=64)
+  assert kwargs["settings"] == collect_lib.Settings(batch=12, seed=5, mode="keyframe",
+                                                    image_size=32, num_points=64)
   assert kwargs["name"] == "fisjax_sim"
   assert "7 successful episodes per task" in lines[0]
   assert "config.data.episodes_per_task" in lines[0]

@@ -6,11 +6,11 @@
 
 Tasks: ``"all"`` evaluates every task the sim has implemented and reports the others as skipped
 (with the reason); naming a task that is not implemented is an error before anything compiles.
-The envs of upcoming tasks are built and compiled in background threads
-(``compile_workers``, default one) while the current task rolls out. With the compilation
-cache on and ``episodes`` equal to the collection's batch, the env programs are loaded: the
-dataset collection (``train.py``) compiled and cached them, and one thread traces them in the
-order the collection did (:func:`fisjax.sim.warm_up` says why the order matters).
+Every task's env is built and its programs compiled first, then the policy's control step,
+then the rollouts (``compile_workers`` moves the envs into background threads instead). With the compilation cache on and ``episodes`` equal to
+the collection's batch, the env programs are loaded instead: the dataset collection
+(``train.py``) compiled and cached them, and they are traced here in the order the collection
+traced them (:func:`fisjax.sim.warm_up` says why the order matters).
 """
 
 from __future__ import annotations
@@ -81,6 +81,11 @@ def _prepare_env(task: str, config, episodes: int) -> dict:
   return {"env": env, "reset": reset, "step": step, "compile_s": time.perf_counter() - t0}
 
 
+def _progress(items, desc):
+  from tqdm.auto import tqdm  # noqa: PLC0415
+  return tqdm(items, desc=desc, unit="task", dynamic_ncols=True, file=sys.stdout)
+
+
 def machine_info() -> dict:
   return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
           "cpu_count": os.cpu_count(), "python": sys.version.split()[0],
@@ -89,7 +94,7 @@ def machine_info() -> dict:
 
 def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None = None,
              seeds: int | None = None, tasks: str | Sequence[str] | None = None,
-             seed: int = 0, record: int | None = None, compile_workers: int = 1,
+             seed: int = 0, record: int | None = None, compile_workers: int = 0,
              progress: bool = True, method: str | None = None, meta: dict | None = None,
              log=print) -> dict:
   """Rolls ``policy`` out on the requested tasks and (if ``out_dir``) writes the report.
@@ -103,9 +108,12 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     episodes, seeds, tasks, record: default ``config.eval.episodes``, ``.seeds``, ``.tasks``,
       ``.gifs_per_task``.
     seed: base PRNG seed of resets and policy noise.
-    compile_workers: background threads preparing upcoming tasks' envs (0: in turn). One
-      thread traces them in the collection's order; with more, their compiles (cache misses)
-      overlap, but their traces are serialised by a lock in an order of their own.
+    compile_workers: background threads preparing upcoming tasks' envs; 0 (the default)
+      prepares them all first. A thread only pays where the env programs are compiled rather than
+      loaded and cores are spare: on 2 cores with the programs cached, one thread made the env
+      steps 1.9x slower and the evaluation 1.6x (docs/benchmarks.md, "Evaluation"). With more
+      than one, their traces are serialised by a lock in an order of their own, and programs
+      traced out of the collection's order miss the cache.
     progress: a tqdm bar over control steps.
     method: the row name of the table.
     meta: extra entries for ``results.json``.
@@ -140,7 +148,12 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
                                                  thread_name_prefix="fisjax-env-compile")
     futures = [pool.submit(_prepare_env, t, config, episodes) for t in task_list]
   else:
-    futures = None
+    # Every env first, in the collection's order, before the policy traces: only then does
+    # each env program trace as it did in the collection (sim.warm_up). ~2 MB of code each.
+    futures = []
+    for task in (_progress(task_list, "eval: preparing envs") if progress else task_list):
+      futures.append(concurrent.futures.Future())
+      futures[-1].set_result(_prepare_env(task, config, episodes))
 
   bar = None
   if progress:
@@ -152,8 +165,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     for k, task in enumerate(task_list):
       if bar is not None:
         bar.set_description(f"eval {task} (compiling)")
-      prepared = futures[k].result() if futures is not None else _prepare_env(task, config,
-                                                                               episodes)
+      prepared = futures[k].result()
       if bar is not None:
         bar.set_description(f"eval {task}")
 
@@ -169,6 +181,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
       r.compile_time += prepared["compile_s"]
       results.append(r)
       prepared.clear()  # drop the env's compiled functions once its rollouts are done
+      futures[k] = None
   finally:
     if bar is not None:
       bar.close()

@@ -21,12 +21,11 @@ import time
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from fisjax.inference.policy import from_sim_obs
 from fisjax.inference.runner import ControlLoop
-from fisjax.sim.env import CountingJit, batched
+from fisjax.sim.env import CountingJit, batched, hold_action  # noqa: F401  (re-exported)
 
 
 def _timed(fn, counter, *args):
@@ -235,8 +234,3 @@ class ScriptedController:
   def act(self, env, carry, state, prompt):
     del prompt
     return carry, self._fn(env, state)
-
-
-def hold_action(batch: int, action_dim: int = 7) -> jnp.ndarray:
-  """[B, A] "do nothing": zero motion, gripper open."""
-  return jnp.tile(jnp.concatenate([jnp.zeros(action_dim - 1), jnp.ones(1)]), (batch, 1))

@@ -184,10 +184,15 @@ class Camera:
 
   # ----------------------------------------------------------------------------------------------
   def extrinsics(self, data: mjx.Data) -> jax.Array:
-    """Camera-to-world [4, 4] float32 in the OpenCV convention, from ``data.cam_xpos/cam_xmat``."""
-    rot = data.cam_xmat[self.camera_id].reshape(3, 3) * jnp.array([1.0, -1.0, -1.0])
-    top = jnp.concatenate([rot, data.cam_xpos[self.camera_id][:, None]], axis=1)
-    return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0).astype(jnp.float32)
+    """Camera-to-world [4, 4] float32 in the OpenCV convention, from ``data.cam_xpos/cam_xmat``.
+
+    NumPy in, NumPy out: host data (``jax.device_get`` of an ``mjx.Data``) is computed on the
+    host, with no JAX trace (the collector relies on that, see :func:`fisjax.sim.warm_up`).
+    """
+    xp = np if isinstance(data.cam_xmat, np.ndarray) else jnp
+    rot = data.cam_xmat[self.camera_id].reshape(3, 3) * xp.asarray([1.0, -1.0, -1.0])
+    top = xp.concatenate([rot, data.cam_xpos[self.camera_id][:, None]], axis=1)
+    return xp.concatenate([top, xp.asarray([[0.0, 0.0, 0.0, 1.0]])], axis=0).astype(xp.float32)
 
   def render(self, model: mjx.Model, data: mjx.Data, geom_rgba: jax.Array | None = None,
              light_dir: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:

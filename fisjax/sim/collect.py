@@ -36,6 +36,7 @@ import os
 import shutil
 import sys
 import time
+import types
 import warnings
 from typing import Any, Iterator, Sequence
 
@@ -139,11 +140,6 @@ def _batched(task: str, settings: Settings) -> env_lib.Batched:
   return fns
 
 
-@functools.lru_cache(maxsize=None)
-def _extrinsics_fn(task: str, settings: Settings):
-  return jax.jit(jax.vmap(make_env(task, settings).cameras[0].extrinsics))
-
-
 def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   """One batch of expert episodes, as host arrays.
 
@@ -162,8 +158,12 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   """
   env, reset, step, expert = _batched(task, settings)
   state = reset(rngs)
-  first = {"instruction": state.info["instruction"],
-           "extrinsics": _extrinsics_fn(task, settings)(state.data)}
+  # On the host: no JAX trace but the env's own between two tasks' warm-ups (sim.warm_up).
+  cam = jax.device_get({"cam_xpos": state.data.cam_xpos, "cam_xmat": state.data.cam_xmat})
+  first = {"instruction": np.asarray(state.info["instruction"]),
+           "extrinsics": np.stack([env.cameras[0].extrinsics(types.SimpleNamespace(
+               cam_xpos=cam["cam_xpos"][b], cam_xmat=cam["cam_xmat"][b]))
+               for b in range(len(cam["cam_xpos"]))])}
   steps = []
   for _ in range(env.horizon):
     action, phase = expert(state)
@@ -176,8 +176,7 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
     if np.all(np.asarray(state.done) > 0):
       break
   stacked = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *steps)
-  return {"steps": stacked, "success": np.asarray(state.metrics["success"]) > 0,
-          **jax.device_get(first)}
+  return {"steps": stacked, "success": np.asarray(state.metrics["success"]) > 0, **first}
 
 
 def episode_keys(task: str, shard: int, settings: Settings) -> jax.Array:

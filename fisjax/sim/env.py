@@ -383,6 +383,11 @@ def batched(env: Env) -> Batched:
                  CountingJit(jax.vmap(env.expert)))
 
 
+def hold_action(batch: int, action_dim: int = 7) -> jax.Array:
+  """[B, A] "do nothing": zero motion, gripper open."""
+  return jnp.tile(jnp.concatenate([jnp.zeros(action_dim - 1), jnp.ones(1)]), (batch, 1))
+
+
 def warm_up(fns: Batched, batch: int) -> None:
   """Compiles (or loads) ``fns``' reset, step and expert at batch size ``batch``, in that order,
   on throwaway inputs.
@@ -394,8 +399,7 @@ def warm_up(fns: Batched, batch: int) -> None:
   once, or the expert between reset and step, made some programs miss).
   """
   state = fns.reset(jax.random.split(jax.random.PRNGKey(0), batch))
-  hold = jnp.tile(jnp.concatenate([jnp.zeros(fns.env.action_dim - 1), jnp.ones(1)]),
-                  (batch, 1))
+  hold = hold_action(batch, fns.env.action_dim)
   state = fns.step(state, hold)
   jax.block_until_ready(fns.step(state, hold))  # a step's output fed back may compile once more
   if fns.env.control == "ee":
