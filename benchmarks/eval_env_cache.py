@@ -83,7 +83,8 @@ def stage(args) -> dict:
     evaluate = importlib.import_module("fisjax.eval.evaluate")
     jax.block_until_ready(fisjax.init_params(config, jax.random.PRNGKey(0)))
     for task in args.tasks.split(","):
-      prep[task] = evaluate._prepare_env(task, config, int(config.eval.episodes))["compile_s"]  # noqa: SLF001
+      prepared = evaluate._prepare_env(task, config, int(config.eval.episodes))  # noqa: SLF001
+      prep[task] = prepared["compile_s"]
   return {"stage": args.stage, "seconds": time.perf_counter() - t0, "prepare_s": prep,
           "cache": utils.compilation_cache_counts()}
 

@@ -7,10 +7,11 @@
 Tasks: ``"all"`` evaluates every task the sim has implemented and reports the others as skipped
 (with the reason); naming a task that is not implemented is an error before anything compiles.
 Every task's env is built and its programs compiled first, then the policy's control step,
-then the rollouts (``compile_workers`` moves the envs into background threads instead). With the compilation cache on and ``episodes`` equal to
-the collection's batch, the env programs are loaded instead: the dataset collection
-(``train.py``) compiled and cached them, and they are traced here in the order the collection
-traced them (:func:`fisjax.sim.warm_up` says why the order matters).
+then the rollouts (``compile_workers`` moves the envs into background threads instead). With
+the compilation cache on and ``episodes`` equal to the collection's batch, the env programs are
+loaded instead: the dataset collection (``train.py``) compiled and cached them, and they are
+traced here in the order the collection traced them (:func:`fisjax.sim.warm_up` says why the
+order matters).
 """
 
 from __future__ import annotations

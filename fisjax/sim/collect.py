@@ -92,9 +92,10 @@ def settings_from_config(config, **overrides) -> Settings:
   sim, domain = config.sim, config.sim.domain
   # The batch is evaluation's (config.eval.episodes, one seed's episodes at once): collection
   # and eval.py then run the same env programs, which the compilation cache shares.
-  values = dict(batch=int(config.eval.episodes), seed=int(config.seed), mode=str(sim.mode), image_size=int(sim.image_size),
-                num_points=int(sim.num_points), colours=bool(domain.colours),
-                lighting=bool(domain.lighting), distractors=int(domain.distractors))
+  values = dict(batch=int(config.eval.episodes), seed=int(config.seed), mode=str(sim.mode),
+                image_size=int(sim.image_size), num_points=int(sim.num_points),
+                colours=bool(domain.colours), lighting=bool(domain.lighting),
+                distractors=int(domain.distractors))
   values.update(overrides)
   return Settings(**values)
 
@@ -160,10 +161,11 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   state = reset(rngs)
   # On the host: no JAX trace but the env's own between two tasks' warm-ups (sim.warm_up).
   cam = jax.device_get({"cam_xpos": state.data.cam_xpos, "cam_xmat": state.data.cam_xmat})
+  extrinsics = [env.cameras[0].extrinsics(types.SimpleNamespace(**{k: v[b] for k, v in
+                                                                   cam.items()}))
+                for b in range(len(rngs))]
   first = {"instruction": np.asarray(state.info["instruction"]),
-           "extrinsics": np.stack([env.cameras[0].extrinsics(types.SimpleNamespace(
-               cam_xpos=cam["cam_xpos"][b], cam_xmat=cam["cam_xmat"][b]))
-               for b in range(len(cam["cam_xpos"]))])}
+           "extrinsics": np.stack(extrinsics)}
   steps = []
   for _ in range(env.horizon):
     action, phase = expert(state)
