@@ -147,14 +147,12 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
   if compile_workers > 0:
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=compile_workers,
                                                  thread_name_prefix="fisjax-env-compile")
-    futures = [pool.submit(_prepare_env, t, config, episodes) for t in task_list]
+    pending = [pool.submit(_prepare_env, t, config, episodes) for t in task_list]
   else:
     # Every env first, in the collection's order, before the policy traces: only then does
     # each env program trace as it did in the collection (sim.warm_up). ~2 MB of code each.
-    futures = []
-    for task in (_progress(task_list, "eval: preparing envs") if progress else task_list):
-      futures.append(concurrent.futures.Future())
-      futures[-1].set_result(_prepare_env(task, config, episodes))
+    pending = [_prepare_env(task, config, episodes) for task in
+               (_progress(task_list, "eval: preparing envs") if progress else task_list)]
 
   bar = None
   if progress:
@@ -166,7 +164,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     for k, task in enumerate(task_list):
       if bar is not None:
         bar.set_description(f"eval {task} (compiling)")
-      prepared = futures[k].result()
+      prepared = pending[k].result() if pool is not None else pending[k]
       if bar is not None:
         bar.set_description(f"eval {task}")
 
@@ -182,7 +180,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
       r.compile_time += prepared["compile_s"]
       results.append(r)
       prepared.clear()  # drop the env's compiled functions once its rollouts are done
-      futures[k] = None
+      pending[k] = None
   finally:
     if bar is not None:
       bar.close()
