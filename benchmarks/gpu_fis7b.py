@@ -85,9 +85,10 @@ def parse_args(argv=None):
   p.add_argument("--variants", default="xla",
                  help="fisjax inference variants, comma-separated, each '+'-joined options: "
                       "attention 'xla' or 'cudnn' (jax.nn.dot_product_attention), 'pallas' "
-                      "(the experimental one-kernel FPS), 'nopack' (point tokens through the "
-                      "towers in their own pass); e.g. xla,xla+pallas,cudnn+pallas. The first "
-                      "runs every chunk, its pieces and --profile; the others chunk 1 only")
+                      "(config.model.pointcloud.fps='pallas': the one-kernel FPS; else 'xla'), "
+                      "'nopack' (point tokens through the towers in their own pass); e.g. "
+                      "xla,xla+pallas,cudnn+pallas. The first runs every chunk, its pieces and "
+                      "--profile; the others chunk 1 only")
   p.add_argument("--train-depth", type=int, default=8, help="LLM blocks of the trained variant")
   p.add_argument("--train-batches", default="16,12,8,4",
                  help="batch sizes to try, largest first; the first that fits is timed")
@@ -126,7 +127,6 @@ import numpy as np  # noqa: E402
 from fisjax import diffusion, sampling  # noqa: E402
 from fisjax.models import fis, init_rng, layers, pointcloud  # noqa: E402
 from fisjax.models.fis import FiSVLA  # noqa: E402
-from jax.experimental import pallas as pl  # noqa: E402
 
 RESULTS: dict = {}
 PIECES: dict = {}  # jitted pieces kept for the profile (no second compile)
@@ -262,10 +262,34 @@ def parse_variant(text: str) -> dict:
           "fps": "pallas" if "pallas" in opts else "xla", "pack": "nopack" not in opts}
 
 
+def check_pallas_fps(mc) -> None:
+  """Checks, once per process, that the Pallas FPS (``config.model.pointcloud.fps="pallas"``)
+  gives the XLA loop's indices on random clouds of the tokenizer's stage sizes, with and without
+  invalid points; RuntimeError if not."""
+  if check_pallas_fps.done:
+    return
+  fps = jax.jit(pointcloud.farthest_point_sample, static_argnums=1, static_argnames="impl")
+  sizes = (mc.pointcloud.num_points,) + tuple(mc.pointcloud.num_groups)
+  rng = np.random.default_rng(0)
+  for n, m in zip(sizes[:-1], sizes[1:]):
+    pts = jnp.asarray(rng.uniform(-0.5, 0.5, (2, n, 3)).astype(np.float32))
+    valid = jnp.asarray(rng.uniform(size=(2, n)) > 0.1)
+    for v in (None, valid):
+      if not bool(jnp.all(fps(pts, m, v, impl="xla") == fps(pts, m, v, impl="pallas"))):
+        raise RuntimeError(f"Pallas FPS disagrees with the XLA one (N={n}, M={m}, "
+                           f"valid mask: {v is not None})")
+  check_pallas_fps.done = True
+  log("FPS: the Pallas kernel, checked equal to the XLA loop on random clouds")
+
+
+check_pallas_fps.done = False
+
+
 def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True,
                      profile: bool = False) -> dict:
   config = model_config(chunk)
   config.model.vision.pack_points = variant["pack"]
+  config.model.pointcloud.fps = variant["fps"]  # explicit: fis7b.py says "auto"
   mc = config.model
   model = FiSVLA(mc)
   attn = variant["attention"]
@@ -274,7 +298,8 @@ def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True,
       f"): {ARGS.prompt_len} prompt tokens, {num_vision_tokens(mc)} vision tokens, "
       f"{mc.pointcloud.num_groups[-1]} point tokens")
   use_attention(attn)
-  use_fps(variant["fps"])
+  if variant["fps"] == "pallas":
+    check_pallas_fps(mc)
   obs = [random_obs(mc, seed, ARGS.prompt_len) for seed in range(2)]
   key = jax.random.PRNGKey(1)
   s2 = jax.jit(lambda p, o: sampling.system2_fn(p, mc, o))
@@ -473,7 +498,6 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
   log(f"  control step, (refresh + {n - 1} x S1) / {n} from the medians  "
       f"{r['step_amortised_ms']:8.3f} ms")
   use_attention("xla")
-  use_fps("xla")
   return r
 
 
@@ -481,93 +505,6 @@ def save():
   if ARGS.json:
     with open(ARGS.json, "w") as f:
       json.dump(RESULTS, f, indent=1, default=str)
-
-
-def fps_pallas(points, num_samples, valid=None, start=0, interpret=False):
-  """Experimental: farthest point sampling in ONE Pallas kernel (one program per cloud).
-
-  Same contract and result as ``fisjax.models.pointcloud.farthest_point_sample``; XLA runs that
-  as a while loop of ``M - 1`` iterations of several small kernels each, which at batch 1 is
-  launch-bound on the GPU. Selected by ``--variants xla+pallas``; checked against the XLA version.
-  """
-  b, n, _ = points.shape
-  if valid is None:
-    valid = jnp.ones((b, n), bool)
-  n_pad = max(16, 1 << (n - 1).bit_length())
-  m_pad = max(16, 1 << (num_samples - 1).bit_length())
-  pts = jnp.pad(points.astype(jnp.float32), ((0, 0), (0, n_pad - n), (0, 1)))
-  xyz = jnp.moveaxis(pts, 2, 1)  # [B, 4, Np] (Triton blocks: powers of 2)
-  val = jnp.pad(valid, ((0, 0), (0, n_pad - n))).astype(jnp.int32)
-  first = jnp.where(valid[:, start], start, jnp.argmax(valid, axis=1)).astype(jnp.int32)
-
-  def kernel(xyz_ref, val_ref, first_ref, out_ref):
-    x = xyz_ref[0, 0, :]
-    y = xyz_ref[0, 1, :]
-    z = xyz_ref[0, 2, :]
-    v = val_ref[0, :] > 0
-    lanes = jax.lax.broadcasted_iota(jnp.int32, (n_pad,), 0)
-    slots = jax.lax.broadcasted_iota(jnp.int32, (m_pad,), 0)
-    f = first_ref[0]
-    dist = jnp.where(v, jnp.inf, -1.0).astype(jnp.float32)
-    out = jnp.where(slots == 0, f, 0)
-
-    def body(i, carry):
-      dist, out, last = carry
-      sel = lanes == last
-      lx = jnp.sum(jnp.where(sel, x, 0.0))
-      ly = jnp.sum(jnp.where(sel, y, 0.0))
-      lz = jnp.sum(jnp.where(sel, z, 0.0))
-      d = (x - lx) ** 2 + (y - ly) ** 2 + (z - lz) ** 2
-      dist = jnp.where(v, jnp.minimum(dist, d), dist)
-      best = jnp.max(dist)
-      nxt = jnp.min(jnp.where(dist == best, lanes, n_pad))
-      out = jnp.where(slots == i, nxt, out)
-      return dist, out, nxt
-
-    _, out, _ = jax.lax.fori_loop(1, num_samples, body, (dist, out, f))
-    out_ref[0, :] = out
-
-  out = pl.pallas_call(
-      kernel, grid=(b,),
-      in_specs=[pl.BlockSpec((1, 4, n_pad), lambda i: (i, 0, 0)),
-                pl.BlockSpec((1, n_pad), lambda i: (i, 0)),
-                pl.BlockSpec((1,), lambda i: (i,))],
-      out_specs=pl.BlockSpec((1, m_pad), lambda i: (i, 0)),
-      out_shape=jax.ShapeDtypeStruct((b, m_pad), jnp.int32), interpret=interpret)(xyz, val, first)
-  return out[:, :num_samples]
-
-
-def use_fps(impl: str) -> None:
-  """Points fisjax's FPS at its own (``xla``) or at :func:`fps_pallas` (checked first)."""
-  if impl == "xla":
-    pointcloud.farthest_point_sample = use_fps.original
-  elif not use_fps.checked:
-    use_pallas_fps()
-    use_fps.checked = True
-  else:
-    pointcloud.farthest_point_sample = functools.partial(
-        fps_pallas, interpret=jax.devices()[0].platform != "gpu")
-
-
-use_fps.original = pointcloud.farthest_point_sample
-use_fps.checked = False
-
-
-def use_pallas_fps():
-  """Swaps fisjax's FPS for :func:`fps_pallas` after checking they agree on random clouds."""
-  interpret = jax.devices()[0].platform != "gpu"
-  pointcloud.farthest_point_sample = use_fps.original
-  rng = np.random.default_rng(0)
-  for n, m in ((1024, 256), (256, 128), (128, 64)):
-    pts = jnp.asarray(rng.uniform(-0.5, 0.5, (2, n, 3)).astype(np.float32))
-    valid = jnp.asarray(rng.uniform(size=(2, n)) > 0.1)
-    for v in (None, valid):
-      want = pointcloud.farthest_point_sample(pts, m, v)
-      got = fps_pallas(pts, m, v, interpret=interpret)
-      if not bool(jnp.all(want == got)):
-        raise RuntimeError(f"fps_pallas disagrees with farthest_point_sample (N={n}, M={m})")
-  pointcloud.farthest_point_sample = functools.partial(fps_pallas, interpret=interpret)
-  log("FPS: the Pallas kernel (checked equal to fisjax's on random clouds)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -949,7 +886,6 @@ def main():
           raise
         log(f"  variant {variant['name']} failed: {type(e).__name__}: {str(e)[:400]}")
         use_attention("xla")
-        use_fps("xla")
   if "reference" not in RESULTS and not ARGS.no_reference:
     RESULTS["reference"] = reference_inference(chunks)
     save()

@@ -5,7 +5,7 @@
     python train.py --config configs/tiny.py:variant1 --workdir runs/tiny_v1   # input variant 1
 
 Every field is documented where it is defined; `configs/fis7b.py` starts from this file and
-changes only sizes. Units: metres, radians, pixels; images are uint8 RGB.
+changes only values (mostly sizes). Units: metres, radians, pixels; images are uint8 RGB.
 """
 
 import ml_collections
@@ -75,6 +75,11 @@ def get_config(arg: str | None = None):
   model.pointcloud.num_groups = (64, 32, 16)  # FPS centres per tokenizer stage
   model.pointcloud.group_size = (16, 16, 16)  # kNN neighbours per centre, per stage
   model.pointcloud.random_centres = False  # True: random centres as the official code does
+  # Farthest point sampling: "xla" = a lax loop (M - 1 iterations of small kernels), "pallas" =
+  # one Pallas kernel per cloud (fisjax/models/fps_pallas.py; for the GPU, where the loop is
+  # launch-bound at batch 1; interpret mode elsewhere, slow), "auto" = "pallas" on the GPU, "xla"
+  # otherwise. All three give the same indices.
+  model.pointcloud.fps = "xla"
 
   model.llm = ml_collections.ConfigDict()
   model.llm.vocab_size = 515  # byte tokenizer (3 specials + 256 bytes) + 256 action bins

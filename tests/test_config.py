@@ -60,3 +60,15 @@ def test_import_sets_flag_in_a_fresh_process():
   out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
                        text=True, check=True).stdout
   assert "--xla_cpu_use_fusion_emitters=false" in out.split()
+
+
+def test_fps_field():
+  from fisjax.models import check_config  # noqa: PLC0415
+  assert fisjax.load_config("tiny").model.pointcloud.fps == "xla"
+  assert fisjax.load_config("fis7b").model.pointcloud.fps == "auto"  # Pallas on the GPU
+  config = fisjax.load_config("tiny", {"model.pointcloud.fps": "cuda"})
+  with pytest.raises(ValueError, match=r"config\.model\.pointcloud\.fps: expected one of "
+                                       r"\('xla', 'pallas', 'auto'\), got 'cuda'"):
+    check_config(config.model)
+  del config.model.pointcloud["fps"]  # a config saved before the field existed
+  check_config(config.model)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +17,7 @@ def fps_ref(points, m, valid=None, start=0):
   n = len(points)
   valid = np.ones(n, bool) if valid is None else valid
   p = points.astype(np.float64)
-  first = start if valid[start] else (int(np.argmax(valid)) if valid.any() else start)
+  first = start if valid[start] else int(np.argmax(valid))  # all invalid: 0, as the XLA loop
   chosen = [first]
   for _ in range(1, m):
     d = np.array([min(np.sum((p[j] - p[c]) ** 2) for c in chosen) if valid[j] else -1.0
@@ -58,6 +60,44 @@ def test_fps_matches_brute_force(clouds):
     assert valid[b][got[b]].all()  # never an invalid point while valid ones exist
   assert set(got[2].tolist()) == {5, 17, 30}
   assert got[1, 0] == np.argmax(valid[1])
+
+
+@pytest.fixture(scope="module")
+def masked_clouds():
+  """Four clouds of 60 points (the kernel pads to 64): a random mask; points 0 and 3 (the starts
+  tried) invalid; 5 valid points, fewer than the 16 samples; no valid point."""
+  rng = np.random.default_rng(4)
+  points = rng.uniform(-0.5, 0.5, (4, 60, 3)).astype(np.float32)
+  valid = rng.uniform(size=(4, 60)) > 0.3
+  valid[1, [0, 3]] = False
+  valid[2] = False
+  valid[2, [2, 9, 31, 44, 59]] = True
+  valid[3] = False
+  return points, valid
+
+
+@pytest.mark.parametrize("impl", ["xla", "pallas"])
+def test_fps_with_masks_matches_brute_force(masked_clouds, impl):
+  # "pallas": the kernel itself, in interpret mode (its result on the GPU is checked by
+  # benchmarks/gpu_fis7b.py --variants xla+pallas against the XLA loop).
+  points, valid = masked_clouds
+  if impl == "pallas":
+    from fisjax.models import fps_pallas  # noqa: PLC0415
+    fn = functools.partial(fps_pallas.farthest_point_sample, interpret=True)
+  else:
+    fn = pc.farthest_point_sample
+  fps = jax.jit(fn, static_argnums=(1, 3))
+  for v, start in ((None, 0), (valid, 0), (valid, 3)):  # the checks after: the last call
+    got = np.asarray(fps(points, 16, v, start))
+    assert got.dtype == np.int32 and got.shape == (4, 16)
+    for b in range(4):
+      want = fps_ref(points[b], 16, None if v is None else v[b], start)
+      np.testing.assert_array_equal(got[b], want, err_msg=f"cloud {b}, start {start}")
+  assert valid[0][got[0]].all() and valid[1][got[1]].all()
+  assert got[1, 0] == np.argmax(valid[1])  # the start is invalid: the first valid point
+  # All 5 valid points (the first valid one starts), then the lowest-index one again.
+  assert sorted(got[2, :5]) == [2, 9, 31, 44, 59] and (got[2, 5:] == 2).all()
+  assert (got[3] == 0).all()  # no valid point: index 0, whatever the start
 
 
 def test_knn_matches_brute_force(clouds):
@@ -162,6 +202,29 @@ def test_random_centres(tokenizer):
   assert all(len(set(row)) == 16 for row in idx) and idx.max() < N
   with pytest.raises(ValueError, match="rng"):
     model.apply({"params": params}, points)
+
+
+def test_tokenizer_fps_flag_routes(tokenizer):
+  """fps="pallas" runs the kernel (interpret mode on the CPU) and gives the "xla" tokens."""
+  _, params, apply, points = tokenizer
+  model = pc.PointTokenizer(GROUPS, SIZES, WIDTH, fps="pallas")
+  run = lambda prm, x: model.apply({"params": prm}, x)  # noqa: E731
+  assert "pallas_call" in str(jax.make_jaxpr(run)(params, points))
+  assert "pallas_call" not in str(jax.make_jaxpr(apply)(params, points))  # the default: "xla"
+  tokens, centres = jax.jit(run)(params, points)
+  want_tokens, want_centres = apply(params, points)
+  np.testing.assert_array_equal(np.asarray(centres), np.asarray(want_centres))
+  np.testing.assert_allclose(np.asarray(tokens), np.asarray(want_tokens), rtol=1e-6, atol=1e-7)
+  assert pc.resolve_fps("auto") == ("pallas" if jax.default_backend() == "gpu" else "xla")
+
+
+def test_bad_fps_value_names_the_field(tokenizer):
+  _, params, _, points = tokenizer
+  msg = r"config\.model\.pointcloud\.fps: expected one of \('xla', 'pallas', 'auto'\), got 'cuda'"
+  with pytest.raises(ValueError, match=msg):
+    pc.PointTokenizer(GROUPS, SIZES, WIDTH, fps="cuda").apply({"params": params}, points)
+  with pytest.raises(ValueError, match=msg):
+    pc.farthest_point_sample(points, 4, impl="cuda")
 
 
 def test_validate_point_cloud():

@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fisjax.models import init_rng, layers, llama, vit
-from fisjax.models.pointcloud import PointTokenizer, validate_point_cloud
+from fisjax.models.pointcloud import PointTokenizer, resolve_fps, validate_point_cloud
 
 VARIANTS = ("fis", "autoregressive", "separate_head")
 S1_INPUTS = ("image", "point_cloud", "state")
@@ -130,10 +130,11 @@ class PointEncoder(nn.Module):
   def __call__(self, points: jax.Array, rng: jax.Array | None):
     c = self.model_config
     wd, ws = c.vision.dino.width, c.vision.siglip.width
+    # .get: configs saved in checkpoints before the field existed have no pointcloud.fps.
     tokens, centres = PointTokenizer(
         num_groups=tuple(c.pointcloud.num_groups), group_size=tuple(c.pointcloud.group_size),
         width=wd, random_centres=c.pointcloud.random_centres, dtype=self.dtype,
-        name="tokenizer")(points, rng)
+        fps=c.pointcloud.get("fps", "xla"), name="tokenizer")(points, rng)
     x = tokens.astype(self.dtype) + layers.MLP((128, wd), act="gelu", dtype=self.dtype,
                                                name="pos_embed")(centres)
     return x, layers.dense(ws, self.dtype, "siglip_in")(x)
@@ -512,6 +513,7 @@ def check_config(c) -> None:
                      f"{c.llm.kv_heads} must divide evenly")
   if (c.llm.width // c.llm.heads) % 2:
     raise ValueError("config.model.llm: the head width must be even for rotary embeddings")
+  resolve_fps(c.pointcloud.get("fps", "xla"))  # ValueError naming config.model.pointcloud.fps
 
 
 def num_tokens(c, inputs, text_len: int = 0) -> int:

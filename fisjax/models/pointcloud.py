@@ -7,7 +7,8 @@ then go through the shared vision encoder blocks and the projector (that part li
 
 The official FiS-VLA code (Lift3D's ``FPS_kNN``) computes FPS and then overwrites the centre
 indices with ``torch.randint``; ``random_centres=True`` reproduces that behaviour (with distinct
-indices), the default is real FPS.
+indices), the default is real FPS. FPS runs as a ``lax`` loop or, with ``fps="pallas"``
+(``config.model.pointcloud.fps``), as one Pallas kernel per cloud (``fisjax/models/fps_pallas.py``).
 
 Cloud-to-cloud ops work on batches: points ``[B, N, 3]`` float32 (metres), optional ``valid``
 ``[B, N]`` bool. Everything is jittable; nothing loops in Python over points.
@@ -67,8 +68,43 @@ def gather(points_or_feats: jax.Array, idx: jax.Array) -> jax.Array:
   return jax.vmap(lambda p, i: p[i])(points_or_feats, idx)
 
 
+#: Values of ``config.model.pointcloud.fps`` (``PointTokenizer.fps``): "xla" = the lax loop of
+#: :func:`farthest_point_sample`, "pallas" = one Pallas kernel per cloud
+#: (:mod:`fisjax.models.fps_pallas`; on the GPU, interpret mode elsewhere, slow), "auto" =
+#: "pallas" on the GPU, "xla" otherwise.
+FPS_IMPLS = ("xla", "pallas", "auto")
+
+
+def resolve_fps(impl: str) -> str:
+  """``"xla"`` or ``"pallas"`` for a ``config.model.pointcloud.fps`` value.
+
+  "auto" looks at ``jax.default_backend()`` when called (at trace time under ``jit``).
+
+  Raises:
+    ValueError: naming the field, the allowed values and ``impl``.
+  """
+  if impl not in FPS_IMPLS:
+    raise ValueError(f"config.model.pointcloud.fps: expected one of {FPS_IMPLS}, got {impl!r}")
+  if impl == "auto":
+    return "pallas" if jax.default_backend() == "gpu" else "xla"
+  return impl
+
+
+def first_sample(valid: jax.Array, start: int) -> jax.Array:
+  """FPS's first index per cloud: ``start`` if valid, else the first valid point (0 if none).
+
+  Args:
+    valid: ``[B, N]`` bool.
+    start: static index.
+
+  Returns:
+    int32 ``[B]``.
+  """
+  return jnp.where(valid[:, start], start, jnp.argmax(valid, axis=1)).astype(jnp.int32)
+
+
 def farthest_point_sample(points: jax.Array, num_samples: int, valid: jax.Array | None = None,
-                          start: int = 0) -> jax.Array:
+                          start: int = 0, impl: str = "xla") -> jax.Array:
   """Iterative farthest point sampling (the PointNet++ / pytorch3d algorithm), batched.
 
   The first sample is ``start`` (index 0, as the PointNet++ CUDA kernel and pytorch3d without
@@ -76,22 +112,29 @@ def farthest_point_sample(points: jax.Array, num_samples: int, valid: jax.Array 
   far is largest (the lowest index on ties). Invalid points are never chosen while the cloud has
   a valid point: if ``start`` is invalid the first valid point starts, and a cloud with fewer
   valid points than ``num_samples`` repeats valid points (after all are taken, the lowest-index
-  one). A cloud with no valid point gives index ``start`` everywhere.
+  one). A cloud with no valid point gives index 0 everywhere, whatever ``start`` is.
 
   Args:
     points: ``[B, N, 3]``.
     num_samples: M, static.
     valid: optional ``[B, N]`` bool.
     start: index of the first sample.
+    impl: one of :data:`FPS_IMPLS` (``config.model.pointcloud.fps``); every choice gives the
+      same indices.
 
   Returns:
     int32 ``[B, M]`` indices into axis 1 of ``points``.
   """
+  if resolve_fps(impl) == "pallas":
+    from fisjax.models import fps_pallas  # noqa: PLC0415  pallas only when asked for
+
+    return fps_pallas.farthest_point_sample(points, num_samples, valid, start,
+                                            interpret=jax.default_backend() != "gpu")
   b, n, _ = points.shape
   if valid is None:
     valid = jnp.ones((b, n), bool)
   points = points.astype(jnp.float32)
-  first = jnp.where(valid[:, start], start, jnp.argmax(valid, axis=1)).astype(jnp.int32)
+  first = first_sample(valid, start)
   # Running min squared distance to the chosen set; -1 keeps invalid points below every valid one.
   dist0 = jnp.where(valid, jnp.inf, -1.0)
   idx0 = jnp.zeros((b, num_samples), jnp.int32).at[:, 0].set(first)
@@ -189,6 +232,8 @@ class PointTokenizer(nn.Module):
     stage_widths: channels per stage; default doubles up to ``width`` (``width / 4, width / 2,
       width`` for three stages).
     dtype: compute dtype of the MLPs (params stay float32); FPS and kNN run in float32.
+    fps: the FPS implementation, one of :data:`FPS_IMPLS` (``config.model.pointcloud.fps``); all
+      give the same centres.
   """
   num_groups: Sequence[int]
   group_size: Sequence[int]
@@ -196,6 +241,7 @@ class PointTokenizer(nn.Module):
   random_centres: bool = False
   stage_widths: Sequence[int] | None = None
   dtype: Any = jnp.float32
+  fps: str = "xla"
 
   def _widths(self) -> list[int]:
     n = len(self.num_groups)
@@ -227,6 +273,7 @@ class PointTokenizer(nn.Module):
                        f"{tuple(self.group_size)} must have one entry per stage")
     if self.random_centres and rng is None:
       raise ValueError("PointTokenizer: random_centres=True needs an rng")
+    resolve_fps(self.fps)  # a bad value fails here even with random_centres
     points = points.astype(jnp.float32)
     feats = points
     for i, (groups, k, w) in enumerate(zip(self.num_groups, self.group_size, self._widths())):
@@ -237,7 +284,7 @@ class PointTokenizer(nn.Module):
       if self.random_centres:
         centre_idx = random_centres(jax.random.fold_in(rng, i), n, groups, b, valid)
       else:
-        centre_idx = farthest_point_sample(points, groups, valid)
+        centre_idx = farthest_point_sample(points, groups, valid, impl=self.fps)
       centres, nbr_feats, offsets = group(points, feats, centre_idx, k, valid)
       h = jnp.concatenate([nbr_feats.astype(self.dtype), offsets.astype(self.dtype)], axis=-1)
       h = nn.Dense(w, dtype=self.dtype, name=f"stage_{i}_dense_in")(h)
