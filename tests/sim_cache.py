@@ -15,12 +15,19 @@ import numpy as np
 from fisjax import sim
 
 
-@functools.lru_cache(maxsize=None)
 def env(task: str, mode: str = "keyframe", control: str = "ee") -> sim.Env:
+  """The camera-less env of ``task``, one object per (task, mode, control)."""
+  # The cache is keyed on all three arguments, whichever were given: ``functools.lru_cache``
+  # keys ``f(a)`` and ``f(a, "keyframe")`` apart, and a second env object means a second set of
+  # compiled programs (~40-100 s).
+  return _env(task, mode, control)
+
+
+@functools.lru_cache(maxsize=None)
+def _env(task: str, mode: str, control: str) -> sim.Env:
   return sim.make(task, mode=mode, control=control, cameras=())
 
 
-@functools.lru_cache(maxsize=None)
 def batched(task: str, mode: str = "keyframe"):
   """(reset, step, expert), each ``jax.jit(jax.vmap(...))`` of the env's method (sim.batched).
 
@@ -28,6 +35,11 @@ def batched(task: str, mode: str = "keyframe"):
   the evaluation give) and always runs on raw ones: one compiled reset, and one step, serve both
   kinds of caller (each extra pair is ~40 s of compiling).
   """
+  return _batched(task, mode)  # one cache entry per (task, mode), however the call spells it
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(task: str, mode: str):
   fns = sim.batched(env(task, mode))
 
   def reset(keys):
