@@ -67,6 +67,26 @@ def test_reset_and_step_shapes_dtypes_under_jit_and_vmap(close_box):
   np.testing.assert_allclose(after.obs["state"][:, 5], 0.1, atol=0.02)
 
 
+def test_reset_poses_equal_host_mujoco_forward(close_box):
+  """reset computes positions only (not a full ``mjx.forward``): bodies, geoms, sites and
+  cameras must still be where MuJoCo's C ``mj_forward`` puts them for the episode's layout."""
+  import copy  # noqa: PLC0415
+
+  import mujoco  # noqa: PLC0415
+
+  env, *_, state = close_box
+  model = copy.deepcopy(env.mj_model)  # the env's own model stays as it is
+  data = mujoco.MjData(model)
+  for i in range(BATCH):
+    model.body_pos[:] = np.asarray(state.info["body_pos"][i])
+    model.body_quat[:] = np.asarray(state.info["body_quat"][i])
+    data.qpos[:] = np.asarray(state.data.qpos[i])
+    mujoco.mj_forward(model, data)
+    for field in ("xpos", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "cam_xpos", "cam_xmat"):
+      np.testing.assert_allclose(np.asarray(getattr(state.data, field)[i]).reshape(
+          getattr(data, field).shape), getattr(data, field), atol=1e-5, err_msg=field)
+
+
 def test_done_at_horizon_then_frozen(close_box):
   env, _, step, _, state = close_box
   hold = jnp.tile(jnp.array([0, 0, 0, 0, 0, 0, 1.0]), (BATCH, 1))
@@ -116,3 +136,13 @@ def test_success_predicate_false_at_reset_true_after_expert(task):
   sim_cache.assert_solved(first, last)
   env = sim_cache.env(task)
   assert int(last.info["phase"].max()) == len(env.task.plan) - 1
+
+
+def test_sim_cache_keys_on_the_arguments_not_on_their_spelling():
+  """``f(a)`` and ``f(a, default)`` must share one env and one set of compiled programs (an
+  ``lru_cache`` keys them apart; the duplicate compiles cost the suite ~40-100 s per task)."""
+  assert sim_cache.env("close_box") is sim_cache.env("close_box", "keyframe", "ee")
+  assert sim_cache.env("close_box", control="joint") is sim_cache.env("close_box", "keyframe",
+                                                                      "joint")
+  assert sim_cache.batched("close_box") is sim_cache.batched("close_box", "keyframe")
+  assert sim_cache.batched("close_box", mode="dense") is not sim_cache.batched("close_box")

@@ -175,7 +175,12 @@ class Env:
     if self.lighting:
       info["light_dir"] = self._random_light(keys[5])
     model = self.model_for(info)
-    data = mjx.forward(model, data)
+    # Positions only (kinematics, centres of mass, cameras and lights): what the observation
+    # and the success predicate read, as ``step`` refreshes them after its physics. The first
+    # step's dynamics do not depend on the rest (``mjx.step`` runs the whole forward pass from
+    # qpos/qvel/ctrl again). A full ``mjx.forward`` here (collisions, constraints, solver) would
+    # double the reset's compile time (water_plants: 21 s -> 9 s) for fields nothing reads.
+    data = mjx.camlight(model, mjx.com_pos(model, mjx.kinematics(model, data)))
     success = self.task.success(data).astype(jnp.float32)
     return State(data=data, obs=self._observe(model, data, info, keys[6]), reward=jnp.float32(0.0),
                  done=jnp.float32(0.0), metrics={"success": success}, info=info)
