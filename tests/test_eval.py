@@ -130,3 +130,64 @@ def test_success_counting_matches_the_sim_predicate():
     succeeded |= alive & predicate
   np.testing.assert_array_equal(result.success[0], succeeded)
   assert succeeded.tolist() == [True, True, False, False]
+
+
+def test_action_gap_against_hand_computed_errors():
+  """Two episodes, the second with one valid decision: errors over the three valid ones."""
+  from fisjax.eval import imitation  # noqa: PLC0415
+
+  expert = np.zeros((2, 2, 7))
+  expert[..., 0] = 0.1  # every expert decision moves 100 mm along x
+  expert[..., 6] = 1.0
+  policy = expert.copy()
+  policy[0, 0, :3] += [0.003, 0.004, 0.0]  # 5 mm off: on target
+  policy[0, 1, :3] += [0.0, 0.0, -0.02]  # 20 mm off
+  policy[1, 0, 3:6] += [0.0, 0.0, np.pi / 6]  # 30 degrees off in yaw
+  policy[1, 0, 6] = 0.2  # gripper closed where the expert keeps it open
+  policy[1, 1] = 99.0  # invalid: must not count
+  valid = np.array([[True, True], [True, False]])
+  gap = imitation.action_gap("t", "train", policy, expert, valid)
+  assert gap.decisions == 3
+  np.testing.assert_allclose(gap.translation_mm, (5 + 20 + 0) / 3)
+  np.testing.assert_allclose(gap.on_target, 2 / 3)
+  np.testing.assert_allclose(gap.rotation_deg, 30 / 3)
+  np.testing.assert_allclose(gap.gripper, 2 / 3)
+  np.testing.assert_allclose(gap.expert_mm, 100.0)
+  with pytest.raises(ValueError, match=r"\[B, T, 7\]"):
+    imitation.action_gap("t", "train", policy[..., :6], expert[..., :6], valid)
+  with pytest.raises(ValueError, match="no valid decision"):
+    imitation.action_gap("t", "train", policy, expert, np.zeros_like(valid))
+
+
+@pytest.mark.slow
+def test_teacher_forced_follows_the_expert_and_compares_each_decision():
+  """close_box's expert drives; a 'policy' answering the expert's action shifted by 5 mm and
+  0.1 rad is 5 mm / 5.73 degrees off at every decision, over exactly the decisions a plain
+  expert rollout takes before it is done."""
+  import types  # noqa: PLC0415
+
+  import sim_cache  # noqa: PLC0415
+  from fisjax.eval import imitation  # noqa: PLC0415
+
+  env = sim_cache.env("close_box")
+  reset, step, expert = sim_cache.batched("close_box")
+  fns = types.SimpleNamespace(env=env, reset=reset, step=step, expert=expert)
+  offset = jnp.array([0.003, -0.004, 0.0, 0.0, 0.1, 0.0, 0.0])
+  keys = jax.random.split(jax.random.key(0), 4)  # tests/test_sim_env.py's batch
+  policy, experts, valid = imitation.teacher_forced(fns, lambda s: expert(s)[0] + offset, keys)
+  # The reference: the expert alone, counting the decisions taken while not done.
+  state, taken, moves = reset(keys), np.zeros(4, int), []
+  for _ in range(env.horizon):
+    action, _ = expert(state)
+    alive = np.asarray(state.done) == 0
+    taken += alive
+    moves.extend(np.linalg.norm(np.asarray(action)[alive, :3], axis=-1))
+    state = step(state, action)
+  np.testing.assert_array_equal(valid.sum(axis=1), taken)
+  assert np.all(np.asarray(state.metrics["success"]) == 1)
+  gap = imitation.action_gap("close_box", "train", policy, experts, valid)
+  assert gap.decisions == taken.sum()
+  np.testing.assert_allclose(gap.translation_mm, 5.0, rtol=1e-4)
+  np.testing.assert_allclose(gap.rotation_deg, np.degrees(0.1), rtol=1e-4)
+  assert gap.on_target == 1.0 and gap.gripper == 1.0
+  np.testing.assert_allclose(gap.expert_mm, 1e3 * np.mean(moves), rtol=1e-5)

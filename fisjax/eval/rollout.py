@@ -134,6 +134,14 @@ class PolicyController:
     return self.step_fn.traces
 
 
+def reset_keys(seed: int, seed_index: int, task_index: int, episodes: int) -> jax.Array:
+  """The [episodes] reset keys of seed ``seed_index`` of task ``task_index`` (its index in the
+  evaluated task list) under base seed ``seed``: :func:`rollout_task` resets from the first
+  half of ``fold_in(fold_in(PRNGKey(seed), seed_index), task_index)``."""
+  key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), seed_index), task_index)
+  return jax.random.split(jax.random.split(key)[0], episodes)
+
+
 def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
                  task_index: int = 0, record: int = 0, reset=None, step=None,
                  on_step: Callable[[], Any] | None = None,
@@ -182,8 +190,8 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
 
   for s in range(seeds):
     key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), s), task_index)
-    k_env, k_policy = jax.random.split(key)
-    state = timed("reset", reset, jax.random.split(k_env, episodes))
+    k_policy = jax.random.split(key)[1]
+    state = timed("reset", reset, reset_keys(seed, s, task_index, episodes))
     which = np.asarray(state.info["instruction"])
     prompt = None if prompts is None else {k: v[which] for k, v in prompts.items()}
     carry = controller.init(env, state, prompt, k_policy)

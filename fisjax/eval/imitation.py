@@ -1,0 +1,218 @@
+"""How far a trained policy's actions are from the expert's, along the expert's own episodes.
+
+    python -m fisjax.eval.imitation --workdir runs/tiny [--tasks all --step 800]
+
+A closed-loop success rate says *that* a policy fails, not why. This diagnostic runs the
+scripted expert (teacher forcing: the expert's action is the one executed) and at every decision
+also asks the policy what it would do in the same state, then compares the two actions. It does
+so on two sets of initial states:
+
+* ``train``: the collection's own reset keys (:func:`fisjax.sim.collect.episode_keys`, shard 0),
+  so the observations are exactly those of training episodes;
+* ``unseen``: the reset keys ``eval.py`` uses (:func:`fisjax.eval.rollout.reset_keys`), which the
+  policy never saw.
+
+Small errors on both mean the policy imitates well and fails for closed-loop reasons
+(compounding drift, the System 2 latent's age); large errors on both mean it has not fit its
+data (more steps or a larger model); small on ``train`` and large on ``unseen`` mean it
+memorised (more data). The translation error is the distance between the policy's and the
+expert's end-effector displacement (mm); in keyframe mode that is where the next keyframe lands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: A decision's translation is "on target" when the policy's lands within this distance (m) of
+#: the expert's (the suite's grasps tolerate about a centimetre).
+ON_TARGET_M = 0.01
+
+
+@dataclasses.dataclass
+class Gap:
+  """Action errors of one task on one set of initial states, over the expert's valid decisions.
+
+  Attributes:
+    task, split: the task and ``"train"`` / ``"unseen"``.
+    decisions: decisions compared (episodes x their lengths).
+    translation_mm: mean |policy dxyz - expert dxyz| (mm).
+    on_target: fraction of decisions with that error below :data:`ON_TARGET_M`.
+    rotation_deg: mean |policy droll,dpitch,dyaw - expert's| (L2, degrees).
+    gripper: fraction of decisions where the binarised gripper commands agree.
+    expert_mm: mean |expert dxyz| (mm): the error of a policy that never moves.
+  """
+  task: str
+  split: str
+  decisions: int
+  translation_mm: float
+  on_target: float
+  rotation_deg: float
+  gripper: float
+  expert_mm: float
+
+
+def action_gap(task: str, split: str, policy_actions: np.ndarray, expert_actions: np.ndarray,
+               valid: np.ndarray) -> Gap:
+  """The :class:`Gap` of ``[B, T, 7]`` policy and expert actions over ``valid`` [B, T] steps
+  (robot units: m, rad, gripper 1 open / 0 closed)."""
+  p, e = np.asarray(policy_actions, np.float64), np.asarray(expert_actions, np.float64)
+  valid = np.asarray(valid, bool)
+  if p.shape != e.shape or p.shape[:2] != valid.shape or p.shape[-1] != 7:
+    raise ValueError(f"policy_actions {p.shape} and expert_actions {e.shape} must both be "
+                     f"[B, T, 7] with valid {valid.shape} = [B, T]")
+  if not valid.any():
+    raise ValueError(f"{task}/{split}: no valid decision to compare")
+  p, e = p[valid], e[valid]
+  trans = np.linalg.norm(p[:, :3] - e[:, :3], axis=-1)
+  rot = np.linalg.norm(p[:, 3:6] - e[:, 3:6], axis=-1)
+  return Gap(task=task, split=split, decisions=int(valid.sum()),
+             translation_mm=float(trans.mean() * 1e3),
+             on_target=float((trans < ON_TARGET_M).mean()),
+             rotation_deg=float(np.degrees(rot.mean())),
+             gripper=float(((p[:, 6] > 0.5) == (e[:, 6] > 0.5)).mean()),
+             expert_mm=float(np.linalg.norm(e[:, :3], axis=-1).mean() * 1e3))
+
+
+def teacher_forced(fns, act: Callable, keys: jax.Array) -> tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray]:
+  """Runs the expert from ``fns.reset(keys)`` and asks ``act(state) -> [B, 7]`` at each decision.
+
+  Args:
+    fns: the env's :class:`fisjax.sim.env.Batched` functions.
+    act: the policy's batched action in the given state (robot units).
+    keys: [B] reset keys.
+
+  Returns:
+    ``(policy [B, T, 7], expert [B, T, 7], valid [B, T])``: ``valid`` marks the decisions taken
+    before the episode was done.
+  """
+  state = fns.reset(keys)
+  policy, expert, valid = [], [], []
+  for _ in range(fns.env.horizon):
+    if np.all(np.asarray(state.done) > 0):
+      break
+    a_expert, _ = fns.expert(state)
+    policy.append(np.asarray(act(state)))
+    expert.append(np.asarray(a_expert))
+    valid.append(np.asarray(state.done) == 0)
+    state = fns.step(state, a_expert)
+  return tuple(np.stack(x, axis=1) for x in (policy, expert, valid))
+
+
+def policy_action(policy_fn, params, env, instructions: Sequence[str]) -> Callable:
+  """``act(state) -> [B, 7]``: the policy's first action of its chunk, System 2 run fresh at
+  every decision, a fixed noise key (so both splits see the same noise)."""
+  from fisjax.inference.policy import from_sim_obs  # noqa: PLC0415
+
+  prompts = policy_fn.tokenize(list(instructions))
+  cameras = tuple(env.camera_names)
+
+  @jax.jit
+  def act_fn(params, sim_obs, prompt):
+    actions, _ = policy_fn(params, from_sim_obs(sim_obs, prompt, cameras), jax.random.PRNGKey(0))
+    return actions[:, 0]
+
+  def act(state):
+    which = np.asarray(state.info["instruction"])
+    prompt = {k: jnp.asarray(v[which]) for k, v in prompts.items()}
+    return act_fn(params, state.obs, prompt)
+
+  return act
+
+
+def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
+                   log=print) -> list[Gap]:
+  """:class:`Gap` of every task on its ``train`` and ``unseen`` initial states (module doc).
+
+  ``episodes`` per split, at most the collection's batch (``config.eval.episodes``); equal to
+  it, the env programs are the collection's and load from the compilation cache.
+  """
+  from fisjax import sim  # noqa: PLC0415
+  from fisjax.eval import rollout as rollout_lib  # noqa: PLC0415
+  from fisjax.sim import collect  # noqa: PLC0415
+
+  policy_fn = policy.policy_fn()
+  settings = collect.settings_from_config(config)
+  if not 1 <= episodes <= settings.batch:
+    raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
+                     f"config.eval.episodes), got {episodes}")
+  gaps = []
+  for index, task in enumerate(tasks):
+    env = rollout_lib.make_env(task, config)
+    fns = sim.batched(env)
+    sim.warm_up(fns, episodes)  # the collection's trace order: its cached programs load
+    act = policy_action(policy_fn, policy.params, env, env.task.instructions)
+    splits = {"train": collect.episode_keys(task, 0, settings)[:episodes],
+              "unseen": rollout_lib.reset_keys(0, 0, index, episodes)}
+    for split, keys in splits.items():
+      gap = action_gap(task, split, *teacher_forced(fns, act, keys))
+      gaps.append(gap)
+      log(f"{task:>20s} {split:>6s}: {gap.translation_mm:6.1f} mm off "
+          f"({100 * gap.on_target:3.0f}% within {ON_TARGET_M * 1e3:.0f} mm), "
+          f"{gap.rotation_deg:5.1f} deg, gripper {100 * gap.gripper:3.0f}%, "
+          f"expert moves {gap.expert_mm:5.1f} mm")
+  return gaps
+
+
+def table(gaps: Sequence[Gap]) -> str:
+  """A Markdown table of the gaps, train and unseen side by side per task."""
+  rows = ["| task | decisions | translation error (mm) train / unseen | within 1 cm train / "
+          "unseen | rotation error (deg) train / unseen | gripper agrees train / unseen | "
+          "expert move (mm) |", "|---|---|---|---|---|---|---|"]
+  by_task: dict[str, dict[str, Gap]] = {}
+  for g in gaps:
+    by_task.setdefault(g.task, {})[g.split] = g
+  for task, s in by_task.items():
+    tr, un = s["train"], s["unseen"]
+    rows.append(f"| {task} | {tr.decisions} / {un.decisions} | {tr.translation_mm:.1f} / "
+                f"{un.translation_mm:.1f} | {tr.on_target:.2f} / {un.on_target:.2f} | "
+                f"{tr.rotation_deg:.1f} / {un.rotation_deg:.1f} | {tr.gripper:.2f} / "
+                f"{un.gripper:.2f} | {tr.expert_mm:.0f} |")
+  return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+  from fisjax.eval import evaluate as evaluate_lib  # noqa: PLC0415
+  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.training import trainer  # noqa: PLC0415
+
+  parser = argparse.ArgumentParser(prog="python -m fisjax.eval.imitation",
+                                   description=__doc__.split("\n\n")[1])
+  parser.add_argument("--workdir", default="runs/tiny", help="the training run")
+  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
+  parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
+  parser.add_argument("--out", default=None, help="Markdown table (default "
+                      "<workdir>/imitation.md)")
+  args = parser.parse_args(argv)
+
+  workdir = os.path.abspath(args.workdir)
+  policy = policy_lib.load_policy(workdir, step=args.step)
+  config = policy.config  # the run's sim section made its data: the same envs
+  if config.train.compilation_cache_dir:  # the collection's env programs load, not compile
+    trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
+  tasks, skipped = evaluate_lib.resolve_tasks(args.tasks)
+  for t, why in skipped.items():
+    print(f"imitation: skipping {t!r}: {why}")
+  episodes = int(config.eval.episodes)
+  gaps = imitation_gaps(policy, config, tasks, episodes)
+  text = (f"Policy {policy.path} (step {policy.step}) against the scripted expert along the "
+          f"expert's episodes, {episodes} per split (`python -m fisjax.eval.imitation`).\n\n"
+          + table(gaps) + "\n")
+  out = args.out or os.path.join(workdir, "imitation.md")
+  with open(out, "w") as f:
+    f.write(text)
+  print(table(gaps))
+  print(f"imitation: wrote {out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
