@@ -1,12 +1,18 @@
-"""Compile time against run time of a task's batched env, by XLA CPU optimisation level.
+"""Compile time against run time of a task's batched env, by XLA CPU compiler options.
 
     python benchmarks/sim_compile.py --task close_box --batch 20 --levels default,0
+    python benchmarks/sim_compile.py --task water_plants --batch 16 --no-camera \
+        --options "default;xla_llvm_disable_expensive_passes=true"
 
 What eval.py compiles per task: ``jax.jit(jax.vmap(env.reset))`` and ``jax.jit(jax.vmap(env.step))``
 of the env as ``fisjax.eval.rollout.make_env`` builds it for ``configs/tiny.py`` (ray-cast camera
 on). Each level in its own process would be cleaner; one process is what a user's run sees,
 and the functions are re-jitted per level, so nothing is shared. Prints, per level: compile +
 first call of reset and of step, and the median of 3 later steps.
+
+``--options`` instead traces and lowers reset and step once and compiles the same lowered
+programs under each ``;``-separated set of ``name=value,...`` XLA options (``default``: none):
+the compile times then exclude tracing, which no option changes.
 """
 
 from __future__ import annotations
@@ -31,10 +37,19 @@ def main():
   p.add_argument("--task", default="close_box")
   p.add_argument("--batch", type=int, default=20)
   p.add_argument("--levels", default="default,0", help="'default' or xla_backend_optimization_level")
+  p.add_argument("--options", default=None,
+                 help="';'-separated sets of 'name=value,...' XLA options ('default': none), "
+                      "compiled from one lowering (replaces --levels)")
+  p.add_argument("--no-camera", action="store_true",
+                 help="the camera-less env of the sim tests (tests/sim_cache.py)")
   args = p.parse_args()
   config = fisjax.load_config(os.path.join(ROOT, "configs", "tiny.py"))
+  if args.no_camera:
+    config.model.system1_inputs, config.model.system2_inputs = ("state",), ("language",)
   env = rollout.make_env(args.task, config)
   print(fisjax.utils.run_info())
+  if args.options is not None:
+    return compare_options(env, args.batch, args.options)
   print(f"{'level':>8s} {'reset s':>8s} {'step s':>8s} {'step run s':>10s}")
   for level in args.levels.split(","):
     opts = {} if level == "default" else {"xla_backend_optimization_level": int(level)}
@@ -52,6 +67,49 @@ def main():
       state = jax.block_until_ready(step(state, hold))
       runs.append(time.perf_counter() - t)
     print(f"{level:>8s} {t1 - t0:8.1f} {t2 - t1:8.1f} {np.median(runs[1:]):10.2f}", flush=True)
+
+
+def _parse_options(text: str) -> dict:
+  if text.strip() == "default":
+    return {}
+  out = {}
+  for item in text.split(","):
+    name, _, value = item.partition("=")
+    if not value:
+      raise SystemExit(f"--options: expected name=value, got {item!r}")
+    value = value.strip()
+    out[name.strip()] = (value.lower() == "true" if value.lower() in ("true", "false")
+                         else int(value) if value.lstrip("-").isdigit() else value)
+  return out
+
+
+def compare_options(env, batch: int, options: str) -> None:
+  keys = jax.random.split(jax.random.PRNGKey(0), batch)
+  hold = rollout.hold_action(batch, env.action_dim)
+  t0 = time.perf_counter()
+  reset_lowered = jax.jit(jax.vmap(env.reset)).trace(keys).lower()
+  state_shape = jax.eval_shape(jax.vmap(env.reset), keys)
+  step_lowered = jax.jit(jax.vmap(env.step)).trace(state_shape, hold).lower()
+  print(f"trace + lower of reset and step: {time.perf_counter() - t0:.1f} s")
+  print(f"{'options':>48s} {'reset s':>8s} {'step s':>8s} {'step run s':>10s} {'run ratio':>9s}")
+  base = None
+  for text in options.split(";"):
+    opts = _parse_options(text)
+    t0 = time.perf_counter()
+    reset = reset_lowered.compile(compiler_options=opts)
+    t1 = time.perf_counter()
+    step = step_lowered.compile(compiler_options=opts)
+    t2 = time.perf_counter()
+    state = jax.block_until_ready(reset(keys))
+    runs = []
+    for _ in range(4):
+      t = time.perf_counter()
+      state = jax.block_until_ready(step(state, hold))
+      runs.append(time.perf_counter() - t)
+    run = float(np.median(runs[1:]))
+    base = run if base is None else base
+    print(f"{text.strip()[:48]:>48s} {t1 - t0:8.1f} {t2 - t1:8.1f} {run:10.3f} "
+          f"{run / base:9.2f}", flush=True)
 
 
 if __name__ == "__main__":
