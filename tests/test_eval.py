@@ -83,6 +83,9 @@ def test_success_counting_on_hand_made_trajectories():
   np.testing.assert_array_equal(result.success, hit)
   np.testing.assert_array_equal(result.length, first)
   assert result.success[0, :3].tolist() == [False, True, True]
+  # Each seed steps until its last episode is done; the task's first step counts as compiling.
+  assert result.env_calls == first.max(axis=1).sum() - 1 == len(result.env_step_times)
+  np.testing.assert_allclose(sum(result.env_step_times), result.env_time)
 
   # The summary's statistics, by hand, for this task and a second, all-failing one.
   none = rollout.TaskResult(task="other", success=np.zeros((seeds, episodes), bool),
@@ -91,6 +94,7 @@ def test_success_counting_on_hand_made_trajectories():
   per_seed = hit.mean(axis=1)
   task = summary["tasks"]["scripted"]
   assert task["successes"] == int(hit.sum()) and task["episodes"] == seeds * episodes
+  assert task["env_steps"] == result.env_calls == len(task["env_step_s"])
   np.testing.assert_allclose(task["success_rate"], hit.mean())
   np.testing.assert_allclose(task["std_over_seeds"], per_seed.std())
   np.testing.assert_allclose(summary["per_seed_mean"], per_seed / 2)

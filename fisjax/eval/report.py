@@ -40,6 +40,11 @@ def summarize(results: Sequence[TaskResult], *, batch: int,
         "successes": int(r.success.sum()),
         "mean_length": float(r.length.mean()),
         "compile_s": float(r.compile_time),
+        "policy_s": float(r.policy_time),
+        "env_s": float(r.env_time),
+        "env_steps": int(r.env_calls),
+        # Each batched env step (s), to see where the env's time goes.
+        "env_step_s": [round(float(t), 4) for t in r.env_step_times],
     }
   seeds = {r.success.shape[0] for r in results}
   if len(seeds) != 1:

@@ -49,6 +49,8 @@ class TaskResult:
     policy_time, policy_calls: seconds in, and number of, the controller's batched steps that did
       not compile (each step serves every episode of the batch).
     env_time, env_calls: the same for ``env.step``.
+    env_step_times: the seconds of each of those ``env.step`` calls, in order (where the env's
+      time goes: the first steps of a task have been seen to take several times the rest).
     compile_time: seconds of the calls that compiled (reset, step, the controller).
     frames: per recorded episode, uint8 [T, H, W, 3] (the first seed's first episodes).
     frame_success, instructions: per recorded episode.
@@ -60,6 +62,7 @@ class TaskResult:
   policy_calls: int = 0
   env_time: float = 0.0
   env_calls: int = 0
+  env_step_times: list = dataclasses.field(default_factory=list)
   compile_time: float = 0.0
   frames: list = dataclasses.field(default_factory=list)
   frame_success: list = dataclasses.field(default_factory=list)
@@ -186,6 +189,7 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
     elif name == "step":
       result.env_time += dt
       result.env_calls += 1
+      result.env_step_times.append(dt)
     return out
 
   for s in range(seeds):
