@@ -180,7 +180,7 @@ def table(gaps: Sequence[Gap]) -> str:
 
 
 def main(argv=None) -> int:
-  from fisjax.eval import evaluate as evaluate_lib  # noqa: PLC0415
+  from fisjax.eval import resolve_tasks  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
   from fisjax.training import trainer  # noqa: PLC0415
 
@@ -198,7 +198,7 @@ def main(argv=None) -> int:
   config = policy.config  # the run's sim section made its data: the same envs
   if config.train.compilation_cache_dir:  # the collection's env programs load, not compile
     trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
-  tasks, skipped = evaluate_lib.resolve_tasks(args.tasks)
+  tasks, skipped = resolve_tasks(args.tasks)
   for t, why in skipped.items():
     print(f"imitation: skipping {t!r}: {why}")
   episodes = int(config.eval.episodes)
