@@ -195,3 +195,12 @@ def test_teacher_forced_follows_the_expert_and_compares_each_decision():
   np.testing.assert_allclose(gap.rotation_deg, np.degrees(0.1), rtol=1e-4)
   assert gap.on_target == 1.0 and gap.gripper == 1.0
   np.testing.assert_allclose(gap.expert_mm, 1e3 * np.mean(moves), rtol=1e-5)
+
+
+def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
+  """The CLI's path up to the first env: the run's policy and config load, and a bad task name
+  is an error naming the valid ones (the rollouts themselves: the teacher-forcing test above)."""
+  from fisjax.eval import imitation  # noqa: PLC0415
+
+  with pytest.raises(ValueError, match=r"unknown \['closebox'\]; valid tasks: close_box"):
+    imitation.main(["--workdir", trained_run["workdir"], "--tasks", "closebox"])
