@@ -107,23 +107,30 @@ def teacher_forced(fns, act: Callable, keys: jax.Array) -> tuple[np.ndarray, np.
   return tuple(np.stack(x, axis=1) for x in (policy, expert, valid))
 
 
-def policy_action(policy_fn, params, env, instructions: Sequence[str]) -> Callable:
-  """``act(state) -> [B, 7]``: the policy's first action of its chunk, System 2 run fresh at
-  every decision, a fixed noise key (so both splits see the same noise)."""
+def first_action_fn(policy_fn) -> Callable:
+  """``jit(params, sim_obs, prompt, cameras) -> [B, 7]``: the first action of the policy's chunk
+  for a batch of sim observations, System 2 run fresh, a fixed noise key (so both splits see
+  the same noise). One function for every task: tasks that give it the same shapes share its
+  compiled program."""
   from fisjax.inference.policy import from_sim_obs  # noqa: PLC0415
 
-  prompts = policy_fn.tokenize(list(instructions))
-  cameras = tuple(env.camera_names)
-
-  @jax.jit
-  def act_fn(params, sim_obs, prompt):
+  def fn(params, sim_obs, prompt, cameras):
     actions, _ = policy_fn(params, from_sim_obs(sim_obs, prompt, cameras), jax.random.PRNGKey(0))
     return actions[:, 0]
+
+  return jax.jit(fn, static_argnums=3)
+
+
+def policy_action(first_action, params, env, prompts: dict) -> Callable:
+  """``act(state) -> [B, 7]`` for :func:`teacher_forced`: ``first_action`` (from
+  :func:`first_action_fn`) on each env's instruction, ``prompts`` being the tokenised
+  ``env.task.instructions``."""
+  cameras = tuple(env.camera_names)
 
   def act(state):
     which = np.asarray(state.info["instruction"])
     prompt = {k: jnp.asarray(v[which]) for k, v in prompts.items()}
-    return act_fn(params, state.obs, prompt)
+    return first_action(params, state.obs, prompt, cameras)
 
   return act
 
@@ -140,6 +147,7 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
   from fisjax.sim import collect  # noqa: PLC0415
 
   policy_fn = policy.policy_fn()
+  first_action = first_action_fn(policy_fn)
   settings = collect.settings_from_config(config)
   if not 1 <= episodes <= settings.batch:
     raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
@@ -149,7 +157,8 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
     env = rollout_lib.make_env(task, config)
     fns = sim.batched(env)
     sim.warm_up(fns, episodes)  # the collection's trace order: its cached programs load
-    act = policy_action(policy_fn, policy.params, env, env.task.instructions)
+    prompts = policy_fn.tokenize(list(env.task.instructions))
+    act = policy_action(first_action, policy.params, env, prompts)
     splits = {"train": collect.episode_keys(task, 0, settings)[:episodes],
               "unseen": rollout_lib.reset_keys(0, 0, index, episodes)}
     for split, keys in splits.items():
