@@ -204,3 +204,45 @@ def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
 
   with pytest.raises(ValueError, match=r"unknown \['closebox'\]; valid tasks: close_box"):
     imitation.main(["--workdir", trained_run["workdir"], "--tasks", "closebox"])
+
+
+def test_a_committed_policy_action_reuses_the_env_programs():
+  """A restored policy's actions are committed to a device (orbax places its params); the env
+  step must still run the programs compiled for the collection's uncommitted actions, not
+  lower and compile new ones (two silent ~40 s compiles per task in eval.py before)."""
+  horizon, episodes = 4, 3
+  env = _ScriptedEnv([np.zeros((episodes, horizon), bool)] * 3, horizon)  # never succeeds
+
+  def env_step(state, action):  # reads the action (jit drops unused arguments)
+    return env.step(state, action).replace(obs={"state": action})
+
+  lowerings = []  # a new program is lowered (then compiled or loaded); no re-trace needed
+  jax.monitoring.register_event_duration_secs_listener(
+      lambda event, duration, **kw: lowerings.append(event)
+      if event == "/jax/core/compile/jaxpr_to_mlir_module_duration" else None)
+
+  def warmed():
+    """jit(env_step) after the collection's calls (sim.warm_up): uncommitted actions, then the
+    step's output fed back; and a wrapper counting the programs each later call lowers."""
+    step, hold = jax.jit(env_step), jnp.zeros((episodes, 7))
+    assert not hold.committed
+    first = env.reset(jnp.zeros((episodes, 2)))
+    step(step(first, hold), hold)
+    new = []
+
+    def counted(state, action):
+      before = len(lowerings)
+      out = step(state, action)
+      new.append(len(lowerings) - before)
+      return out
+    return counted, new, first
+
+  committed = jax.device_put(jnp.ones((episodes, 7)), jax.devices()[0])
+  assert committed.committed
+  step, new, first = warmed()
+  step(first, committed)  # the check can fail: a committed argument is another program
+  assert new == [1]
+  step, new, _ = warmed()
+  controller = rollout.ScriptedController(lambda env, state: committed)
+  rollout.rollout_task(env, controller, episodes=episodes, seeds=1, reset=env.reset, step=step)
+  assert len(new) == horizon and sum(new) == 0

@@ -203,7 +203,12 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
     length = result.length[s]
     for t in range(env.horizon):
       carry, action = timed("act", controller.act, env, carry, state, prompt)
-      state = timed("step", step, state, action)
+      # On the host, so that the env step gets an *uncommitted* action, as in the collection and
+      # sim.warm_up: a restored policy's params are committed to a device, so are its outputs,
+      # and jit compiles a separate program for a committed argument (its sharding becomes part
+      # of the program) without tracing again. That was two silent compiles of every task's
+      # step, ~40 s each, in every evaluation (docs/benchmarks.md, "Evaluation").
+      state = timed("step", step, state, np.asarray(action))
       done = np.asarray(state.done) > 0
       length[done & (length > t + 1)] = t + 1
       if frames is not None:
