@@ -33,6 +33,7 @@ index per example) or a scalar.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -123,6 +124,9 @@ def space_timesteps(num_timesteps: int, spacing: str | Sequence[int]) -> list[in
     Sorted list of kept indices.
   """
   if isinstance(spacing, str):
+    if not re.fullmatch(r"ddim\d+|\d+(,\d+)*", spacing.strip()):
+      raise ValueError(f"spacing {spacing!r}: expected 'ddimN' or comma-separated section "
+                       "counts such as '10,5'")
     if spacing.startswith("ddim"):
       count = int(spacing[len("ddim"):])
       for stride in range(1, num_timesteps):

@@ -72,6 +72,9 @@ def test_space_timesteps_sections_and_errors():
     diffusion.space_timesteps(100, "ddim11")
   with pytest.raises(ValueError, match=r"\[0, 100\)"):
     diffusion.space_timesteps(100, [0, 100])
+  for bad in ("ddimX", "ddim", "4 steps", ""):
+    with pytest.raises(ValueError, match="expected 'ddimN' or comma-separated"):
+      diffusion.space_timesteps(100, bad)
 
 
 @pytest.fixture(scope="module")

@@ -189,6 +189,9 @@ def table(gaps: Sequence[Gap]) -> str:
 
 
 def main(argv=None) -> int:
+  import ml_collections  # noqa: PLC0415
+
+  import fisjax  # noqa: PLC0415
   from fisjax.eval import resolve_tasks  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
   from fisjax.training import trainer  # noqa: PLC0415
@@ -200,11 +203,28 @@ def main(argv=None) -> int:
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
   parser.add_argument("--out", default=None, help="Markdown table (default "
                       "<workdir>/imitation.md)")
+  parser.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
+                      help="an inference-time model setting on top of the run's (repeatable), "
+                           "e.g. model.diffusion.sample_timesteps=ddim20")
   args = parser.parse_args(argv)
 
   workdir = os.path.abspath(args.workdir)
   policy = policy_lib.load_policy(workdir, step=args.step)
   config = policy.config  # the run's sim section made its data: the same envs
+  overrides = {}
+  for item in args.set:
+    key, sep, value = item.partition("=")
+    if not sep or not key.startswith("model."):
+      raise ValueError(f"--set: expected model.KEY=VALUE, got {item!r}")
+    current = config
+    for part in key.split("."):
+      current = current.get(part) if isinstance(current, ml_collections.ConfigDict) else None
+    # The setting's own type (apply_overrides names an unknown key); bools from true/false.
+    overrides[key] = (value.lower() == "true" if isinstance(current, bool) else
+                      type(current)(value) if isinstance(current, (int, float)) else value)
+  if overrides:
+    fisjax.apply_overrides(config, overrides)
+    print(f"imitation: model settings on top of the run's: {overrides}")
   if config.train.compilation_cache_dir:  # the collection's env programs load, not compile
     trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
   tasks, skipped = resolve_tasks(args.tasks)
@@ -212,8 +232,10 @@ def main(argv=None) -> int:
     print(f"imitation: skipping {t!r}: {why}")
   episodes = int(config.eval.episodes)
   gaps = imitation_gaps(policy, config, tasks, episodes)
-  text = (f"Policy {policy.path} (step {policy.step}) against the scripted expert along the "
-          f"expert's episodes, {episodes} per split (`python -m fisjax.eval.imitation`).\n\n"
+  text = (f"Policy {policy.path} (step {policy.step}{', ' if overrides else ''}"
+          f"{', '.join(f'{k}={v}' for k, v in overrides.items())}) against the scripted expert "
+          f"along the expert's episodes, {episodes} per split "
+          "(`python -m fisjax.eval.imitation`).\n\n"
           + table(gaps) + "\n")
   out = args.out or os.path.join(workdir, "imitation.md")
   with open(out, "w") as f:
