@@ -50,7 +50,7 @@ class TaskResult:
       not compile (each step serves every episode of the batch).
     env_time, env_calls: the same for ``env.step``.
     env_step_times: the seconds of each of those ``env.step`` calls, in order (where the env's
-      time goes: the first steps of a task have been seen to take several times the rest).
+      time goes: a silent recompile shows as a step many times slower than the rest).
     compile_time: seconds of the calls that compiled (reset, step, the controller).
     frames: per recorded episode, uint8 [T, H, W, 3] (the first seed's first episodes).
     frame_success, instructions: per recorded episode.
@@ -137,12 +137,16 @@ class PolicyController:
     return self.step_fn.traces
 
 
-def reset_keys(seed: int, seed_index: int, task_index: int, episodes: int) -> jax.Array:
-  """The [episodes] reset keys of seed ``seed_index`` of task ``task_index`` (its index in the
-  evaluated task list) under base seed ``seed``: :func:`rollout_task` resets from the first
-  half of ``fold_in(fold_in(PRNGKey(seed), seed_index), task_index)``."""
+def _seed_keys(seed: int, seed_index: int, task_index: int) -> jax.Array:
+  """(env key, policy key) of seed ``seed_index`` of task ``task_index``."""
   key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), seed_index), task_index)
-  return jax.random.split(jax.random.split(key)[0], episodes)
+  return jax.random.split(key)
+
+
+def reset_keys(seed: int, seed_index: int, task_index: int, episodes: int) -> jax.Array:
+  """The [episodes] reset keys that :func:`rollout_task` uses for seed ``seed_index`` of task
+  ``task_index`` (its index in the evaluated task list) under base seed ``seed``."""
+  return jax.random.split(_seed_keys(seed, seed_index, task_index)[0], episodes)
 
 
 def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
@@ -193,8 +197,7 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
     return out
 
   for s in range(seeds):
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), s), task_index)
-    k_policy = jax.random.split(key)[1]
+    k_policy = _seed_keys(seed, s, task_index)[1]
     state = timed("reset", reset, reset_keys(seed, s, task_index, episodes))
     which = np.asarray(state.info["instruction"])
     prompt = None if prompts is None else {k: v[which] for k, v in prompts.items()}
