@@ -87,9 +87,9 @@ def compare_options(env, batch: int, options: str) -> None:
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   hold = rollout.hold_action(batch, env.action_dim)
   t0 = time.perf_counter()
-  reset_lowered = jax.jit(jax.vmap(env.reset)).trace(keys).lower()
-  state_shape = jax.eval_shape(jax.vmap(env.reset), keys)
-  step_lowered = jax.jit(jax.vmap(env.step)).trace(state_shape, hold).lower()
+  reset_traced = jax.jit(jax.vmap(env.reset)).trace(keys)
+  reset_lowered = reset_traced.lower()
+  step_lowered = jax.jit(jax.vmap(env.step)).trace(reset_traced.out_info, hold).lower()
   print(f"trace + lower of reset and step: {time.perf_counter() - t0:.1f} s")
   print(f"{'options':>48s} {'reset s':>8s} {'step s':>8s} {'step run s':>10s} {'run ratio':>9s}")
   base = None

@@ -17,7 +17,7 @@ from fisjax import _xla_flags  # noqa: F401  isort: skip
 
 import importlib
 
-from fisjax.config import apply_overrides, load_config
+from fisjax.config import apply_overrides, load_config, parse_overrides
 from fisjax.utils import count_params
 
 __version__ = "0.1.0"
@@ -42,4 +42,4 @@ def __getattr__(name):
   raise AttributeError(f"module 'fisjax' has no attribute {name!r}")
 
 
-__all__ = ["load_config", "apply_overrides", "count_params", *_LAZY]
+__all__ = ["load_config", "apply_overrides", "parse_overrides", "count_params", *_LAZY]

@@ -8,6 +8,7 @@ files through ``ml_collections.config_flags``, so ``--config.model.s1_blocks=4``
 
 from __future__ import annotations
 
+import ast
 import importlib.util
 import os
 from typing import Any, Mapping
@@ -53,6 +54,26 @@ def apply_overrides(config: ml_collections.ConfigDict,
       else:
         node = node[part]
   return config
+
+
+def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, Any]:
+  """``["model.s1_blocks=4", "model.diffusion.sample_timesteps=ddim20"]`` (command-line
+  ``--set`` values) -> ``{"model.s1_blocks": 4, ...}`` for :func:`apply_overrides`. Values are
+  Python literals where they parse as one (``4``, ``0.5``, ``True``, ``(1, 2)``), else strings.
+
+  Raises:
+    ValueError: an item without ``=``.
+  """
+  overrides = {}
+  for item in items:
+    field, sep, value = item.partition("=")
+    if not sep or not field:
+      raise ValueError(f"--set: expected FIELD=VALUE, got {item!r}")
+    try:
+      overrides[field] = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      overrides[field] = value  # a bare string
+  return overrides
 
 
 def load_config(path: str | os.PathLike,

@@ -72,3 +72,14 @@ def test_fps_field():
     check_config(config.model)
   del config.model.pointcloud["fps"]  # a config saved before the field existed
   check_config(config.model)
+
+
+def test_parse_overrides_reads_literals_and_bare_strings():
+  got = fisjax.parse_overrides(["model.s1_blocks=4", "train.learning_rate=2e-5",
+                                "model.vision.pack_points=False", "model.cameras=('front',)",
+                                "model.diffusion.sample_timesteps=ddim20"])
+  assert got == {"model.s1_blocks": 4, "train.learning_rate": 2e-5,
+                 "model.vision.pack_points": False, "model.cameras": ("front",),
+                 "model.diffusion.sample_timesteps": "ddim20"}
+  with pytest.raises(ValueError, match="expected FIELD=VALUE, got 'model.s1_blocks'"):
+    fisjax.parse_overrides(["model.s1_blocks"])

@@ -189,8 +189,6 @@ def table(gaps: Sequence[Gap]) -> str:
 
 
 def main(argv=None) -> int:
-  import ml_collections  # noqa: PLC0415
-
   import fisjax  # noqa: PLC0415
   from fisjax.eval import resolve_tasks  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
@@ -204,24 +202,18 @@ def main(argv=None) -> int:
   parser.add_argument("--out", default=None, help="Markdown table (default "
                       "<workdir>/imitation.md)")
   parser.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
-                      help="an inference-time model setting on top of the run's (repeatable), "
-                           "e.g. model.diffusion.sample_timesteps=ddim20")
+                      help="an inference-time model setting on top of the run's (repeatable; "
+                           "a Python literal or a bare string), e.g. "
+                           "model.diffusion.sample_timesteps=ddim20")
   args = parser.parse_args(argv)
 
   workdir = os.path.abspath(args.workdir)
   policy = policy_lib.load_policy(workdir, step=args.step)
   config = policy.config  # the run's sim section made its data: the same envs
-  overrides = {}
-  for item in args.set:
-    key, sep, value = item.partition("=")
-    if not sep or not key.startswith("model."):
-      raise ValueError(f"--set: expected model.KEY=VALUE, got {item!r}")
-    current = config
-    for part in key.split("."):
-      current = current.get(part) if isinstance(current, ml_collections.ConfigDict) else None
-    # The setting's own type (apply_overrides names an unknown key); bools from true/false.
-    overrides[key] = (value.lower() == "true" if isinstance(current, bool) else
-                      type(current)(value) if isinstance(current, (int, float)) else value)
+  overrides = fisjax.parse_overrides(args.set)
+  not_model = [k for k in overrides if not k.startswith("model.")]
+  if not_model:
+    raise ValueError(f"--set: only model.* settings apply at inference, got {not_model}")
   if overrides:
     fisjax.apply_overrides(config, overrides)
     print(f"imitation: model settings on top of the run's: {overrides}")

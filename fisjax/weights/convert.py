@@ -14,10 +14,9 @@ the output is held in host memory in ``--dtype`` until written.
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 
-from fisjax.config import load_config
+from fisjax.config import load_config, parse_overrides
 from fisjax.weights import checkpoint
 from fisjax.weights.load import CheckpointMismatch, load_pretrained
 
@@ -36,14 +35,7 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--set", dest="overrides", action="append", default=[],
                       metavar="FIELD=VALUE", help="config override, e.g. model.s1_blocks=4")
   args = parser.parse_args(argv)
-  overrides = {}
-  for item in args.overrides:
-    field, _, value = item.partition("=")
-    try:
-      overrides[field] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      overrides[field] = value  # a bare string
-  config = load_config(args.config, overrides)
+  config = load_config(args.config, parse_overrides(args.overrides))
   try:
     params, report = load_pretrained(config, args.sources, dtype=args.dtype, layout=args.layout,
                                      allow_unexpected=args.allow_unexpected)
