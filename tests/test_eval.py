@@ -103,6 +103,26 @@ def test_success_counting_on_hand_made_trajectories():
   assert report.final_line(summary).startswith("mean success: ")
 
 
+def test_a_tasks_episodes_do_not_depend_on_the_tasks_beside_it():
+  """The resets of a task come from its name: ``eval.py --tasks close_fridge`` gives close_fridge
+  the episodes it gets in ``--tasks all``, where it is the fifth task (the key of seed ``s`` is
+  ``fold_in(fold_in(PRNGKey(seed), s), 4)``, as eval runs have drawn them since the start)."""
+  episodes, seeds = 3, 2
+  env = _ScriptedEnv([np.ones((episodes, 2), bool)] * seeds, horizon=2)
+  env.task = type("task", (), {"name": "close_fridge", "instructions": ("do it",)})
+  seen = []
+  reset = env.reset
+  env.reset = lambda keys: (seen.append(np.asarray(keys)), reset(keys))[1]
+  controller = rollout.ScriptedController(lambda env, state: jnp.zeros((episodes, 7)))
+  rollout.rollout_task(env, controller, episodes=episodes, seeds=seeds, seed=7,
+                       reset=env.reset, step=env.step)
+  for s in range(seeds):
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(7), s), 4)
+    np.testing.assert_array_equal(seen[s], jax.random.split(jax.random.split(key)[0], episodes))
+  np.testing.assert_array_equal(seen[0], rollout.reset_keys(7, 0, "close_fridge", episodes))
+  assert not np.array_equal(seen[0], rollout.reset_keys(7, 0, "close_box", episodes))
+
+
 @pytest.mark.slow
 def test_success_counting_matches_the_sim_predicate():
   """close_box with hand-made action sequences: the expert's (succeeds), "hold still" (fails)

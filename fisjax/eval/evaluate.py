@@ -175,7 +175,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
 
       r = rollout_lib.rollout_task(
           prepared["env"], controller, episodes=episodes, seeds=seeds, seed=seed,
-          task_index=k, record=record, reset=prepared["reset"], step=prepared["step"],
+          record=record, reset=prepared["reset"], step=prepared["step"],
           on_seed=on_seed)
       r.compile_time += prepared["compile_s"]
       results.append(r)

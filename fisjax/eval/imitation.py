@@ -153,14 +153,14 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
     raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
                      f"config.eval.episodes), got {episodes}")
   gaps = []
-  for index, task in enumerate(tasks):
+  for task in tasks:
     env = rollout_lib.make_env(task, config)
     fns = sim.batched(env)
     sim.warm_up(fns, episodes)  # the collection's trace order: its cached programs load
     prompts = policy_fn.tokenize(list(env.task.instructions))
     act = policy_action(first_action, policy.params, env, prompts)
     splits = {"train": collect.episode_keys(task, 0, settings)[:episodes],
-              "unseen": rollout_lib.reset_keys(0, 0, index, episodes)}
+              "unseen": rollout_lib.reset_keys(0, 0, task, episodes)}
     for split, keys in splits.items():
       gap = action_gap(task, split, *teacher_forced(fns, act, keys))
       gaps.append(gap)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
+import zlib
 from typing import Any, Callable
 
 import jax
@@ -25,6 +26,7 @@ import numpy as np
 
 from fisjax.inference.policy import from_sim_obs
 from fisjax.inference.runner import ControlLoop
+from fisjax.sim import tasks as tasks_lib
 from fisjax.sim.env import CountingJit, batched, hold_action  # noqa: F401  (re-exported)
 
 
@@ -137,20 +139,25 @@ class PolicyController:
     return self.step_fn.traces
 
 
-def _seed_keys(seed: int, seed_index: int, task_index: int) -> jax.Array:
-  """(env key, policy key) of seed ``seed_index`` of task ``task_index``."""
-  key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), seed_index), task_index)
+def _seed_keys(seed: int, seed_index: int, task: str) -> jax.Array:
+  """(env key, policy key) of seed ``seed_index`` of ``task``."""
+  # The task's place in the suite's fixed list, not in the requested one: a task's episodes are
+  # the same whether it is evaluated alone (``--tasks close_fridge``) or beside the others. An
+  # env from outside the suite gets a fixed number from its name.
+  task_id = (tasks_lib.TASKS.index(task) if task in tasks_lib.TASKS
+             else zlib.crc32(task.encode()) & 0x7FFFFFFF)
+  key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), seed_index), task_id)
   return jax.random.split(key)
 
 
-def reset_keys(seed: int, seed_index: int, task_index: int, episodes: int) -> jax.Array:
-  """The [episodes] reset keys that :func:`rollout_task` uses for seed ``seed_index`` of task
-  ``task_index`` (its index in the evaluated task list) under base seed ``seed``."""
-  return jax.random.split(_seed_keys(seed, seed_index, task_index)[0], episodes)
+def reset_keys(seed: int, seed_index: int, task: str, episodes: int) -> jax.Array:
+  """[episodes] raw keys of ``env.reset`` for seed ``seed_index`` of ``task`` under base seed
+  ``seed``: what :func:`rollout_task` resets from, whichever other tasks are evaluated."""
+  return jax.random.split(_seed_keys(seed, seed_index, task)[0], episodes)
 
 
 def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
-                 task_index: int = 0, record: int = 0, reset=None, step=None,
+                 record: int = 0, reset=None, step=None,
                  on_step: Callable[[], Any] | None = None,
                  on_seed: Callable[[int, np.ndarray], Any] | None = None) -> TaskResult:
   """``seeds`` batches of ``episodes`` vmapped episodes of ``env`` under ``controller``.
@@ -160,8 +167,8 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
     controller: ``init(env, state, prompt, rng) -> carry`` and
       ``act(env, carry, state, prompt) -> (carry, action [B, A])``; e.g. :class:`PolicyController`
       (tests drive the scripted expert through the same loop).
-    seed: seed ``s`` of task ``task_index`` resets from
-      ``fold_in(fold_in(PRNGKey(seed), s), task_index)``.
+    seed: seed ``s`` resets from ``fold_in(fold_in(PRNGKey(seed), s), i)``, ``i`` the task's
+      index in ``fisjax.sim.tasks.TASKS`` (:func:`reset_keys`).
     record: episodes of the first seed whose frames are kept (for GIFs; needs a camera).
     reset, step: ``jax.jit(jax.vmap(env.reset/step))`` to reuse (default: ``sim.batched(env)``'s,
       compiled here).
@@ -197,8 +204,8 @@ def rollout_task(env, controller, *, episodes: int, seeds: int, seed: int = 0,
     return out
 
   for s in range(seeds):
-    k_policy = _seed_keys(seed, s, task_index)[1]
-    state = timed("reset", reset, reset_keys(seed, s, task_index, episodes))
+    k_policy = _seed_keys(seed, s, env.task.name)[1]
+    state = timed("reset", reset, reset_keys(seed, s, env.task.name, episodes))
     which = np.asarray(state.info["instruction"])
     prompt = None if prompts is None else {k: v[which] for k, v in prompts.items()}
     carry = controller.init(env, state, prompt, k_policy)
