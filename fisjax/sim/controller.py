@@ -225,10 +225,13 @@ class Controller:
 
   # --- stepping ---------------------------------------------------------------------------------
 
+  def _ctrl(self, q_target: jax.Array, grip: jax.Array, dtype) -> jax.Array:
+    """[8] actuator targets: the arm joints (rad), then the finger slide (m) for ``grip``."""
+    return jnp.concatenate([q_target, (grip * panda.MAX_OPENING / 2)[None]]).astype(dtype)
+
   def _physics(self, model: mjx.Model, data: mjx.Data, q_target: jax.Array,
                grip: jax.Array) -> mjx.Data:
-    ctrl = jnp.concatenate([q_target, (grip * panda.MAX_OPENING / 2)[None]])
-    data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
+    data = data.replace(ctrl=self._ctrl(q_target, grip, data.ctrl.dtype))
     return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
 
   def pose_step(self, model: mjx.Model, data: mjx.Data, pos_target: jax.Array,
@@ -245,8 +248,8 @@ class Controller:
                    rot_target: jax.Array, grip: jax.Array) -> mjx.Data:
     """A keyframe: ``move_steps`` control steps along the line / slerp from the current pose,
     then ``hold_steps`` at the target."""
-    body = self._keyframe_body(model, data, pos_target, rot_target, grip)
-    return jax.lax.fori_loop(0, self.steps_per_keyframe, body, data)
+    targets = self._pose_targets(model, data, pos_target, rot_target)
+    return self._keyframe(model, data, targets, grip, 0, self.steps_per_keyframe)
 
   def move_to_pose_frames(self, model: mjx.Model, data: mjx.Data, pos_target: jax.Array,
                           rot_target: jax.Array, grip: jax.Array,
@@ -261,35 +264,56 @@ class Controller:
     if int(num_frames) != num_frames or not 1 <= num_frames <= self.steps_per_keyframe:
       raise ValueError(f"num_frames must be an integer in 1..{self.steps_per_keyframe}, got "
                        f"{num_frames!r}")
-    body = self._keyframe_body(model, data, pos_target, rot_target, grip)
+    targets = self._pose_targets(model, data, pos_target, rot_target)
     ends = np.array([-(-i * self.steps_per_keyframe // num_frames)
                      for i in range(num_frames + 1)], np.int32)
 
     def segment(d, bounds):  # one copy of the physics in the program (traced loop bounds)
-      d = jax.lax.fori_loop(bounds[0], bounds[1], body, d)
+      d = self._keyframe(model, d, targets, grip, bounds[0], bounds[1])
       return d, d
 
     return jax.lax.scan(segment, data, jnp.stack([ends[:-1], ends[1:]], axis=1))
 
-  def _keyframe_body(self, model, data, pos_target, rot_target, grip):
-    """The control step ``k`` of a keyframe from ``data``'s pose: a ``fori_loop`` body."""
+  def _pose_targets(self, model, data, pos_target, rot_target):
+    """``(k, d) -> q_target [7]``: the IK of control step ``k`` of a keyframe from ``data``'s
+    pose (the line / slerp to the target pose, reached at ``move_steps``)."""
     pos0, rot0 = self.ee_pose(data)
     q0, q1 = mat_to_quat(rot0), mat_to_quat(rot_target)
 
-    def body(k, d):
+    def q_target(k, d):
       t = jnp.minimum((k + 1) / self.move_steps, 1.0)
-      return self.pose_step(model, d, pos0 + t * (pos_target - pos0),
-                            quat_to_mat(quat_slerp(q0, q1, t)), grip)
+      return self.ik(model, d, pos0 + t * (pos_target - pos0), quat_to_mat(quat_slerp(q0, q1, t)))
 
-    return body
+    return q_target
+
+  def _keyframe(self, model: mjx.Model, data: mjx.Data, q_target, grip: jax.Array,
+                first, last) -> mjx.Data:
+    """Control steps ``first .. last - 1`` of a keyframe: at each, ``ctrl`` is set from
+    ``q_target(k, data)`` and ``substeps`` physics steps run.
+
+    One loop over the physics steps, with the control update under a ``lax.cond`` on the loop
+    index, rather than a loop of control steps around a loop of physics steps: the same
+    operations in the same order, and the program compiles faster (water_plants' batched
+    keyframe: 25.5 s instead of 33.2 s; docs/benchmarks.md). The index is not batched under
+    ``vmap``, so the ``cond`` stays a branch and the IK runs once per control step.
+    """
+    def body(i, d):
+      k, sub = i // self.substeps, i % self.substeps
+      d = jax.lax.cond(
+          sub == 0,
+          lambda d: d.replace(ctrl=self._ctrl(q_target(k, d), grip, d.ctrl.dtype)),
+          lambda d: d, d)
+      return mjx.step(model, d)
+
+    return jax.lax.fori_loop(first * self.substeps, last * self.substeps, body, data)
 
   def move_to_joints(self, model: mjx.Model, data: mjx.Data, q_target: jax.Array,
                      grip: jax.Array) -> mjx.Data:
     """A joint-space keyframe: linear interpolation over ``move_steps``, then a hold."""
     q0 = self.arm_qpos(data)
 
-    def body(k, d):
+    def target(k, d):
       t = jnp.minimum((k + 1) / self.move_steps, 1.0)
-      return self.joint_step(model, d, q0 + t * (q_target - q0), grip)
+      return jnp.clip(q0 + t * (q_target - q0), panda.Q_MIN, panda.Q_MAX)
 
-    return jax.lax.fori_loop(0, self.steps_per_keyframe, body, data)
+    return self._keyframe(model, data, target, grip, 0, self.steps_per_keyframe)
