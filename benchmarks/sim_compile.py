@@ -14,11 +14,10 @@ first call of reset and of step, and the median of 3 later steps.
 programs under each ``;``-separated set of ``name=value,...`` XLA options (``default``: none):
 the compile times then exclude tracing, which no option changes.
 
-``--parts`` compiles the pieces of the batched step on their own (MJX kinematics, the IK, one
-``mjx.step``, a keyframe, the whole step), and a keyframe built the way the controller built it
-before 2026-12-17 (a loop of control steps around a loop of physics steps) beside today's (one
-loop of physics steps, the IK under a ``cond``), with the run time of both and their largest
-difference after one keyframe:
+``--parts`` compiles the pieces of the batched step on their own, each in a fresh process
+(MJX kinematics, one ``mjx.step``, the IK, a keyframe, the whole step), with the IK as it was
+until 2026-12-17 (MJX kinematics + Jacobian of the whole scene) beside today's (the arm's chain
+alone), their run times, and how far the two IKs' results lie apart:
 
     python benchmarks/sim_compile.py --task water_plants --batch 16 --no-camera --parts
 """
@@ -51,7 +50,8 @@ def main():
   p.add_argument("--no-camera", action="store_true",
                  help="the camera-less env of the sim tests (tests/sim_cache.py)")
   p.add_argument("--parts", action="store_true",
-                 help="compile the step's pieces separately, and the nested-loop keyframe")
+                 help="compile the step's pieces separately, the IK before and now")
+  p.add_argument("--part", choices=PARTS + ("equality",), help=argparse.SUPPRESS)
   args = p.parse_args()
   config = fisjax.load_config(os.path.join(ROOT, "configs", "tiny.py"))
   if args.no_camera:
@@ -60,8 +60,10 @@ def main():
   print(fisjax.utils.run_info())
   if args.options is not None:
     return compare_options(env, args.batch, args.options)
+  if args.part:
+    return run_part(env, args.batch, args.part)
   if args.parts:
-    return compare_parts(env, args.batch)
+    return compare_parts(args)
   print(f"{'level':>8s} {'reset s':>8s} {'step s':>8s} {'step run s':>10s}")
   for level in args.levels.split(","):
     opts = {} if level == "default" else {"xla_backend_optimization_level": int(level)}
@@ -124,34 +126,53 @@ def compare_options(env, batch: int, options: str) -> None:
           f"{run / base:9.2f}", flush=True)
 
 
-def _nested_keyframe(ctl, model, data, pos_target, rot_target, grip):
-  """A keyframe as the controller ran it until 2026-12-17: ``fori`` over the control steps, each
-  the IK then a ``fori`` over ``substeps`` physics steps (the same operations in the same order
-  as ``Controller.move_to_pose``)."""
+def _mjx_ik(ctl, model, data, pos_target, rot_target):
+  """The controller's IK as it was until 2026-12-17: the TCP pose and Jacobian from
+  ``mjx.kinematics`` + ``mjx.com_pos`` + ``mjx.jac`` of the whole scene at the servo targets
+  (today's ``Controller.ik`` composes the arm's chain alone)."""
   from mujoco import mjx  # noqa: PLC0415
-  from fisjax.sim.controller import mat_to_quat, quat_slerp, quat_to_mat  # noqa: PLC0415
+  from fisjax.sim import panda  # noqa: PLC0415
+  from fisjax.sim.controller import rotation_error  # noqa: PLC0415
 
-  pos0, rot0 = ctl.ee_pose(data)
-  q0, q1 = mat_to_quat(rot0), mat_to_quat(rot_target)
+  jnp = jax.numpy
+  q = data.ctrl[:7]
+  virtual = data.replace(qpos=data.qpos.at[jnp.array(ctl.arm_qadr)].set(q))
+  virtual = mjx.com_pos(model, mjx.kinematics(model, virtual))
+  pos, rot = ctl.ee_pose(virtual)
+  err = jnp.concatenate([pos_target - pos, ctl.rot_weight * rotation_error(rot_target, rot)])
+  jacp, jacr = mjx.jac(model, virtual, pos, ctl.hand_body)
+  dofs = jnp.array(ctl.arm_dofadr)
+  jac = jnp.concatenate([jacp[dofs].T, ctl.rot_weight * jacr[dofs].T])
+  pinv = jac.T @ jnp.linalg.inv(jac @ jac.T + ctl.damping ** 2 * jnp.eye(6))
+  null = (jnp.eye(7) - pinv @ jac) @ (ctl.null_gain * (jnp.asarray(panda.HOME_QPOS) - q))
+  dq = jnp.clip(pinv @ err + null, -ctl.max_joint_step, ctl.max_joint_step)
+  return jnp.clip(q + dq, panda.Q_MIN, panda.Q_MAX)
 
-  def body(k, d):
-    t = jax.numpy.minimum((k + 1) / ctl.move_steps, 1.0)
-    q = ctl.ik(model, d, pos0 + t * (pos_target - pos0), quat_to_mat(quat_slerp(q0, q1, t)))
-    d = d.replace(ctrl=ctl._ctrl(q, grip, d.ctrl.dtype))
-    return jax.lax.fori_loop(0, ctl.substeps, lambda _, d: mjx.step(model, d), d)
 
-  return jax.lax.fori_loop(0, ctl.steps_per_keyframe, body, data)
+PARTS = ("mjx.kinematics", "mjx.step", "ik, mjx kinematics (before)", "ik, arm chain (now)",
+         "keyframe, ik before", "keyframe, ik now", "env.step")
 
 
-def compare_parts(env, batch: int) -> None:
+def compare_parts(args) -> None:
+  """Each part in a fresh process (a second compile in one process is not timed like the first:
+  of two equal-sized programs, the first compiled was the faster in three runs out of three),
+  then the two IKs' results side by side in one more."""
+  import subprocess  # noqa: PLC0415
+
+  base = [sys.executable, os.path.abspath(__file__), "--task", args.task, "--batch",
+          str(args.batch)] + (["--no-camera"] if args.no_camera else [])
+  print(f"{'part':>34s} {'lower s':>8s} {'compile s':>9s} {'run s':>7s}", flush=True)
+  for name in PARTS + ("equality",):
+    out = subprocess.run(base + ["--part", name], capture_output=True, text=True, check=True)
+    print(out.stdout.strip().splitlines()[-1] if name != "equality"
+          else out.stdout.strip().splitlines()[-1], flush=True)
+
+
+def _parts(env, batch: int):
   from mujoco import mjx  # noqa: PLC0415
   from fisjax.sim.controller import euler_to_mat  # noqa: PLC0415
 
-  jnp = jax.numpy
   ctl = env.controller
-  keys = jax.random.split(jax.random.PRNGKey(0), batch)
-  state = jax.jit(jax.vmap(env.reset))(keys)
-  action, _ = jax.jit(jax.vmap(env.expert))(state)
 
   def keyframe(fn):
     def run(s, a):
@@ -159,35 +180,47 @@ def compare_parts(env, batch: int) -> None:
       return fn(env.model_for(s.info), s.data, pos + a[:3], euler_to_mat(a[3:6]) @ rot, a[-1])
     return run
 
-  parts = {
-      "mjx.kinematics": lambda s, a: mjx.kinematics(env.model_for(s.info), s.data),
-      "controller.ik": lambda s, a: ctl.ik(env.model_for(s.info), s.data, *_ik_target(ctl, s, a)),
-      "mjx.step": lambda s, a: mjx.step(env.model_for(s.info), s.data),
-      "keyframe, nested loops (before)": keyframe(
-          lambda *args: _nested_keyframe(ctl, *args)),
-      "keyframe, one loop (move_to_pose)": keyframe(ctl.move_to_pose),
-      "env.step": env.step,
-  }
-  print(f"{'part':>34s} {'lower s':>8s} {'compile s':>9s} {'run s':>7s}")
-  finals = {}
-  for name, fn in parts.items():
-    t0 = time.perf_counter()
-    lowered = jax.jit(jax.vmap(fn)).lower(state, action)
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
-    out = jax.block_until_ready(compiled(state, action))
-    runs = []
-    for _ in range(3):
-      t = time.perf_counter()
-      out = jax.block_until_ready(compiled(state, action))
-      runs.append(time.perf_counter() - t)
-    finals[name] = out
-    print(f"{name:>34s} {t1 - t0:8.1f} {t2 - t1:9.1f} {np.median(runs):7.3f}", flush=True)
-  a, b = finals["keyframe, nested loops (before)"], finals["keyframe, one loop (move_to_pose)"]
-  for field in ("qpos", "qvel"):
-    diff = float(jnp.abs(getattr(a, field) - getattr(b, field)).max())
-    print(f"after one keyframe, max |{field} before - {field} now| = {diff:.2e}")
+  class Before(type(ctl)):  # the controller with the IK it had before
+    def ik(self, model, data, pos_target, rot_target):
+      return _mjx_ik(self, model, data, pos_target, rot_target)
+
+  before = Before(**{f: getattr(ctl, f) for f in ctl.__dataclass_fields__})
+
+  def ik(fn):
+    return lambda s, a: fn(env.model_for(s.info), s.data, *_ik_target(ctl, s, a))
+
+  return dict(zip(PARTS, (
+      lambda s, a: mjx.kinematics(env.model_for(s.info), s.data),
+      lambda s, a: mjx.step(env.model_for(s.info), s.data),
+      ik(before.ik), ik(ctl.ik),
+      keyframe(before.move_to_pose), keyframe(ctl.move_to_pose),
+      env.step)))
+
+
+def run_part(env, batch: int, name: str) -> None:
+  keys = jax.random.split(jax.random.PRNGKey(0), batch)
+  state = jax.jit(jax.vmap(env.reset))(keys)
+  action, _ = jax.jit(jax.vmap(env.expert))(state)
+  parts = _parts(env, batch)
+  if name == "equality":
+    q_before, q_now = (jax.jit(jax.vmap(parts[k]))(state, action) for k in PARTS[2:4])
+    a, b = (jax.jit(jax.vmap(parts[k]))(state, action) for k in PARTS[4:6])
+    print(f"IK targets: max |before - now| = {float(jax.numpy.abs(q_before - q_now).max()):.2e} "
+          f"rad; after one keyframe: max |qpos before - now| = "
+          f"{float(jax.numpy.abs(a.qpos - b.qpos).max()):.2e}")
+    return
+  t0 = time.perf_counter()
+  lowered = jax.jit(jax.vmap(parts[name])).lower(state, action)
+  t1 = time.perf_counter()
+  compiled = lowered.compile()
+  t2 = time.perf_counter()
+  jax.block_until_ready(compiled(state, action))
+  runs = []
+  for _ in range(3):
+    t = time.perf_counter()
+    jax.block_until_ready(compiled(state, action))
+    runs.append(time.perf_counter() - t)
+  print(f"{name:>34s} {t1 - t0:8.1f} {t2 - t1:9.1f} {np.median(runs):7.3f}", flush=True)
 
 
 def _ik_target(ctl, state, action):

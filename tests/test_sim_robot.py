@@ -70,6 +70,37 @@ def test_forward_kinematics_matches_franka_dh(robot_model):
                              atol=1e-12)
 
 
+def test_chain_kinematics_of_the_ik_match_the_dh_table_and_mjx_jacobian(robot_model):
+  """The IK's own chain kinematics (``Controller.tcp_kinematics``) give Franka's DH pose, and
+  its Jacobian columns (axis x (tcp - anchor), axis) equal ``mjx.jac`` on the full scene."""
+  m = robot_model
+  mx = mjx.put_model(m)
+  ctl = C.Controller.from_model(m)
+  assert [m.body(b).name for b in ctl.chain_bodies][-1] == "hand"
+  chain = jax.jit(lambda q: ctl.tcp_kinematics(mx, q))
+
+  @jax.jit
+  def reference(q):  # MJX's kinematics of the whole scene, and its Jacobian of the TCP point
+    d = mjx.make_data(mx)
+    d = mjx.com_pos(mx, mjx.kinematics(mx, d.replace(qpos=d.qpos.at[:7].set(q))))
+    jacp, jacr = mjx.jac(mx, d, d.site_xpos[ctl.tcp_site], ctl.hand_body)
+    return d.site_xpos[ctl.tcp_site], d.site_xmat[ctl.tcp_site], jacp[:7].T, jacr[:7].T
+
+  rng = np.random.default_rng(1)
+  for q in [np.zeros(7), panda.HOME_QPOS] + [rng.uniform(panda.Q_MIN, panda.Q_MAX)
+                                              for _ in range(4)]:
+    q = jnp.asarray(q, jnp.float32)
+    pos, rot, anchors, axes = chain(q)
+    want = _franka_tcp(np.asarray(q, np.float64))
+    np.testing.assert_allclose(pos, want[:3, 3], atol=2e-5)
+    np.testing.assert_allclose(rot, want[:3, :3], atol=2e-5)
+    ref_pos, ref_rot, jacp, jacr = reference(q)
+    np.testing.assert_allclose(pos, ref_pos, atol=1e-5)
+    np.testing.assert_allclose(rot, ref_rot, atol=1e-5)
+    np.testing.assert_allclose(np.cross(axes, pos - anchors).T, jacp, atol=1e-5)
+    np.testing.assert_allclose(axes.T, jacr, atol=1e-5)
+
+
 def test_joint_and_actuator_limits_are_the_datasheets(robot_model):
   m = robot_model
   q_max = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]

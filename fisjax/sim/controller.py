@@ -148,6 +148,10 @@ class Controller:
   arm_qadr: tuple[int, ...]
   arm_dofadr: tuple[int, ...]
   finger_qadr: tuple[int, ...]
+  #: Bodies from the arm's root to ``hand_body`` (world excluded), and each one's hinge joint id
+  #: (-1: welded to its parent): the serial chain :meth:`tcp_kinematics` composes.
+  chain_bodies: tuple[int, ...] = ()
+  chain_joints: tuple[int, ...] = ()
   substeps: int = 5
   move_steps: int = 12
   hold_steps: int = 4
@@ -160,10 +164,27 @@ class Controller:
   def from_model(cls, mj_model: mujoco.MjModel, **options) -> Controller:
     qpos = lambda name: int(mj_model.jnt_qposadr[mj_model.joint(name).id])
     dof = lambda name: int(mj_model.jnt_dofadr[mj_model.joint(name).id])
-    return cls(tcp_site=mj_model.site("tcp").id, hand_body=mj_model.body("hand").id,
+    hand = mj_model.body("hand").id
+    bodies, body = [], hand
+    while body != 0:
+      bodies.insert(0, body)
+      body = int(mj_model.body_parentid[body])
+    joints = []
+    for body in bodies:
+      own = [j for j in range(mj_model.njnt) if mj_model.jnt_bodyid[j] == body]
+      if len(own) > 1 or any(mj_model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE for j in own):
+        raise ValueError(f"the arm's body {mj_model.body(body).name!r} must have at most one "
+                         f"hinge joint, got joints {[mj_model.joint(j).name for j in own]}")
+      joints.append(own[0] if own else -1)
+    names = [mj_model.joint(j).name for j in joints if j >= 0]
+    if names != list(panda.ARM_JOINTS):
+      raise ValueError(f"the chain from the world to the hand must hold the arm joints "
+                       f"{panda.ARM_JOINTS} in order, got {names}")
+    return cls(tcp_site=mj_model.site("tcp").id, hand_body=hand,
                arm_qadr=tuple(qpos(n) for n in panda.ARM_JOINTS),
                arm_dofadr=tuple(dof(n) for n in panda.ARM_JOINTS),
-               finger_qadr=tuple(qpos(n) for n in panda.FINGER_JOINTS), **options)
+               finger_qadr=tuple(qpos(n) for n in panda.FINGER_JOINTS),
+               chain_bodies=tuple(bodies), chain_joints=tuple(joints), **options)
 
   @property
   def steps_per_keyframe(self) -> int:
@@ -199,24 +220,51 @@ class Controller:
 
   # --- IK ---------------------------------------------------------------------------------------
 
+  def tcp_kinematics(self, model: mjx.Model, q: jax.Array):
+    """The TCP's pose and the arm joints' world axes at arm joint angles ``q`` [7] (rad).
+
+    Composes the serial chain world -> link0 -> ... -> hand as MuJoCo's forward kinematics does
+    (each body's offset from its parent, then its hinge's rotation about the joint axis through
+    the joint's anchor), and nothing else of the scene: all the IK needs of ``mjx.kinematics``
+    and ``mjx.jac``, at a fraction of their compile time (they walk every body of the scene;
+    tests/test_sim_robot.py checks this against them).
+
+    Returns:
+      ``(pos [3] m, rot [3, 3], anchors [7, 3] m, axes [7, 3])``: the TCP site's world position
+      and rotation, and each arm joint's world anchor and unit axis.
+    """
+    pos, rot = jnp.zeros(3, q.dtype), jnp.eye(3, dtype=q.dtype)
+    anchors, axes = [], []
+    for body, joint in zip(self.chain_bodies, self.chain_joints):
+      pos = pos + rot @ model.body_pos[body]
+      rot = rot @ quat_to_mat(model.body_quat[body])
+      if joint >= 0:
+        i = len(axes)
+        anchor = pos + rot @ model.jnt_pos[joint]
+        axis = model.jnt_axis[joint]  # unit, in the body's frame
+        rot = rot @ rotvec_to_mat(axis * (q[i] - model.qpos0[self.arm_qadr[i]]))
+        pos = anchor - rot @ model.jnt_pos[joint]
+        anchors.append(anchor)
+        axes.append(rot @ axis)
+    site = self.tcp_site
+    return (pos + rot @ model.site_pos[site], rot @ quat_to_mat(model.site_quat[site]),
+            jnp.stack(anchors), jnp.stack(axes))
+
   def ik(self, model: mjx.Model, data: mjx.Data, pos_target: jax.Array,
          rot_target: jax.Array) -> jax.Array:
     """Arm joint targets [7] (rad): one damped-least-squares step towards the TCP pose target.
 
     The step starts from the servos' current targets (``data.ctrl``), not from the measured
     joints: the IK then integrates along the commanded path, and the servos' lag does not turn
-    into a steady-state error of the pose. Kinematics and the Jacobian are MJX's, evaluated at
-    those targets.
+    into a steady-state error of the pose. The TCP pose and the Jacobian are evaluated at those
+    targets (:meth:`tcp_kinematics`).
     """
     q = data.ctrl[:7]
-    virtual = data.replace(qpos=data.qpos.at[jnp.array(self.arm_qadr)].set(q))
-    virtual = mjx.com_pos(model, mjx.kinematics(model, virtual))
-    pos, rot = self.ee_pose(virtual)
+    pos, rot, anchors, axes = self.tcp_kinematics(model, q)
     err = jnp.concatenate([pos_target - pos,
                            self.rot_weight * rotation_error(rot_target, rot)])
-    jacp, jacr = mjx.jac(model, virtual, pos, self.hand_body)
-    dofs = jnp.array(self.arm_dofadr)
-    jac = jnp.concatenate([jacp[dofs].T, self.rot_weight * jacr[dofs].T])  # [6, 7]
+    # A hinge moves the TCP by axis x (tcp - anchor) per radian and turns it about its axis.
+    jac = jnp.concatenate([jnp.cross(axes, pos - anchors).T, self.rot_weight * axes.T])  # [6, 7]
     jjt = jac @ jac.T + self.damping ** 2 * jnp.eye(6)
     pinv = jac.T @ jnp.linalg.inv(jjt)  # [7, 6]
     null = (jnp.eye(7) - pinv @ jac) @ (self.null_gain * (jnp.asarray(panda.HOME_QPOS) - q))
@@ -225,13 +273,10 @@ class Controller:
 
   # --- stepping ---------------------------------------------------------------------------------
 
-  def _ctrl(self, q_target: jax.Array, grip: jax.Array, dtype) -> jax.Array:
-    """[8] actuator targets: the arm joints (rad), then the finger slide (m) for ``grip``."""
-    return jnp.concatenate([q_target, (grip * panda.MAX_OPENING / 2)[None]]).astype(dtype)
-
   def _physics(self, model: mjx.Model, data: mjx.Data, q_target: jax.Array,
                grip: jax.Array) -> mjx.Data:
-    data = data.replace(ctrl=self._ctrl(q_target, grip, data.ctrl.dtype))
+    ctrl = jnp.concatenate([q_target, (grip * panda.MAX_OPENING / 2)[None]])
+    data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
     return jax.lax.fori_loop(0, self.substeps, lambda _, d: mjx.step(model, d), data)
 
   def pose_step(self, model: mjx.Model, data: mjx.Data, pos_target: jax.Array,
@@ -248,8 +293,8 @@ class Controller:
                    rot_target: jax.Array, grip: jax.Array) -> mjx.Data:
     """A keyframe: ``move_steps`` control steps along the line / slerp from the current pose,
     then ``hold_steps`` at the target."""
-    targets = self._pose_targets(model, data, pos_target, rot_target)
-    return self._keyframe(model, data, targets, grip, 0, self.steps_per_keyframe)
+    body = self._keyframe_body(model, data, pos_target, rot_target, grip)
+    return jax.lax.fori_loop(0, self.steps_per_keyframe, body, data)
 
   def move_to_pose_frames(self, model: mjx.Model, data: mjx.Data, pos_target: jax.Array,
                           rot_target: jax.Array, grip: jax.Array,
@@ -264,56 +309,35 @@ class Controller:
     if int(num_frames) != num_frames or not 1 <= num_frames <= self.steps_per_keyframe:
       raise ValueError(f"num_frames must be an integer in 1..{self.steps_per_keyframe}, got "
                        f"{num_frames!r}")
-    targets = self._pose_targets(model, data, pos_target, rot_target)
+    body = self._keyframe_body(model, data, pos_target, rot_target, grip)
     ends = np.array([-(-i * self.steps_per_keyframe // num_frames)
                      for i in range(num_frames + 1)], np.int32)
 
     def segment(d, bounds):  # one copy of the physics in the program (traced loop bounds)
-      d = self._keyframe(model, d, targets, grip, bounds[0], bounds[1])
+      d = jax.lax.fori_loop(bounds[0], bounds[1], body, d)
       return d, d
 
     return jax.lax.scan(segment, data, jnp.stack([ends[:-1], ends[1:]], axis=1))
 
-  def _pose_targets(self, model, data, pos_target, rot_target):
-    """``(k, d) -> q_target [7]``: the IK of control step ``k`` of a keyframe from ``data``'s
-    pose (the line / slerp to the target pose, reached at ``move_steps``)."""
+  def _keyframe_body(self, model, data, pos_target, rot_target, grip):
+    """The control step ``k`` of a keyframe from ``data``'s pose: a ``fori_loop`` body."""
     pos0, rot0 = self.ee_pose(data)
     q0, q1 = mat_to_quat(rot0), mat_to_quat(rot_target)
 
-    def q_target(k, d):
+    def body(k, d):
       t = jnp.minimum((k + 1) / self.move_steps, 1.0)
-      return self.ik(model, d, pos0 + t * (pos_target - pos0), quat_to_mat(quat_slerp(q0, q1, t)))
+      return self.pose_step(model, d, pos0 + t * (pos_target - pos0),
+                            quat_to_mat(quat_slerp(q0, q1, t)), grip)
 
-    return q_target
-
-  def _keyframe(self, model: mjx.Model, data: mjx.Data, q_target, grip: jax.Array,
-                first, last) -> mjx.Data:
-    """Control steps ``first .. last - 1`` of a keyframe: at each, ``ctrl`` is set from
-    ``q_target(k, data)`` and ``substeps`` physics steps run.
-
-    One loop over the physics steps, with the control update under a ``lax.cond`` on the loop
-    index, rather than a loop of control steps around a loop of physics steps: the same
-    operations in the same order, and the program compiles faster (water_plants' batched
-    keyframe: 25.5 s instead of 33.2 s; docs/benchmarks.md). The index is not batched under
-    ``vmap``, so the ``cond`` stays a branch and the IK runs once per control step.
-    """
-    def body(i, d):
-      k, sub = i // self.substeps, i % self.substeps
-      d = jax.lax.cond(
-          sub == 0,
-          lambda d: d.replace(ctrl=self._ctrl(q_target(k, d), grip, d.ctrl.dtype)),
-          lambda d: d, d)
-      return mjx.step(model, d)
-
-    return jax.lax.fori_loop(first * self.substeps, last * self.substeps, body, data)
+    return body
 
   def move_to_joints(self, model: mjx.Model, data: mjx.Data, q_target: jax.Array,
                      grip: jax.Array) -> mjx.Data:
     """A joint-space keyframe: linear interpolation over ``move_steps``, then a hold."""
     q0 = self.arm_qpos(data)
 
-    def target(k, d):
+    def body(k, d):
       t = jnp.minimum((k + 1) / self.move_steps, 1.0)
-      return jnp.clip(q0 + t * (q_target - q0), panda.Q_MIN, panda.Q_MAX)
+      return self.joint_step(model, d, q0 + t * (q_target - q0), grip)
 
-    return self._keyframe(model, data, target, grip, 0, self.steps_per_keyframe)
+    return jax.lax.fori_loop(0, self.steps_per_keyframe, body, data)
