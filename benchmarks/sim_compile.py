@@ -164,21 +164,16 @@ def compare_parts(args) -> None:
   print(f"{'part':>34s} {'lower s':>8s} {'compile s':>9s} {'run s':>7s}", flush=True)
   for name in PARTS + ("equality",):
     out = subprocess.run(base + ["--part", name], capture_output=True, text=True, check=True)
-    print(out.stdout.strip().splitlines()[-1] if name != "equality"
-          else out.stdout.strip().splitlines()[-1], flush=True)
+    print(out.stdout.strip().splitlines()[-1], flush=True)
 
 
 def _parts(env, batch: int):
   from mujoco import mjx  # noqa: PLC0415
-  from fisjax.sim.controller import euler_to_mat  # noqa: PLC0415
 
   ctl = env.controller
 
   def keyframe(fn):
-    def run(s, a):
-      pos, rot = ctl.ee_pose(s.data)
-      return fn(env.model_for(s.info), s.data, pos + a[:3], euler_to_mat(a[3:6]) @ rot, a[-1])
-    return run
+    return lambda s, a: fn(env.model_for(s.info), s.data, *_ik_target(ctl, s, a), a[-1])
 
   class Before(type(ctl)):  # the controller with the IK it had before
     def ik(self, model, data, pos_target, rot_target):
@@ -224,6 +219,7 @@ def run_part(env, batch: int, name: str) -> None:
 
 
 def _ik_target(ctl, state, action):
+  """The TCP pose target of a keyframe action [7] from ``state``: (pos [3], rot [3, 3])."""
   from fisjax.sim.controller import euler_to_mat  # noqa: PLC0415
   pos, rot = ctl.ee_pose(state.data)
   return pos + action[:3], euler_to_mat(action[3:6]) @ rot
