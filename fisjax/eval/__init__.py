@@ -2,7 +2,9 @@
 
     summary = fisjax.eval.evaluate(fisjax.load_policy("runs/tiny"), config, out_dir="runs/tiny/eval")
 
-``eval.py`` is the command-line front end (docs/eval.md).
+``eval.py`` is the command-line front end (README, "Quick start"). Diagnostics of a policy's
+failures: ``python -m fisjax.eval.offline`` (on the training data, no simulator) and
+``python -m fisjax.eval.imitation`` (along the scripted expert's episodes).
 """
 
 from fisjax.eval import evaluate as evaluate_lib

@@ -1,0 +1,76 @@
+"""The offline diagnostic (fisjax.eval.offline): where the action tokens are, and its numbers on
+a real training run against the training loss's own metric and NumPy."""
+
+from __future__ import annotations
+
+import _policy_fixtures as pfx
+import numpy as np
+import pytest
+from _model_testing import fast_jit
+
+from fisjax import losses, tokenizers
+from fisjax.data import normalization, pipeline
+from fisjax.eval import offline
+from fisjax.inference import policy as policy_lib
+
+
+def test_action_token_positions_are_the_actions_of_build_prompt():
+  """Positions found from the target mask alone hold exactly the encoded actions, with a plan
+  before them and eos after; a sequence without action targets gives None."""
+  c = pfx.policy_config(**{"model.text.max_len": 64}).model
+  text, action = tokenizers.make_tokenizers(c)
+  acts = np.random.default_rng(0).uniform(-1, 1, (2, c.action_dim))
+  seq = tokenizers.build_prompt(text, action, "close the box", 64, plan="reach the lid",
+                                actions=acts)
+  pos = offline.action_token_positions(seq["target_mask"], acts.size)
+  np.testing.assert_array_equal(seq["tokens"][pos], action.encode(acts).reshape(-1))
+  assert seq["tokens"][pos[-1] + 1] == text.eos_id
+  plan_only = tokenizers.build_prompt(text, action, "close the box", 64, plan="go")
+  assert offline.action_token_positions(plan_only["target_mask"], acts.size) is None
+
+
+def test_offline_errors_of_a_real_run_match_the_training_metric_and_numpy(trained_run, tmp_path):
+  """On the run's own first batches: System 2's exact-token rate equals ``fis_loss``'s
+  ``action_token_accuracy`` (a separate implementation of teacher-forced argmax), and the
+  zero-action row's errors equal |demonstration| computed in NumPy from the loader's batches."""
+  policy = policy_lib.load_policy(trained_run["workdir"])
+  config = policy.config
+  result = offline.offline_errors(policy, batches=2, log=lambda _: None, jit=fast_jit)
+  rows = {(r.head, r.group): r for r in result["errors"]}
+
+  stats = policy_lib.resolve_norm_stats(policy.norm_stats)["action"]
+  accuracy, demos = [], []
+  with pipeline.make_train_loader(config, log=lambda _: None) as loader:
+    for _, batch in zip(range(2), loader):
+      _, metrics = fast_jit(lambda p, b: losses.fis_loss(p, config.model, b, np.uint32([0, 1])))(
+          policy.params, batch)
+      accuracy.append(float(metrics["action_token_accuracy"]))
+      valid = np.asarray(batch["action_mask"], bool)
+      demos.append(np.asarray(normalization.unnormalize(batch["actions"], stats))[valid])
+  np.testing.assert_allclose(result["token_accuracy"], np.mean(accuracy), atol=1e-6)
+
+  demo = np.concatenate(demos).astype(np.float64)
+  zero = rows[("never_moves", "all")]
+  assert zero.decisions == rows[("system1", "all")].decisions == len(demo)
+  np.testing.assert_allclose(zero.abs_error[:6], np.abs(demo[:, :6]).mean(0), rtol=1e-5)
+  assert zero.abs_error[6] == 0  # the gripper as demonstrated
+  np.testing.assert_allclose(zero.gap.translation_mm,
+                             1e3 * np.linalg.norm(demo[:, :3], axis=1).mean(), rtol=1e-5)
+  js = [g for h, g in rows if h == "system1" and g != "all"]
+  assert js and sum(rows[("system1", g)].decisions for g in js) == len(demo)
+  s1 = rows[("system1", "all")]
+  assert np.all(np.isfinite(s1.abs_error)) and s1.gap is not None
+  assert ("system2_tokens", "all") in rows
+
+
+def test_offline_cli_writes_its_table_and_rejects_zero_batches(trained_run, tmp_path,
+                                                               monkeypatch):
+  make = offline.make_predict_fn
+  monkeypatch.setattr(offline, "make_predict_fn", lambda c, jit=None: make(c, fast_jit))
+  out = tmp_path / "offline.md"
+  with pytest.raises(ValueError, match="batches: expected at least 1, got 0"):
+    offline.main(["--workdir", trained_run["workdir"], "--batches", "0", "--out", str(out)])
+  assert offline.main(["--workdir", trained_run["workdir"], "--batches", "1",
+                       "--out", str(out)]) == 0
+  text = out.read_text()
+  assert "| system1 |" in text and "| never_moves |" in text and "step 2" in text
