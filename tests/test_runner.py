@@ -200,3 +200,41 @@ def test_runner_async_latent_never_older_than_max_staleness():
   np.testing.assert_array_equal(actions[:, 0], [e["latent_step"] for e in runner.log])
   np.testing.assert_array_equal(actions[:, 1], np.arange(steps))
   assert set(actions[:, 0]) <= set(policy.s2_steps) <= set(range(0, steps, n))
+
+
+class _ParamsStub(StubPolicy):
+  """The stub whose System 1 reads the params, so that its outputs are committed where they are
+  (as a restored model's are)."""
+
+  def system1(self, params, model_obs, aux, rng):
+    return super().system1(params, model_obs, aux, rng) + 0.0 * params["w"]
+
+
+def test_committed_params_compile_the_control_step_once():
+  """With params committed to a device (``fisjax.load_policy``'s), the carry from ``init`` is
+  placed where the step's outputs are: the jitted step runs one program for the fresh carry
+  and for its own output (it compiled a second one, silently, before ``placed_like``)."""
+  lowered = []
+  jax.monitoring.register_event_duration_secs_listener(
+      lambda event, duration, **kw: lowered.append(event)
+      if event == "/jax/core/compile/jaxpr_to_mlir_module_duration" else None)
+  params = {"w": jax.device_put(jnp.float32(0.0), jax.devices()[0])}
+  assert params["w"].committed
+  loop = ControlLoop(_ParamsStub(horizon=1, ratio=2))
+  state = loop.init(params, _obs(0), jax.random.PRNGKey(0))
+  step = jax.jit(loop.step)
+  counts = []
+  for t in range(3):
+    before = len(lowered)
+    state, _, _ = step(params, state, _obs(t))
+    counts.append(len(lowered) - before)
+  assert counts[0] >= 1 and counts[1:] == [0, 0], counts
+  # The robot runner: its first control steps do not compile twice either.
+  runner = Runner(_ParamsStub(horizon=1, ratio=2), params)
+  runner.reset("go")
+  counts = []
+  for t in range(3):
+    before = len(lowered)
+    runner.act(_obs(t, batch=None))
+    counts.append(len(lowered) - before)
+  assert counts[0] >= 1 and counts[1:] == [0, 0], counts

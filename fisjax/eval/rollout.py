@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from fisjax.inference.policy import from_sim_obs
-from fisjax.inference.runner import ControlLoop
+from fisjax.inference.runner import ControlLoop, placed_like
 from fisjax.sim import tasks as tasks_lib
 from fisjax.sim.env import CountingJit, batched, hold_action  # noqa: F401  (re-exported)
 
@@ -122,7 +122,9 @@ class PolicyController:
 
   def init(self, env, state, prompt, rng):
     with self._tracing():
-      return self._init(self.params, state.obs, prompt, rng, tuple(env.camera_names))
+      carry = self._init(self.params, state.obs, prompt, rng, tuple(env.camera_names))
+    # Committed where the step's outputs will be: one compiled control step, not two.
+    return placed_like(carry, self.params)
 
   def act(self, env, carry, state, prompt):
     with self._tracing():

@@ -47,6 +47,30 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def placed_like(tree, params):
+  """``tree`` committed to the one device that holds ``params``, if they are committed to one.
+
+  ``jit`` compiles a program per placement of its arguments (a committed argument's device is
+  part of the program) without tracing again, so the change goes unnoticed. A jitted control
+  step returns its carry committed where the params are; a carry built without reading the
+  params (:meth:`ControlLoop.init` reads only their shapes) is not. Unplaced, the step's first
+  call (the fresh carry) and its second (its own output) compiled two programs, ~7.5 s each for
+  the tiny policy on 2 CPU cores, and the first two control steps of a robot both waited.
+
+  Params that are not committed, or are sharded over several devices (their step's outputs are
+  placed by XLA), and traced values (inside ``jit``) leave ``tree`` as it is.
+  """
+  leaves = jax.tree.leaves(params)
+  first = leaves[0] if leaves else None
+  if (not isinstance(first, jax.Array) or isinstance(first, jax.core.Tracer)
+      or not first.committed or len(first.sharding.device_set) != 1):
+    return tree
+  if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree)):
+    return tree
+  (device,) = first.sharding.device_set
+  return jax.device_put(tree, jax.sharding.SingleDeviceSharding(device))
+
+
 @flax.struct.dataclass
 class LoopState:
   """The carry of :class:`ControlLoop` (a pytree; the batch axis ``B`` is inside the arrays).
@@ -140,7 +164,16 @@ class ControlLoop:
   # --- the carry --------------------------------------------------------------------------------
 
   def init(self, params, obs: Mapping[str, Any], rng: jax.Array) -> LoopState:
-    """The carry before the first step; ``obs`` (batched) fixes the shapes only."""
+    """The carry before the first step; ``obs`` (batched) fixes the shapes only.
+
+    Called outside ``jit`` with params committed to one device (``fisjax.load_policy``'s), the
+    carry is committed there too (:func:`placed_like`): then ``jax.jit(loop.step)`` compiles
+    once, not once for this carry and again for the committed one it returns. Inside ``jit``
+    the caller places the result (``placed_like(loop.init(...), params)``).
+    """
+    return placed_like(self._init(params, obs, rng), params)
+
+  def _init(self, params, obs, rng) -> LoopState:
     model_obs = jax.eval_shape(self.policy.model_obs, obs, rng)
     aux = jax.eval_shape(self.policy.system2, params, model_obs, rng)
     aux = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux)
