@@ -103,7 +103,11 @@ def get_config(arg: str | None = None):
   model.diffusion = ml_collections.ConfigDict()
   model.diffusion.num_timesteps = 100  # T
   model.diffusion.schedule = "squaredcos_cap_v2"  # or "linear"
-  model.diffusion.repeated_diffusion_steps = 4  # fresh noise/timesteps per batch (official: 4)
+  # Fresh (timestep, noise) draws per sample and step; they share System 1's prefix, so each
+  # costs two tokens. The official code (and fis7b.py) uses 4; here 16: at 800 steps System 1's
+  # actions on its own training data are 67 mm from the demonstrations instead of 91 mm
+  # (`python -m fisjax.eval.offline`), for a 7% slower step (docs/results.md, 2026-12-18).
+  model.diffusion.repeated_diffusion_steps = 16
   model.diffusion.sampler = "ddim"  # or "ddpm"
   model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
   model.diffusion.ddim_eta = 0.0
@@ -134,8 +138,9 @@ def get_config(arg: str | None = None):
   )
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
-  # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~12 min on
-  # 2 CPU cores (0.89 s a step; batch 32 is 2.0 s a step for the same 16 samples/s).
+  # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~16 min on
+  # 2 CPU cores (0.84 steps/s with 16 diffusion draws, 0.90 with 4; batch 32 gave the same
+  # samples/s).
   data.batch_size = 16
   data.shuffle_seed = 0  # seeds shuffling, System 2 offsets j, mixture draws, augmentation
   # Episodes decoded into memory at once per dataset and host: a smaller shard stays in memory
