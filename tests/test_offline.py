@@ -29,15 +29,32 @@ def test_action_token_positions_are_the_actions_of_build_prompt():
   assert offline.action_token_positions(plan_only["target_mask"], acts.size) is None
 
 
-def test_offline_errors_of_a_real_run_match_the_training_metric_and_numpy(trained_run, tmp_path):
-  """On the run's own first batches: System 2's exact-token rate equals ``fis_loss``'s
-  ``action_token_accuracy`` (a separate implementation of teacher-forced argmax), and the
-  zero-action row's errors equal |demonstration| computed in NumPy from the loader's batches."""
-  policy = policy_lib.load_policy(trained_run["workdir"])
-  config = policy.config
-  result = offline.offline_errors(policy, batches=2, log=lambda _: None, jit=fast_jit)
+def test_offline_cli_on_a_real_run_matches_the_training_metric_and_numpy(trained_run, tmp_path,
+                                                                          monkeypatch):
+  """The CLI on the run's own first batches writes its table, and its numbers hold: System 2's
+  exact-token rate equals ``fis_loss``'s ``action_token_accuracy`` (a separate implementation
+  of teacher-forced argmax), and the zero-action row's errors equal |demonstration| computed in
+  NumPy from the loader's batches."""
+  results = []
+
+  def offline_errors(*args, **kwargs):  # the real one, compiled faster, its result kept
+    results.append(real(*args, **{**kwargs, "jit": fast_jit}))
+    return results[-1]
+
+  real = offline.offline_errors
+  monkeypatch.setattr(offline, "offline_errors", offline_errors)
+  out = tmp_path / "offline.md"
+  with pytest.raises(ValueError, match="batches: expected at least 1, got 0"):
+    offline.main(["--workdir", trained_run["workdir"], "--batches", "0", "--out", str(out)])
+  assert offline.main(["--workdir", trained_run["workdir"], "--batches", "2",
+                       "--out", str(out)]) == 0
+  text = out.read_text()
+  assert "| system1 |" in text and "| never_moves |" in text and "step 2" in text
+  result = results[-1]
   rows = {(r.head, r.group): r for r in result["errors"]}
 
+  policy = policy_lib.load_policy(trained_run["workdir"])
+  config = policy.config
   stats = policy_lib.resolve_norm_stats(policy.norm_stats)["action"]
   accuracy, demos = [], []
   with pipeline.make_train_loader(config, log=lambda _: None) as loader:
@@ -61,16 +78,3 @@ def test_offline_errors_of_a_real_run_match_the_training_metric_and_numpy(traine
   s1 = rows[("system1", "all")]
   assert np.all(np.isfinite(s1.abs_error)) and s1.gap is not None
   assert ("system2_tokens", "all") in rows
-
-
-def test_offline_cli_writes_its_table_and_rejects_zero_batches(trained_run, tmp_path,
-                                                               monkeypatch):
-  make = offline.make_predict_fn
-  monkeypatch.setattr(offline, "make_predict_fn", lambda c, jit=None: make(c, fast_jit))
-  out = tmp_path / "offline.md"
-  with pytest.raises(ValueError, match="batches: expected at least 1, got 0"):
-    offline.main(["--workdir", trained_run["workdir"], "--batches", "0", "--out", str(out)])
-  assert offline.main(["--workdir", trained_run["workdir"], "--batches", "1",
-                       "--out", str(out)]) == 0
-  text = out.read_text()
-  assert "| system1 |" in text and "| never_moves |" in text and "step 2" in text

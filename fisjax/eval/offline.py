@@ -152,12 +152,12 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
       where = [action_token_positions(m, n_tok) for m in target]
       has_tok = np.array([w is not None for w in where])
       pos = np.stack([w if w is not None else np.ones(n_tok, int) for w in where])
-      rows = np.arange(len(pos))[:, None]
-      exact += int(np.sum((next_any[rows, pos - 1] == tokens[rows, pos])[has_tok]))
+      idx = np.arange(len(pos))[:, None]
+      exact += int(np.sum((next_any[idx, pos - 1] == tokens[idx, pos])[has_tok]))
       counted += int(has_tok.sum()) * n_tok
       chunk_shape = (len(pos), c.action_chunk, c.action_dim)
-      tok_pred = action_tok.decode(next_action[rows, pos - 1]).reshape(chunk_shape)
-      tok_true = action_tok.decode(tokens[rows, pos]).reshape(chunk_shape)
+      tok_pred = action_tok.decode(next_action[idx, pos - 1]).reshape(chunk_shape)
+      tok_true = action_tok.decode(tokens[idx, pos]).reshape(chunk_shape)
       for d, p in enumerate(post):  # each dataset's statistics for its samples
         sel = batch["info"]["dataset"] == d
         valid = np.asarray(batch["action_mask"], bool) & sel[:, None]
