@@ -149,12 +149,72 @@ def _sample(c, eps_fn, k_noise, b: int) -> jax.Array:
                           unroll=schedule.num_timesteps <= 10)
 
 
+def greedy_action_tokens(first_logits, decode, cache, position, n: int, first_id: int,
+                         text_steps: int = 0):
+  """Greedy decoding until ``n`` action tokens per row, optionally after free text.
+
+  Args:
+    first_logits: [B, V] float32 at the last prompt token.
+    decode: ``decode(cache, tokens [B], positions [B]) -> (logits [B, V], cache)``.
+    cache, position: the prefilled cache and the next position [B] int32.
+    n: action tokens to return per row (``action_chunk * action_dim``).
+    first_id: the smallest action token id (they are ``first_id .. V-1``).
+    text_steps: 0 when the model was trained to emit the action tokens right after the prompt
+      (every step is restricted to the action ids: ``n`` steps). Otherwise the model was trained
+      on ``prompt, plan, actions`` and may emit up to ``text_steps`` plan tokens first: each
+      step is a greedy token over the whole vocabulary, its action ids are collected in order,
+      and once a row's remaining steps equal its missing action tokens it is restricted to the
+      action ids, so every row has ``n`` of them within ``text_steps + n`` steps. The loop
+      stops as soon as every row has them.
+
+  Returns:
+    [B, n] int32 action token ids.
+  """
+  b = first_logits.shape[0]
+  budget = text_steps + n
+
+  def pick(logits, count, t):
+    restricted = first_id + jnp.argmax(logits[:, first_id:], axis=-1)
+    if not text_steps:
+      return restricted.astype(jnp.int32)
+    free = jnp.argmax(logits, axis=-1)
+    forced = budget - t <= n - count  # no room left for text
+    return jnp.where(forced, restricted, free).astype(jnp.int32)
+
+  def keep(out, count, token):
+    is_action = (token >= first_id) & (count < n)
+    slot = jnp.minimum(count, n - 1)
+    row = jnp.arange(b)
+    out = out.at[row, slot].set(jnp.where(is_action, token, out[row, slot]))
+    return out, count + is_action.astype(jnp.int32)
+
+  zero = jnp.zeros((b,), jnp.int32)
+  token = pick(first_logits, zero, 0)
+  out, count = keep(jnp.zeros((b, n), jnp.int32), zero, token)
+
+  def cond(carry):
+    _, _, _, _, count, t = carry
+    return (t < budget) & jnp.any(count < n)
+
+  def body(carry):
+    cache, token, position, out, count, t = carry
+    logits, cache = decode(cache, token, position)
+    token = pick(logits, count, t)
+    out, count = keep(out, count, token)
+    return cache, token, position + 1, out, count, t + 1
+
+  carry = (cache, token, position, out, count, jnp.int32(1))
+  _, _, _, out, _, _ = jax.lax.while_loop(cond, body, carry)
+  return out
+
+
 def autoregressive_actions(params, model_config, obs, rng=None) -> jax.Array:
   """Greedy decoding of ``H * A`` action tokens from System 2 (the OpenVLA-like baseline).
 
-  The argmax is restricted to the action-token ids (the last ``n_bins`` of the vocabulary), so
-  every decoded token maps to an action bin. Runs one prefill and ``H * A - 1`` one-token steps
-  on a fixed-size KV cache (a ``lax.scan``).
+  A model trained with the language plan among its targets (``loss.plan_tokens``) writes the
+  plan first, as it was trained to, then the action tokens (:func:`greedy_action_tokens`, at
+  most ``text.max_len`` plan tokens); otherwise every step is restricted to the action ids.
+  Runs one prefill and one-token steps on a fixed-size KV cache.
 
   Returns:
     [B, H, A] float32 normalised actions (bin centres).
@@ -166,22 +226,15 @@ def autoregressive_actions(params, model_config, obs, rng=None) -> jax.Array:
   variables = {"params": params}
   n = c.action_chunk * c.action_dim
   vocab, bins = c.llm.vocab_size, c.action_tokens.n_bins
+  text_steps = int(c.text.max_len) if c.loss.get("plan_tokens", False) else 0
   rngs = {"points": rng} if rng is not None else {}
-  cache, logits, position = model.apply(variables, obs, n, method=FiSVLA.s2_prefill, rngs=rngs)
+  cache, logits, position = model.apply(variables, obs, text_steps + n, method=FiSVLA.s2_prefill,
+                                        rngs=rngs)
 
-  def greedy(logits):
-    return (vocab - bins + jnp.argmax(logits[:, vocab - bins:], axis=-1)).astype(jnp.int32)
+  def decode(cache, tokens, positions):
+    return model.apply(variables, cache, tokens, positions, method=FiSVLA.s2_decode_step)
 
-  def step(carry, _):
-    cache, token, position = carry
-    logits, cache = model.apply(variables, cache, token, position,
-                                method=FiSVLA.s2_decode_step)
-    nxt = greedy(logits)
-    return (cache, nxt, position + 1), nxt
-
-  first = greedy(logits)
-  _, rest = jax.lax.scan(step, (cache, first, position), None, length=n - 1)
-  tokens = jnp.concatenate([first[:, None], rest.T], axis=1)  # [B, H * A]
+  tokens = greedy_action_tokens(logits, decode, cache, position, n, vocab - bins, text_steps)
   tokenizer = ActionTokenizer(vocab, bins, c.action_tokens.low, c.action_tokens.high)
   actions = jnp.asarray(tokenizer.decode(tokens), jnp.float32)
   return actions.reshape(tokens.shape[0], c.action_chunk, c.action_dim)

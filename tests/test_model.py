@@ -328,3 +328,46 @@ def test_baseline_variants_params_and_loss(variant, own):
                                  params)
   assert loss.shape == () and set(metrics) == {"loss", "l_fast", "l_slow",
                                                "action_token_accuracy"}
+
+
+def _scripted_decoder(sequences, vocab):
+  """``decode(cache, tokens, positions)`` of a model that writes ``sequences[b]`` (then eos id
+  1 forever): one-hot logits of the next token of each row, whatever it was fed."""
+  table = np.ones((len(sequences), 64), np.int32)
+  for b, seq in enumerate(sequences):
+    table[b, :len(seq)] = seq
+  table = jnp.asarray(table)
+
+  def logits_at(t):  # [B] next-token positions -> [B, V] one-hot logits
+    return jax.nn.one_hot(table[jnp.arange(len(sequences)), t], vocab) * 10.0
+
+  def decode(t, tokens, positions):
+    del tokens, positions
+    return logits_at(t + 1), t + 1
+
+  return logits_at(jnp.zeros(len(sequences), jnp.int32)), decode
+
+
+def test_greedy_action_tokens_write_the_plan_first_then_the_actions():
+  """A model trained on ``prompt, plan, actions`` writes its plan before the action tokens:
+  decoding collects the actions after it. A row that never writes actions is restricted to
+  the action ids once its remaining steps equal its missing tokens. Without a plan budget
+  every step is restricted to the action ids (the old behaviour)."""
+  from fisjax.sampling import greedy_action_tokens  # noqa: PLC0415
+
+  vocab, first, n = 40, 30, 3
+  sequences = [[5, 6, 7, 32, 31, 39, 1],  # a 3-token plan, then 3 actions, then eos
+               [33, 34, 35, 1],  # actions at once
+               [4, 4, 4, 4, 4, 4, 4, 4, 4, 4, 4, 4]]  # text forever
+  logits, decode = _scripted_decoder(sequences, vocab)
+  t0 = jnp.zeros(3, jnp.int32)
+  tokens = np.asarray(greedy_action_tokens(logits, decode, t0, t0, n, first, text_steps=5))
+  np.testing.assert_array_equal(tokens[0], [32, 31, 39])
+  np.testing.assert_array_equal(tokens[1], [33, 34, 35])
+  # Row 2: 5 text steps allowed, then forced onto the action ids (argmax among them of a
+  # one-hot on id 4 is the first action id).
+  np.testing.assert_array_equal(tokens[2], [first] * n)
+  # No plan budget: restricted from the first step, so row 0's plan is never collected.
+  tokens = np.asarray(greedy_action_tokens(logits, decode, t0, t0, n, first, text_steps=0))
+  np.testing.assert_array_equal(tokens[1], [33, 34, 35])
+  np.testing.assert_array_equal(tokens[0], [first] * n)

@@ -17,7 +17,8 @@ paper's variants 1-3 are config). ``config.model.variant`` picks the model:
 - ``"fis"``: the paper.
 - ``"autoregressive"``: OpenVLA-like. No System 1; actions are System 2's discretised action
   tokens, decoded greedily with the KV cache (:meth:`FiSVLA.s2_prefill`,
-  :meth:`FiSVLA.s2_decode_step`).
+  :meth:`FiSVLA.s2_decode_step`), after the language plan when it was trained with one
+  (``fisjax.sampling.autoregressive_actions``).
 - ``"separate_head"``: CogACT-like. System 1 is a separate small diffusion transformer
   (``diffusion_head``), conditioned on System 2's final, normed hidden state at the last prompt
   token (``S2Output.cognition``), with in-context conditioning as CogACT's DiT: one condition
