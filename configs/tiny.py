@@ -111,6 +111,9 @@ def get_config(arg: str | None = None):
   model.diffusion.sampler = "ddim"  # or "ddpm"
   model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
   model.diffusion.ddim_eta = 0.0
+  # Clip each step's x0 estimate to [-c, c] (normalised units) before the update: IDDPM's
+  # clip_denoised. 0 = never, as the official code samples (it clips only the final action).
+  model.diffusion.clip_x0 = 0.0
 
   # The "separate_head" baseline's diffusion transformer (CogACT-like; unused by other variants).
   model.separate_head = ml_collections.ConfigDict(dict(width=128, depth=2, heads=4, mlp_dim=512))

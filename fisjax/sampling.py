@@ -144,8 +144,10 @@ def _denoise_on_prefix(params, c, k_noise, prefix, b: int) -> jax.Array:
 
 def _sample(c, eps_fn, k_noise, b: int) -> jax.Array:
   schedule = sampling_schedule(c)
+  clip = float(c.diffusion.get("clip_x0", 0.0))  # runs saved before the field: no clipping
   return diffusion.sample(schedule, eps_fn, k_noise, (b, c.action_chunk, c.action_dim),
                           sampler=c.diffusion.sampler, eta=c.diffusion.ddim_eta,
+                          clip_x0=clip if clip > 0 else None,
                           unroll=schedule.num_timesteps <= 10)
 
 

@@ -203,3 +203,22 @@ def test_sample_calls_model_with_original_timesteps_and_clips():
   with pytest.raises(ValueError, match="x_T"):
     diffusion.sample(base, eps_fn, jax.random.key(0), (2, 1, 3), x_T=jnp.zeros((2, 3)))
   assert math.isfinite(float(jnp.sum(out)))
+
+
+@pytest.mark.parametrize("clip", [0.0, 0.5])
+def test_policy_sampler_takes_clip_x0_from_the_config(clip):
+  """``model.diffusion.clip_x0`` reaches the policy's sampler (``fisjax.sampling``): with eps = 0
+  the DDIM x0 estimate is ``x_t / sqrt(abar_t)``, so an unclipped chain from ``x_T ~ N(0, I)``
+  ends on values beyond 0.5 and a clipped one stays inside [-clip, clip] (its last step
+  returns the clipped estimate)."""
+  import fisjax  # noqa: PLC0415
+  from fisjax import sampling  # noqa: PLC0415
+
+  c = fisjax.load_config("tiny", {"model.diffusion.clip_x0": clip}).model
+  zero_eps = lambda x_t, t: jnp.zeros_like(x_t)  # noqa: E731
+  out = np.asarray(sampling._sample(c, zero_eps, jax.random.key(0), 64))  # pylint: disable=protected-access
+  assert out.shape == (64, c.action_chunk, c.action_dim)
+  if clip:
+    assert np.abs(out).max() <= clip + 1e-6
+  else:
+    assert np.abs(out).max() > 1.0

@@ -21,7 +21,6 @@ expert's end-effector displacement (mm); in keyframe mode that is where the next
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import sys
@@ -189,47 +188,29 @@ def table(gaps: Sequence[Gap]) -> str:
 
 
 def main(argv=None) -> int:
-  import fisjax  # noqa: PLC0415
-  from fisjax.eval import resolve_tasks  # noqa: PLC0415
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.eval import cli, resolve_tasks  # noqa: PLC0415
   from fisjax.training import trainer  # noqa: PLC0415
 
-  parser = argparse.ArgumentParser(prog="python -m fisjax.eval.imitation",
-                                   description=__doc__.split("\n\n")[1])
-  parser.add_argument("--workdir", default="runs/tiny", help="the training run")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
+  parser = cli.policy_parser("python -m fisjax.eval.imitation", __doc__.split("\n\n")[1],
+                             "imitation.md")
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
-  parser.add_argument("--out", default=None, help="Markdown table (default "
-                      "<workdir>/imitation.md)")
-  parser.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
-                      help="an inference-time model setting on top of the run's (repeatable; "
-                           "a Python literal or a bare string), e.g. "
-                           "model.diffusion.sample_timesteps=ddim20")
   args = parser.parse_args(argv)
 
-  workdir = os.path.abspath(args.workdir)
-  policy = policy_lib.load_policy(workdir, step=args.step)
+  policy, overrides = cli.load_policy(args, "imitation")
   config = policy.config  # the run's sim section made its data: the same envs
-  overrides = fisjax.parse_overrides(args.set)
-  not_model = [k for k in overrides if not k.startswith("model.")]
-  if not_model:
-    raise ValueError(f"--set: only model.* settings apply at inference, got {not_model}")
-  if overrides:
-    fisjax.apply_overrides(config, overrides)
-    print(f"imitation: model settings on top of the run's: {overrides}")
   if config.train.compilation_cache_dir:  # the collection's env programs load, not compile
+    workdir = os.path.abspath(args.workdir)
     trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
   tasks, skipped = resolve_tasks(args.tasks)
   for t, why in skipped.items():
     print(f"imitation: skipping {t!r}: {why}")
   episodes = int(config.eval.episodes)
   gaps = imitation_gaps(policy, config, tasks, episodes)
-  text = (f"Policy {policy.path} (step {policy.step}{', ' if overrides else ''}"
-          f"{', '.join(f'{k}={v}' for k, v in overrides.items())}) against the scripted expert "
-          f"along the expert's episodes, {episodes} per split "
+  text = (f"Policy {policy.path} ({cli.describe(policy, overrides)}) against the scripted "
+          f"expert along the expert's episodes, {episodes} per split "
           "(`python -m fisjax.eval.imitation`).\n\n"
           + table(gaps) + "\n")
-  out = args.out or os.path.join(workdir, "imitation.md")
+  out = cli.out_path(args, "imitation.md")
   with open(out, "w") as f:
     f.write(text)
   print(table(gaps))

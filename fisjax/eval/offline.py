@@ -1,6 +1,6 @@
 """How far a trained policy's actions are from its own demonstrations, without the simulator.
 
-    python -m fisjax.eval.offline --workdir runs/tiny [--batches 16 --step 800]
+    python -m fisjax.eval.offline --workdir runs/tiny [--batches 16 --step 800 --set model.K=V]
 
 Batches come from the run's own training loader (the same datasets, windows and System 2
 offsets ``j`` as training). For every decision in them it compares two predictions with the
@@ -26,9 +26,7 @@ of the sim suite (and of OpenVLA's datasets), other action spaces get the per-di
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import os
 import sys
 from typing import Any
 
@@ -214,26 +212,21 @@ def table(result: dict[str, Any]) -> str:
 
 
 def main(argv=None) -> int:
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.eval import cli  # noqa: PLC0415
 
-  parser = argparse.ArgumentParser(prog="python -m fisjax.eval.offline",
-                                   description=__doc__.split("\n\n")[1])
-  parser.add_argument("--workdir", default="runs/tiny", help="the training run")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
+  parser = cli.policy_parser("python -m fisjax.eval.offline", __doc__.split("\n\n")[1],
+                             "offline.md")
   parser.add_argument("--batches", type=int, default=16, help="training batches compared")
   parser.add_argument("--seed", type=int, default=0, help="diffusion noise seed")
-  parser.add_argument("--out", default=None, help="Markdown table (default "
-                      "<workdir>/offline.md)")
   args = parser.parse_args(argv)
 
-  workdir = os.path.abspath(args.workdir)
-  policy = policy_lib.load_policy(workdir, step=args.step)
+  policy, overrides = cli.load_policy(args, "offline")
   result = offline_errors(policy, args.batches, args.seed)
-  text = (f"Policy {policy.path} (step {policy.step}) on {args.batches} of its training batches "
-          f"(`python -m fisjax.eval.offline`); action errors in robot units, mean absolute per "
-          f"dimension. System 2's exact action tokens (teacher forced): "
+  text = (f"Policy {policy.path} ({cli.describe(policy, overrides)}) on {args.batches} of its "
+          f"training batches (`python -m fisjax.eval.offline`); action errors in robot units, "
+          f"mean absolute per dimension. System 2's exact action tokens (teacher forced): "
           f"{result['token_accuracy']:.3f}.\n\n" + table(result) + "\n")
-  out = args.out or os.path.join(workdir, "offline.md")
+  out = cli.out_path(args, "offline.md")
   with open(out, "w") as f:
     f.write(text)
   print(text)
