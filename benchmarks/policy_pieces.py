@@ -6,19 +6,23 @@ What the evaluation's control loop calls, on one fixed model-level observation o
 envs (random params of the config's shapes: speed does not depend on the values):
 
 - ``refresh``: both systems on the newest observation, encoders once (``sampling.refresh_fn``;
-  what a refreshing step runs; for ``separate_head`` System 2 + its head, every step).
+  what a refreshing step runs; for ``separate_head`` System 2 + its head).
 - ``system2``: System 2 alone (``sampling.system2_fn``).
-- ``system1``: System 1 alone on a cached latent (``sampling.system1_fn``; ``fis`` only): fresh
-  vision + point tokens + the prefix + the denoising steps.
+- ``system1``: System 1 alone on a cached latent (``sampling.system1_fn``): for ``fis`` fresh
+  vision + point tokens + the prefix + the denoising steps; for ``separate_head`` its diffusion
+  head on System 2's cached cognition feature (the runner schedules both variants alike).
 - ``point tokens`` and ``vision``: the observation encoders of System 1 alone (``fis`` only).
-- ``cloud from depth``: the evaluation's point cloud, back-projected from the camera's depth
-  and sampled to ``num_points`` (``fis`` only; not in ``control step``).
+- ``model_obs from depth``: ``PolicyFn.model_obs`` on the robot observation the evaluation
+  gives (images, state, the camera's depth: the cloud is back-projected and sampled to
+  ``num_points``; ``fis`` only; not in ``control step``).
 - ``control step at 1:n``: ``(refresh + (n - 1) * system1) / n``, the mean cost of a step at the
-  config's ``slow_fast_ratio`` (``separate_head`` and ``autoregressive`` refresh every step).
+  config's ``slow_fast_ratio`` (``autoregressive`` decodes at every step).
 
 All rows in one process, medians of ``--iters`` calls after 3 warm-up calls, each followed by
 ``block_until_ready``: compare them as ratios. Written to explain why the CogACT-like head ran
-3.5x faster than FiS in the evaluation on 2 CPU cores (docs/results.md, 2026-12-18).
+3.5x faster than FiS in the evaluation on 2 CPU cores (docs/results.md, 2026-12-18). The
+variants run one after the other: on a machine whose speed drifts, compare pieces within a
+column more than across columns.
 """
 
 from __future__ import annotations
@@ -91,33 +95,38 @@ def time_variant(config, variant: str, batch: int, iters: int) -> dict:
   system2 = jax.jit(lambda p, o, k: sampling.system2_fn(p, m, o, k))
   rows["refresh"] = median_ms(refresh, params, obs, key, iters=iters)
   rows["system2"] = median_ms(system2, params, obs, key, iters=iters)
-  if variant != "fis":
-    rows["control step at 1:n"] = rows["refresh"]
-    return rows
   aux = system2(params, obs, key)
   system1 = jax.jit(lambda p, o, a, k: sampling.system1_fn(p, m, k, o, a))
   rows["system1"] = median_ms(system1, params, obs, aux, key, iters=iters)
+  n = int(m.slow_fast_ratio)
+  rows["control step at 1:n"] = (rows["refresh"] + (n - 1) * rows["system1"]) / n
+  if variant != "fis":
+    return rows
   model = fis.FiSVLA(m)
   for name, inputs in (("vision", ("image",)), ("point tokens", ("point_cloud",)),
                        ("vision + point tokens", tuple(m.system1_inputs))):
     enc = jax.jit(lambda p, o, inputs=inputs: model.apply(
         {"params": p}, o, inputs, method=fis.FiSVLA._observation_tokens))  # pylint: disable=protected-access
     rows[name] = median_ms(enc, params, obs, iters=iters)
-  # The evaluation makes the cloud from the camera's depth at every step (PolicyFn.model_obs).
-  from fisjax import geometry  # noqa: PLC0415
-  s = m.image_size
-  depth = jnp.asarray(np.random.default_rng(2).uniform(0.5, 1.5, (batch, s, s)), jnp.float32)
-  intr = jnp.broadcast_to(jnp.asarray([[s, 0, s / 2], [0, s, s / 2], [0, 0, 1]], jnp.float32),
-                          (batch, 3, 3))
-
-  def cloud(depth, intr, k):
-    p, v = geometry.depth_to_points(depth, intr)
-    keys = jax.random.split(k, batch)
-    return jax.vmap(lambda kk, pp, vv: geometry.sample_points(kk, pp, vv,
-                                                              m.pointcloud.num_points))(keys, p, v)
-  rows["cloud from depth"] = median_ms(jax.jit(cloud), depth, intr, key, iters=iters)
-  n = int(m.slow_fast_ratio)
-  rows["control step at 1:n"] = (rows["refresh"] + (n - 1) * rows["system1"]) / n
+  # The evaluation hands the policy the camera's depth: PolicyFn.model_obs turns it into the
+  # cloud (and stacks the images, normalises the state) at every step.
+  from fisjax.data import normalization  # noqa: PLC0415
+  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  rng = np.random.default_rng(2)
+  stats = {name: normalization.compute_stats(rng.uniform(-1, 1, (64, dim)), [True] * dim)
+           for name, dim in (("action", m.action_dim), ("state", m.state_dim))}
+  policy_fn = policy_lib.make_policy_fn(config, stats)
+  s, cam = m.image_size, m.cameras[0]
+  robot_obs = {"tokens": obs["tokens"], "token_mask": obs["token_mask"],
+               "images": {c: obs["images"][:, i] for i, c in enumerate(m.cameras)},
+               "state": obs["state"],
+               "depth": {cam: jnp.asarray(rng.uniform(0.5, 1.5, (batch, s, s)), jnp.float32)},
+               "intrinsics": {cam: jnp.broadcast_to(jnp.asarray(
+                   [[s, 0, s / 2], [0, s, s / 2], [0, 0, 1]], jnp.float32), (batch, 3, 3))},
+               "extrinsics": {cam: jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32),
+                                                    (batch, 4, 4))}}
+  rows["model_obs from depth"] = median_ms(jax.jit(policy_fn.model_obs), robot_obs, key,
+                                           iters=iters)
   return rows
 
 
@@ -130,7 +139,7 @@ def main(argv):
   print({**fisjax.utils.run_info(), "batch": batch, "iters": iters,
          "slow_fast_ratio": int(config.model.slow_fast_ratio)})
   pieces = ["refresh", "system2", "system1", "vision", "point tokens", "vision + point tokens",
-            "cloud from depth", "control step at 1:n"]
+            "model_obs from depth", "control step at 1:n"]
   print("| piece (ms per batched call) | " + " | ".join(results) + " |")
   print("|---|" + "---|" * len(results))
   for piece in pieces:
