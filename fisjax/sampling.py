@@ -145,6 +145,9 @@ def _denoise_on_prefix(params, c, k_noise, prefix, b: int) -> jax.Array:
 def _sample(c, eps_fn, k_noise, b: int) -> jax.Array:
   schedule = sampling_schedule(c)
   clip = float(c.diffusion.get("clip_x0", 0.0))  # runs saved before the field: no clipping
+  if not clip >= 0:  # also NaN
+    raise ValueError(f"model.diffusion.clip_x0: expected a bound >= 0 (0 = no clipping), got "
+                     f"{clip}")
   return diffusion.sample(schedule, eps_fn, k_noise, (b, c.action_chunk, c.action_dim),
                           sampler=c.diffusion.sampler, eta=c.diffusion.ddim_eta,
                           clip_x0=clip if clip > 0 else None,

@@ -222,3 +222,6 @@ def test_policy_sampler_takes_clip_x0_from_the_config(clip):
     assert np.abs(out).max() <= clip + 1e-6
   else:
     assert np.abs(out).max() > 1.0
+    bad = fisjax.load_config("tiny", {"model.diffusion.clip_x0": -1.0}).model
+    with pytest.raises(ValueError, match=r"model.diffusion.clip_x0: expected a bound >= 0.*-1"):
+      sampling._sample(bad, zero_eps, jax.random.key(0), 2)  # pylint: disable=protected-access
