@@ -108,6 +108,9 @@ def get_config(arg: str | None = None):
   # actions on its own training data are 67 mm from the demonstrations instead of 91 mm
   # (`python -m fisjax.eval.offline`), for a 7% slower step (docs/results.md, 2026-12-18).
   model.diffusion.repeated_diffusion_steps = 16
+  # What System 1's action head outputs and L_fast regresses: "epsilon" (the noise: the paper,
+  # IDDPM), "sample" (the clean action x0) or "v" (sqrt(abar) eps - sqrt(1 - abar) x0).
+  model.diffusion.prediction = "epsilon"
   model.diffusion.sampler = "ddim"  # or "ddpm"
   model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
   model.diffusion.ddim_eta = 0.0

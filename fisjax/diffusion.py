@@ -1,4 +1,4 @@
-"""DDPM noise schedules, forward noising, and DDPM / DDIM reverse steps (eps-prediction).
+"""DDPM noise schedules, forward noising, and DDPM / DDIM reverse steps.
 
 This follows the IDDPM / DiT ``GaussianDiffusion`` that the official FiS-VLA code trains and
 samples with (``create_diffusion(noise_schedule="squaredcos_cap_v2", diffusion_steps=100,
@@ -18,6 +18,17 @@ index (1 before index 0).
   ``var = beta_t (1 - abar_prev) / (1 - abar_t)``; no noise at ``t = 0``.
 - DDIM step (eq. 12 of Song et al.): ``x_{t-1} = sqrt(abar_prev) x0 + sqrt(1 - abar_prev - s^2) eps
   + s z`` with ``s = eta sqrt((1 - abar_prev) / (1 - abar_t)) sqrt(1 - abar_t / abar_prev)``.
+
+What the model predicts (``prediction``): ``"epsilon"`` (the noise, as the official code and
+IDDPM), ``"sample"`` (x0 itself) or ``"v"`` (Salimans & Ho's ``v = sqrt(abar) eps - sqrt(1 - abar)
+x0``). The samplers are written in eps; :func:`eps_from_output` converts the other two:
+
+- from x0: ``eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)``
+- from v:  ``eps = sqrt(1 - abar_t) x_t + sqrt(abar_t) v``
+
+Why it matters: with eps-prediction, ``x0 = (x_t - sqrt(1 - abar) eps) / sqrt(abar)`` multiplies
+the model's error by ``sqrt((1 - abar) / abar)``, which is 2.4 at t = 75 of the cosine schedule
+(where ``ddim4`` starts) and ~300 at t = 99; a model that predicts x0 or v has no such factor.
 
 Clipping: the official FiS-VLA (and CogACT) inference calls both ``ddim_sample_loop`` and
 ``p_sample_loop`` with ``clip_denoised=False`` and clips only the final normalised action to
@@ -42,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 SCHEDULES = ("linear", "squaredcos_cap_v2")
+PREDICTIONS = ("epsilon", "sample", "v")
 
 
 class Schedule(NamedTuple):
@@ -215,6 +227,53 @@ def _eps_from_x0(schedule: Schedule, x_t, x0, t):
   return (x_t - jnp.sqrt(abar) * x0) / jnp.sqrt(1.0 - abar)
 
 
+def check_prediction(prediction: str) -> str:
+  """``prediction`` if it is one of :data:`PREDICTIONS`, else a ValueError naming the field."""
+  if prediction not in PREDICTIONS:
+    raise ValueError(f"model.diffusion.prediction: expected one of {PREDICTIONS}, got "
+                     f"{prediction!r}")
+  return prediction
+
+
+def training_target(schedule: Schedule, x0: jax.Array, noise: jax.Array, t,
+                    prediction: str = "epsilon") -> jax.Array:
+  """What the model is regressed onto at ``x_t = q_sample(schedule, x0, t, noise)``.
+
+  Args:
+    schedule: the training schedule.
+    x0: [B, ...] clean data; noise: the same shape, the noise that made ``x_t``.
+    t: int32 [B] (or scalar) indices into ``schedule``.
+    prediction: ``"epsilon"`` -> ``noise``; ``"sample"`` -> ``x0``; ``"v"`` ->
+      ``sqrt(abar_t) noise - sqrt(1 - abar_t) x0``.
+
+  Returns:
+    The target, shaped and typed as ``x0``.
+  """
+  check_prediction(prediction)
+  if prediction == "epsilon":
+    return noise
+  if prediction == "sample":
+    return x0
+  abar = _at(schedule.alphas_cumprod, t, x0)
+  return (jnp.sqrt(abar) * noise - jnp.sqrt(1.0 - abar) * x0).astype(x0.dtype)
+
+
+def eps_from_output(schedule: Schedule, x_t: jax.Array, out: jax.Array, t,
+                    prediction: str = "epsilon") -> jax.Array:
+  """The noise implied by the model's output ``out`` at ``(x_t, t)`` (see :func:`training_target`).
+
+  Exact inverses of the targets: with ``out = training_target(x0, noise)`` this returns
+  ``noise`` (up to rounding) for every ``prediction``.
+  """
+  check_prediction(prediction)
+  if prediction == "epsilon":
+    return out
+  if prediction == "sample":
+    return _eps_from_x0(schedule, x_t, out, t).astype(x_t.dtype)
+  abar = _at(schedule.alphas_cumprod, t, x_t)
+  return (jnp.sqrt(1.0 - abar) * x_t + jnp.sqrt(abar) * out).astype(x_t.dtype)
+
+
 def posterior_mean_variance(schedule: Schedule, x0: jax.Array, x_t: jax.Array, t):
   """Mean and variance of ``q(x_{t-1} | x_t, x0)`` (variance broadcastable against ``x_t``)."""
   beta = _at(schedule.betas, t, x_t)
@@ -286,14 +345,15 @@ def ddim_step(schedule: Schedule, x_t: jax.Array, eps: jax.Array, t, eta: float 
 def sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax.Array],
            rng: jax.Array, shape: Sequence[int], sampler: str = "ddim", eta: float = 0.0,
            clip_x0=None, *, x_T: jax.Array | None = None, dtype=jnp.float32,
-           unroll: int | bool = 1) -> jax.Array:
+           unroll: int | bool = 1, prediction: str = "epsilon") -> jax.Array:
   """Runs the reverse process from ``x_T ~ N(0, I)`` over indices ``T'-1 .. 0`` (a ``lax.scan``).
 
   Args:
     schedule: the sampling schedule (for FiS-VLA's default: ``respace(train, "ddim4")`` with
       ``sampler="ddim"``; the official DDPM path samples the full 100-step schedule).
-    eps_fn: ``eps_fn(x_t [B, ...], model_t int32 [B]) -> eps [B, ...]``; ``model_t`` is the
-      ORIGINAL timestep ``timestep_map[i]``, the one the model was trained on.
+    eps_fn: ``eps_fn(x_t [B, ...], model_t int32 [B]) -> out [B, ...]``, the model's output
+      (eps, x0 or v as ``prediction`` says); ``model_t`` is the ORIGINAL timestep
+      ``timestep_map[i]``, the one the model was trained on.
     rng: PRNG key (x_T and the step noise).
     shape: static ``[B, ...]`` shape of a sample (e.g. ``[B, Hc, A]``).
     sampler: ``"ddim"`` or ``"ddpm"``.
@@ -302,12 +362,14 @@ def sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax.Arra
     x_T: optional starting noise of ``shape`` (default: drawn from ``rng``).
     dtype: dtype of x_T when drawn.
     unroll: passed to ``lax.scan`` (``True`` unrolls the few DDIM steps fully).
+    prediction: what ``eps_fn`` returns: ``"epsilon"``, ``"sample"`` or ``"v"``.
 
   Returns:
     [shape] the x0 estimate after the step at index 0.
   """
   if sampler not in ("ddim", "ddpm"):
     raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}")
+  check_prediction(prediction)
   shape = tuple(shape)
   rng_init, rng_steps = jax.random.split(rng)
   if x_T is None:
@@ -318,7 +380,7 @@ def sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax.Arra
 
   def body(x, i):
     t = jnp.full((batch,), i, jnp.int32)
-    eps = eps_fn(x, schedule.timestep_map[t])
+    eps = eps_from_output(schedule, x, eps_fn(x, schedule.timestep_map[t]), t, prediction)
     step_rng = jax.random.fold_in(rng_steps, i)
     if sampler == "ddim":
       x = ddim_step(schedule, x, eps, t, eta=eta, rng=step_rng, clip_x0=clip_x0)

@@ -1,6 +1,7 @@
 """The FiS-VLA training objective ``L = L_fast + slow_weight * L_slow`` (paper section 3.4).
 
-- ``L_fast``: eps-prediction MSE of System 1 (DDPM, ``T = diffusion.num_timesteps``), with
+- ``L_fast``: the denoising MSE of System 1 (on eps as the paper, or on x0 / v:
+  ``diffusion.prediction``) (DDPM, ``T = diffusion.num_timesteps``), with
   ``repeated_diffusion_steps`` (R) fresh (timestep, noise) pairs per example, as the official
   code repeats each batch R times. We do not re-run the whole model R times: System 1's prefix
   ``[latent | image | points | state]`` goes once through the k shared blocks into a KV cache,
@@ -77,6 +78,11 @@ def slow_loss(logits, tokens, token_mask, target_mask, n_action_tokens: int):
   return l_slow, accuracy
 
 
+def prediction_of(model_config) -> str:
+  """``model.diffusion.prediction``, validated; runs saved before the field predict eps."""
+  return diffusion.check_prediction(model_config.diffusion.get("prediction", "epsilon"))
+
+
 def fast_loss(params, model_config, s2, s1_obs, actions, action_mask, t, noise,
               rng_points=None):
   """``L_fast`` for given diffusion draws: R (timestep, noise) pairs per example.
@@ -93,7 +99,9 @@ def fast_loss(params, model_config, s2, s1_obs, actions, action_mask, t, noise,
     rng_points: PRNG key for random point centres (if configured).
 
   Returns:
-    Mean of ``(eps_pred - noise)^2`` over valid (example, repeat, step, dim) entries.
+    Mean of ``(out - target)^2`` over valid (example, repeat, step, dim) entries, where the
+    target is ``noise`` (``diffusion.prediction="epsilon"``, the paper), ``x0`` (``"sample"``) or
+    ``v`` (:func:`fisjax.diffusion.training_target`).
   """
   c = model_config
   model = FiSVLA(c)
@@ -103,18 +111,19 @@ def fast_loss(params, model_config, s2, s1_obs, actions, action_mask, t, noise,
   x0 = jnp.broadcast_to(actions.astype(jnp.float32)[:, None], noise.shape)
   x_t = diffusion.q_sample(schedule, x0, t, noise)
   model_t = schedule.timestep_map[t]
+  target = diffusion.training_target(schedule, x0, noise, t, prediction_of(c))
   if c.variant == "fis":
     rngs = {"points": rng_points} if rng_points is not None else {}
     prefix = model.apply(variables, s2.latent, s2.latent_mask, s1_obs, r * (1 + h),
                          method=FiSVLA.system1_prefix, rngs=rngs)
-    eps = model.apply(variables, prefix, model_t, x_t, method=FiSVLA.system1_denoise)
+    out = model.apply(variables, prefix, model_t, x_t, method=FiSVLA.system1_denoise)
   elif c.variant == "separate_head":
-    eps = model.apply(variables, s2.cognition, model_t, x_t, method=FiSVLA.separate_head)
+    out = model.apply(variables, s2.cognition, model_t, x_t, method=FiSVLA.separate_head)
   else:
     raise ValueError(f"fast_loss: variant {c.variant!r} has no System 1")
   weight = action_mask.astype(jnp.float32)[:, None, :, None]
   count = jnp.maximum(jnp.sum(action_mask), 1) * r * a
-  return jnp.sum(weight * jnp.square(eps - noise)) / count
+  return jnp.sum(weight * jnp.square(out - target)) / count
 
 
 def fis_loss(params, model_config, batch, rng):

@@ -30,7 +30,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fisjax import diffusion
+from fisjax import diffusion, losses
 from fisjax.models.fis import FiSVLA
 
 
@@ -151,7 +151,8 @@ def _sample(c, eps_fn, k_noise, b: int) -> jax.Array:
   return diffusion.sample(schedule, eps_fn, k_noise, (b, c.action_chunk, c.action_dim),
                           sampler=c.diffusion.sampler, eta=c.diffusion.ddim_eta,
                           clip_x0=clip if clip > 0 else None,
-                          unroll=schedule.num_timesteps <= 10)
+                          unroll=schedule.num_timesteps <= 10,
+                          prediction=losses.prediction_of(c))
 
 
 def greedy_action_tokens(first_logits, decode, cache, position, n: int, first_id: int,

@@ -184,6 +184,54 @@ def test_sampling_recovers_a_point(name):
   np.testing.assert_allclose(_f64(out), np.broadcast_to(_f64(x_star), shape), atol=1e-4)
 
 
+def test_prediction_targets_and_their_inverses_closed_form():
+  """x0 and v targets against float64 NumPy, and ``eps_from_output`` maps each target back to the
+  noise that made ``x_t`` (v: Salimans & Ho 2022, eq. 10-11)."""
+  sched = diffusion.make_schedule("squaredcos_cap_v2", T)
+  rng = np.random.default_rng(3)
+  x0 = rng.uniform(-1, 1, (5, 2, 3))
+  eps = rng.normal(size=x0.shape)
+  t = np.array([0, 10, 50, 75, 99])
+  abar = np.cumprod(1.0 - _f64(sched.betas))[t][:, None, None]
+  x_t = np.sqrt(abar) * x0 + np.sqrt(1.0 - abar) * eps
+  v = np.sqrt(abar) * eps - np.sqrt(1.0 - abar) * x0
+  args = [jnp.asarray(a, jnp.float32) for a in (x0, eps)] + [jnp.asarray(t, jnp.int32)]
+  np.testing.assert_allclose(_f64(diffusion.training_target(sched, *args, "v")), v, atol=1e-6)
+  np.testing.assert_array_equal(_f64(diffusion.training_target(sched, *args, "sample")),
+                                _f64(args[0]))
+  np.testing.assert_array_equal(_f64(diffusion.training_target(sched, *args, "epsilon")),
+                                _f64(args[1]))
+  xt32, t32 = jnp.asarray(x_t, jnp.float32), jnp.asarray(t, jnp.int32)
+  for name, out, tol in (("epsilon", eps, 0), ("v", v, 1e-5), ("sample", x0, 1e-3)):
+    got = _f64(diffusion.eps_from_output(sched, xt32, jnp.asarray(out, jnp.float32), t32, name))
+    # x0 -> eps divides by sqrt(1 - abar_0) = 0.006: float32 rounding of x_t grows 160x there.
+    np.testing.assert_allclose(got, eps, atol=tol, err_msg=name)
+  with pytest.raises(ValueError, match=r"model.diffusion.prediction.*'noise'"):
+    diffusion.training_target(sched, *args, "noise")
+
+
+@pytest.mark.parametrize("prediction", ["sample", "v"])
+def test_sampling_recovers_a_point_for_x0_and_v_models(prediction):
+  """The exact x0 / v model of data concentrated at x_star: DDIM-4 and full DDPM end on it."""
+  base = diffusion.make_schedule("squaredcos_cap_v2", T)
+  x_star = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (1, 2, 3)), jnp.float32)
+  shape = (4, 2, 3)
+  eps_oracle = _oracle(base, x_star)
+
+  def out_fn(x_t, model_t):
+    if prediction == "sample":
+      return jnp.broadcast_to(x_star, x_t.shape)
+    a = base.alphas_cumprod[model_t][:, None, None]
+    return jnp.sqrt(a) * eps_oracle(x_t, model_t) - jnp.sqrt(1.0 - a) * x_star
+
+  for sched, sampler, tol in ((diffusion.respace(base, "ddim4"), "ddim", 1e-5),
+                              (base, "ddpm", 1e-4)):
+    out = jax.jit(lambda rng, s=sched, m=sampler: diffusion.sample(
+        s, out_fn, rng, shape, m, prediction=prediction))(jax.random.key(0))
+    np.testing.assert_allclose(_f64(out), np.broadcast_to(_f64(x_star), shape), atol=tol,
+                               err_msg=sampler)
+
+
 def test_sample_calls_model_with_original_timesteps_and_clips():
   base = diffusion.make_schedule("squaredcos_cap_v2", T)
   seen = []

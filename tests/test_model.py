@@ -122,6 +122,41 @@ def test_gradients_of_both_losses_reach_the_shared_blocks(micro):
   assert norm(g_slow["state_encoder"]) == 0 and norm(g_fast["state_encoder"]) > 0
 
 
+def test_fast_loss_regresses_the_configured_target(micro):
+  """``L_fast`` is the masked mean of ``(out - target)^2`` with the target of
+  ``diffusion.prediction`` in closed form (float64 NumPy): eps, x0, or
+  ``v = sqrt(abar) eps - sqrt(1 - abar) x0``; ``out`` is System 1's head on the noised actions."""
+  c, params = micro["c"], micro["params"]
+  batch = random_batch(c, 2, seed=4)
+  t, noise = _draws(c, 2, c.diffusion.repeated_diffusion_steps, seed=5)
+  actions, mask = batch["actions"], batch["action_mask"]
+  s2 = micro["s2"](params, batch["s2_obs"])
+  abar = np.cumprod(1.0 - np.asarray(fisjax.diffusion.make_schedule(
+      c.diffusion.schedule, c.diffusion.num_timesteps).betas, np.float64))[np.asarray(t)]
+  abar = abar[..., None, None]
+  x0 = np.broadcast_to(np.asarray(actions, np.float64)[:, None], noise.shape)
+  eps = np.asarray(noise, np.float64)
+  x_t = np.sqrt(abar) * x0 + np.sqrt(1.0 - abar) * eps
+  out = np.asarray(micro["s1_cached"](params, s2.latent, s2.latent_mask, batch["s1_obs"], t,
+                                      jnp.asarray(x_t, jnp.float32)), np.float64)
+  weight = np.broadcast_to(mask[:, None, :, None], noise.shape)
+  targets = {"epsilon": eps, "sample": x0, "v": np.sqrt(abar) * eps - np.sqrt(1.0 - abar) * x0}
+  configs = {k: micro_config(**{"diffusion.prediction": k}).model for k in targets}
+
+  @fast_jit
+  def all_losses(p, s2, s1_obs, a, m, t, noise):
+    return {k: losses.fast_loss(p, cf, s2, s1_obs, a, m, t, noise) for k, cf in configs.items()}
+
+  got = all_losses(params, s2, batch["s1_obs"], actions, mask, t, noise)
+  for k, target in targets.items():
+    ref = np.sum(weight * np.square(out - target)) / np.sum(weight)
+    assert float(got[k]) == pytest.approx(ref, rel=1e-4), k
+  assert len({round(float(v), 6) for v in got.values()}) == 3  # three different objectives
+  with pytest.raises(ValueError, match=r"model.diffusion.prediction: expected one of .*'x0'"):
+    losses.fast_loss(params, micro_config(**{"diffusion.prediction": "x0"}).model, s2,
+                     batch["s1_obs"], actions, mask, t, noise)
+
+
 def test_param_count_does_not_depend_on_s1_blocks():
   counts = []
   for k in (1, 2, 4):
