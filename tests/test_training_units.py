@@ -1,6 +1,7 @@
 """Mesh resolution, sharding rules, the optimizer against a float64 NumPy AdamW, JSON encoding."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +10,7 @@ import pytest
 from jax.sharding import PartitionSpec as P
 
 import fisjax  # noqa: F401  (XLA flags)
-from fisjax.training import checkpoint, optimizer, sharding
+from fisjax.training import checkpoint, optimizer, sharding, trainer
 import training_toy
 
 
@@ -182,3 +183,38 @@ def test_distributed_needs_all_three_settings(monkeypatch):
   monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:1234")
   with pytest.raises(ValueError, match=r"num_processes=None, process_id=None"):
     distributed.maybe_initialize()
+
+
+def test_compilation_cache_hits_from_another_directory(tmp_path):
+  """A program cached in one directory loads from a copy of it elsewhere: the key does not
+  depend on the cache's path (it did with JAX's default XLA-side autotune cache, whose path
+  enters the compile options; every eval in a workdir other than the collection's then
+  compiled all its env programs again)."""
+  import shutil  # noqa: PLC0415
+
+  from fisjax import utils  # noqa: PLC0415
+
+  old_dir = jax.config.jax_compilation_cache_dir
+  old_min = jax.config.jax_persistent_cache_min_compile_time_secs
+  fn = lambda x: jnp.tanh(x) @ x.T + 3.0  # noqa: E731
+  try:
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    trainer.use_compilation_cache(str(tmp_path / "a"))
+    utils.compilation_cache_counts()  # starts the counting
+    jax.jit(fn)(jnp.ones((8, 8))).block_until_ready()
+    written = sorted(os.listdir(tmp_path / "a"))
+    assert any(name.startswith("jit_") for name in written), written
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    trainer.use_compilation_cache(str(tmp_path / "b"))
+    jax.clear_caches()
+    before = utils.compilation_cache_counts()
+    jax.jit(fn)(jnp.ones((8, 8))).block_until_ready()
+    after = utils.compilation_cache_counts()
+    assert after["hits"] - before["hits"] >= 1 and after["misses"] == before["misses"]
+    assert sorted(os.listdir(tmp_path / "b")) == written  # nothing new was compiled
+  finally:
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
+    if old_dir:
+      trainer.use_compilation_cache(old_dir)
+    else:
+      jax.config.update("jax_compilation_cache_dir", None)

@@ -130,6 +130,12 @@ def use_compilation_cache(path: str) -> None:
   finds, so it must be a directory only you write to."""
   from jax.experimental.compilation_cache import compilation_cache as cc  # noqa: PLC0415
   path = os.path.abspath(os.path.expanduser(path))
+  # JAX (0.10) points XLA's GPU autotune cache into the cache directory through the compile
+  # options (xla_gpu_per_fusion_autotune_cache_dir), and that path enters every program's cache
+  # key: a copy of a cache, or one workdir's cache read from another, never hits (on the CPU
+  # too). Without that XLA-side cache the key depends on the program alone (and a hit skips
+  # autotuning anyway). tests/test_training_units.py checks a hit from a copied directory.
+  jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
   if jax.config.jax_compilation_cache_dir != path:
     cc.set_cache_dir(path)
     cc.reset_cache()
