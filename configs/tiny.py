@@ -64,6 +64,9 @@ def get_config(arg: str | None = None):
   # end): -2 = output of the second-to-last block, as Prismatic / the official code take them.
   # Only the blocks up to it are built.
   model.vision.feature_layer = -2
+  # Starting value of both towers' position tables: "normal" (random, as before pretraining) or
+  # "sincos2d" (MAE's 2D sine-cosine table; for towers trained from scratch).
+  model.vision.pos_embed_init = "normal"
   model.vision.norm_eps = 1e-6  # LayerNorm epsilon of both towers (SigLIP and DINOv2: 1e-6)
   # When a system reads both the image and the point cloud, the point tokens run through the
   # towers in the same pass as the image patches (packed, block-diagonal attention; equal up to

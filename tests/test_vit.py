@@ -255,3 +255,36 @@ def test_dinov2_with_registers_matches_huggingface(towers):
   ref = hidden[:, 1 + c.num_registers:]
   np.testing.assert_allclose(np.asarray(apply(params, jnp.asarray(images))), ref,
                              rtol=1e-5, atol=1e-5 * np.abs(ref).max())
+
+
+def test_sincos_pos_embed_init_matches_the_mae_formula():
+  """``pos_embed_init="sincos2d"``: the table starts as MAE's 2D sine-cosine encoding, written out
+  here per entry in float64 (row in the first half of the channels, column in the second, each
+  half [sin | cos] over frequencies 10000^(-k / (W/4))); DINO's class position starts at 0."""
+  grid, width = 3, 8
+  ref = np.zeros((grid * grid, width))
+  for i in range(grid * grid):
+    for half, pos in enumerate(divmod(i, grid)):  # (row, column)
+      for k in range(width // 4):
+        angle = pos / 10000.0 ** (k / (width // 4))
+        ref[i, half * width // 2 + k] = math.sin(angle)
+        ref[i, half * width // 2 + width // 4 + k] = math.cos(angle)
+  np.testing.assert_allclose(vit.sincos_2d(grid, width), ref, atol=1e-7)
+  images = jnp.zeros((1, 3 * 4, 3 * 4, 3), jnp.uint8)
+  for class_token in (False, True):
+    tower = vit.ViT(width=width, depth=2, heads=2, mlp_dim=16, patch_size=4, image_size=12,
+                    feature_layer=-1, class_token=class_token, pos_embed_init="sincos2d")
+    table = np.asarray(tower.init(jax.random.key(0), images)["params"]["pos_embed"])[0]
+    np.testing.assert_allclose(table[int(class_token):], ref, atol=1e-7)
+    if class_token:
+      np.testing.assert_array_equal(table[0], 0.0)
+  bad = vit.ViT(width=width, depth=2, heads=2, mlp_dim=16, patch_size=4, image_size=12,
+                pos_embed_init="sincos")
+  with pytest.raises(ValueError, match=r"model.vision.pos_embed_init: expected .*'sincos'"):
+    bad.init(jax.random.key(0), images)
+  with pytest.raises(ValueError, match="multiple of 4"):
+    vit.sincos_2d(grid, 6)
+  import fisjax  # noqa: PLC0415
+  c = fisjax.load_config("tiny", {"model.vision.pos_embed_init": "sincos2d"}).model
+  assert vit.siglip_tower(c, jnp.float32).pos_embed_init == "sincos2d"
+  assert vit.dino_tower(c, jnp.float32).pos_embed_init == "sincos2d"

@@ -46,6 +46,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fisjax.models import layers
 
@@ -107,6 +108,26 @@ class ViTBlock(nn.Module):
     return x + scaled(h, "ls2")
 
 
+def sincos_2d(grid: int, width: int) -> np.ndarray:
+  """MAE's 2D sine-cosine position table for a ``grid x grid`` patch grid, row-major.
+
+  Channels ``[0, W/2)`` encode the row, ``[W/2, W)`` the column, each half as
+  ``[sin(pos * w_k), cos(pos * w_k)]`` with ``w_k = 10000^(-k / (W/4))``, ``k < W/4``.
+
+  Returns:
+    [grid * grid, width] float32.
+  """
+  if width % 4:
+    raise ValueError(f"sincos_2d: width must be a multiple of 4, got {width}")
+  omega = 1.0 / 10000.0 ** (np.arange(width // 4, dtype=np.float64) / (width // 4))
+  rows, cols = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
+
+  def encode(pos):
+    angle = pos.reshape(-1, 1) * omega[None]
+    return np.concatenate([np.sin(angle), np.cos(angle)], axis=1)
+  return np.concatenate([encode(rows), encode(cols)], axis=1).astype(np.float32)
+
+
 class ViT(nn.Module):
   """A SigLIP-style (no class token) or DINOv2-style (class + registers + LayerScale) ViT.
 
@@ -120,6 +141,10 @@ class ViT(nn.Module):
     layer_scale_init: LayerScale init value, or None for no LayerScale (SigLIP).
     eps: LayerNorm epsilon.
     mean, std: per-channel image normalisation after scaling uint8 to [0, 1].
+    pos_embed_init: ``"normal"`` (N(0, 0.02), as timm / HF initialise before pretraining) or
+      ``"sincos2d"`` (MAE's fixed 2D sine-cosine table as the starting value, still trained;
+      the class position starts at 0): for towers trained from scratch, where a random table
+      first has to learn which patch sits where.
   """
   width: int
   depth: int
@@ -135,6 +160,7 @@ class ViT(nn.Module):
   eps: float = 1e-6
   mean: Sequence[float] = SIGLIP_MEAN
   std: Sequence[float] = SIGLIP_STD
+  pos_embed_init: str = "normal"
   dtype: jnp.dtype = jnp.float32
 
   @property
@@ -153,8 +179,17 @@ class ViT(nn.Module):
     self.patch_embed = nn.Conv(self.width, (p, p), strides=(p, p), padding="VALID",
                                dtype=self.dtype, param_dtype=jnp.float32)
     n_pos = self.num_patches + int(self.class_token)
-    self.pos_embed = self.param("pos_embed", nn.initializers.normal(0.02),
-                                (1, n_pos, self.width), jnp.float32)
+    if self.pos_embed_init == "normal":
+      pos_init = nn.initializers.normal(0.02)
+    elif self.pos_embed_init == "sincos2d":
+      table = sincos_2d(self.image_size // p, self.width)
+      if self.class_token:
+        table = np.concatenate([np.zeros((1, self.width), np.float32), table])
+      pos_init = lambda _rng, shape, dtype: jnp.asarray(table, dtype).reshape(shape)  # noqa: E731
+    else:
+      raise ValueError(f"model.vision.pos_embed_init: expected 'normal' or 'sincos2d', got "
+                       f"{self.pos_embed_init!r}")
+    self.pos_embed = self.param("pos_embed", pos_init, (1, n_pos, self.width), jnp.float32)
     if self.class_token:
       self.cls_token = self.param("cls_token", nn.initializers.normal(1e-6),
                                   (1, 1, self.width), jnp.float32)
@@ -261,7 +296,7 @@ def siglip_tower(model_config, dtype, name: str = "siglip") -> ViT:
              patch_size=v.patch_size, image_size=model_config.image_size,
              feature_layer=v.feature_layer, act=c.act, class_token=False, num_registers=0,
              layer_scale_init=None, eps=v.norm_eps, mean=SIGLIP_MEAN, std=SIGLIP_STD,
-             dtype=dtype, name=name)
+             pos_embed_init=v.get("pos_embed_init", "normal"), dtype=dtype, name=name)
 
 
 def dino_tower(model_config, dtype, name: str = "dino") -> ViT:
@@ -272,7 +307,8 @@ def dino_tower(model_config, dtype, name: str = "dino") -> ViT:
              patch_size=v.patch_size, image_size=model_config.image_size,
              feature_layer=v.feature_layer, act=c.act, class_token=True,
              num_registers=c.num_registers, layer_scale_init=c.layer_scale_init,
-             eps=v.norm_eps, mean=IMAGENET_MEAN, std=IMAGENET_STD, dtype=dtype, name=name)
+             eps=v.norm_eps, mean=IMAGENET_MEAN, std=IMAGENET_STD,
+             pos_embed_init=v.get("pos_embed_init", "normal"), dtype=dtype, name=name)
 
 
 class DinoSigLIP(nn.Module):
