@@ -29,6 +29,18 @@ def test_action_token_positions_are_the_actions_of_build_prompt():
   assert offline.action_token_positions(plan_only["target_mask"], acts.size) is None
 
 
+def test_follow_slope_is_the_least_squares_slope():
+  rng = np.random.default_rng(0)
+  demo = rng.normal(size=(50, 3))
+  pred = np.stack([0.3 * demo[:, 0] + 0.1 * rng.normal(size=50), rng.normal(size=50),
+                   np.full(50, 2.0)], axis=1)
+  demo[:, 2] = 5.0  # constant: no slope
+  got = offline.follow_slope(pred, demo)
+  for d in range(2):
+    np.testing.assert_allclose(got[d], np.polyfit(demo[:, d], pred[:, d], 1)[0], rtol=1e-10)
+  assert np.isnan(got[2])
+
+
 def test_offline_cli_on_a_real_run_matches_the_training_metric_and_numpy(trained_run, tmp_path,
                                                                           monkeypatch):
   """The CLI on the run's own first batches writes its table, and its numbers hold: System 2's
@@ -71,6 +83,11 @@ def test_offline_cli_on_a_real_run_matches_the_training_metric_and_numpy(trained
   assert zero.decisions == rows[("system1", "all")].decisions == len(demo)
   np.testing.assert_allclose(zero.abs_error[:6], np.abs(demo[:, :6]).mean(0), rtol=1e-5)
   assert zero.abs_error[6] == 0  # the gripper as demonstrated
+  # A zero motion follows none of the demonstrated motion; the copied gripper all of it.
+  np.testing.assert_allclose(zero.slope[:6][np.isfinite(zero.slope[:6])], 0.0, atol=1e-12)
+  if np.var(demo[:, 6]) > 0:
+    np.testing.assert_allclose(zero.slope[6], 1.0, rtol=1e-9)
+  assert "follows, per dimension" in text and "| never_moves | " in text.split("follows")[1]
   np.testing.assert_allclose(zero.gap.translation_mm,
                              1e3 * np.linalg.norm(demo[:, :3], axis=1).mean(), rtol=1e-5)
   js = [g for h, g in rows if h == "system1" and g != "all"]

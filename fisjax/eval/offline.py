@@ -48,12 +48,27 @@ class Errors:
     abs_error: [A] mean |prediction - demonstration| per action dimension (robot units).
     gap: translation / rotation / gripper summary (:class:`fisjax.eval.imitation.Gap`) for
       7-D end-effector actions, else None.
+    slope: [A] least-squares slope of the prediction regressed on the demonstration, per
+      dimension: 1 when the head follows the demonstrations' variation, 0 when it ignores it
+      (a mean-squared-error fit reaches the share of the variation it can explain); NaN where
+      the demonstrations do not vary.
   """
   head: str
   group: str
   decisions: int
   abs_error: np.ndarray
   gap: imitation.Gap | None
+  slope: np.ndarray | None = None
+
+
+def follow_slope(pred: np.ndarray, demo: np.ndarray) -> np.ndarray:
+  """Per dimension, ``cov(pred, demo) / var(demo)`` over the decisions (float64; NaN where
+  ``demo`` is constant). Args: ``pred``, ``demo`` [N, A]. Returns: [A]."""
+  pred, demo = np.asarray(pred, np.float64), np.asarray(demo, np.float64)
+  dp, dd = pred - pred.mean(0), demo - demo.mean(0)
+  var = np.mean(dd * dd, axis=0)
+  with np.errstate(invalid="ignore", divide="ignore"):
+    return np.where(var > 0, np.mean(dp * dd, axis=0) / np.where(var > 0, var, 1.0), np.nan)
 
 
 def action_token_positions(target_mask: np.ndarray, n: int) -> np.ndarray | None:
@@ -107,7 +122,8 @@ def _errors(head: str, group: str, pred: np.ndarray, demo: np.ndarray) -> Errors
   if pred.shape[-1] == 7:
     gap = imitation.action_gap(group, head, pred[None], demo[None], np.ones((1, len(pred)), bool))
   return Errors(head=head, group=group, decisions=len(pred),
-                abs_error=np.mean(np.abs(pred - demo), axis=0), gap=gap)
+                abs_error=np.mean(np.abs(pred - demo), axis=0), gap=gap,
+                slope=follow_slope(pred, demo))
 
 
 def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
@@ -208,6 +224,15 @@ def table(result: dict[str, Any]) -> str:
                f"{r.gap.gripper:.2f} | ")
     line += " | ".join(f"{e:.4g}" for e in r.abs_error) + " |"
     lines.append(line)
+  with_slope = [r for r in rows if r.slope is not None and r.group == "all"]
+  if with_slope:
+    lines += ["", "How much of the demonstrations' variation each head follows, per dimension: "
+              "the slope of its prediction regressed on the demonstration (1 = all of it, "
+              "0 = none; `follow_slope`).", "",
+              "| head | " + " | ".join(f"dim {d}" for d in range(dims)) + " |",
+              "|---|" + "---|" * dims]
+    lines += [f"| {r.head} | " + " | ".join(f"{v:.2f}" for v in r.slope) + " |"
+              for r in with_slope]
   return "\n".join(lines)
 
 
