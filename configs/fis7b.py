@@ -40,6 +40,7 @@ def get_config(arg: str | None = None):
   model.separate_head = ml_collections.ConfigDict(dict(width=768, depth=12, heads=12,
                                                        mlp_dim=3072))
   model.diffusion.repeated_diffusion_steps = 4  # the official code's (tiny.py uses 16)
+  model.diffusion.prediction = "epsilon"  # the paper's and the official code's (tiny.py: x0)
   model.pointcloud.num_points = 1024
   model.pointcloud.num_groups = (256, 128, 64)
   model.pointcloud.group_size = (32, 32, 32)

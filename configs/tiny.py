@@ -64,8 +64,11 @@ def get_config(arg: str | None = None):
   # end): -2 = output of the second-to-last block, as Prismatic / the official code take them.
   # Only the blocks up to it are built.
   model.vision.feature_layer = -2
-  # Starting value of both towers' position tables: "normal" (random, as before pretraining) or
-  # "sincos2d" (MAE's 2D sine-cosine table; for towers trained from scratch).
+  # Starting value of both towers' position tables: "normal" (random, as timm / HF before
+  # pretraining) or "sincos2d" (MAE's 2D sine-cosine table). sincos2d made the tiny policy learn
+  # left-right far sooner (by step 800 its dy followed 75% of the demonstrations' variation
+  # instead of 10%, `python -m fisjax.eval.offline`) but succeeded less in closed loop (0.163
+  # vs 0.245, one run each; docs/results.md, 2026-12-18 morning), so it stays an option.
   model.vision.pos_embed_init = "normal"
   model.vision.norm_eps = 1e-6  # LayerNorm epsilon of both towers (SigLIP and DINOv2: 1e-6)
   # When a system reads both the image and the point cloud, the point tokens run through the
@@ -112,8 +115,11 @@ def get_config(arg: str | None = None):
   # (`python -m fisjax.eval.offline`), for a 7% slower step (docs/results.md, 2026-12-18).
   model.diffusion.repeated_diffusion_steps = 16
   # What System 1's action head outputs and L_fast regresses: "epsilon" (the noise: the paper,
-  # IDDPM), "sample" (the clean action x0) or "v" (sqrt(abar) eps - sqrt(1 - abar) x0).
-  model.diffusion.prediction = "epsilon"
+  # IDDPM, fis7b.py), "sample" (the clean action x0) or "v" (sqrt(abar) eps - sqrt(1 - abar) x0).
+  # Here x0: at 800 steps it doubled the suite's success, 0.122 -> 0.245 on the same data
+  # (docs/results.md, 2026-12-18 morning): eps-prediction's first DDIM step multiplies the
+  # model's error by 2.4, and its gripper commands disagreed with the expert 5% of the time.
+  model.diffusion.prediction = "sample"
   model.diffusion.sampler = "ddim"  # or "ddpm"
   model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
   model.diffusion.ddim_eta = 0.0

@@ -125,8 +125,10 @@ def overfit_history(draws: int, steps: int, lr: float = 3e-3,
   from fisjax.training import optimizer as optimizer_lib  # noqa: PLC0415
   from fisjax.training import sharding, train_step  # noqa: PLC0415
 
+  # eps-prediction, the paper's objective, whatever configs/tiny.py predicts: the 10x criterion
+  # (issue 2) and the numbers in tests/test_overfit.py are about it.
   config = micro_config(**{"diffusion.repeated_diffusion_steps": draws,
-                           "diffusion.schedule": schedule})
+                           "diffusion.schedule": schedule, "diffusion.prediction": "epsilon"})
   for k, v in {"steps": steps, "warmup_steps": 10, "learning_rate": lr, "ema_decay": 0.0}.items():
     config.train[k] = v
   mesh = sharding.make_mesh(config.train.mesh)

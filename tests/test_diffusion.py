@@ -262,7 +262,8 @@ def test_policy_sampler_takes_clip_x0_from_the_config(clip):
   import fisjax  # noqa: PLC0415
   from fisjax import sampling  # noqa: PLC0415
 
-  c = fisjax.load_config("tiny", {"model.diffusion.clip_x0": clip}).model
+  c = fisjax.load_config("tiny", {"model.diffusion.clip_x0": clip,
+                                  "model.diffusion.prediction": "epsilon"}).model
   zero_eps = lambda x_t, t: jnp.zeros_like(x_t)  # noqa: E731
   out = np.asarray(sampling._sample(c, zero_eps, jax.random.key(0), 64))  # pylint: disable=protected-access
   assert out.shape == (64, c.action_chunk, c.action_dim)
