@@ -197,18 +197,20 @@ def test_compilation_cache_hits_from_another_directory(tmp_path):
   old_dir = jax.config.jax_compilation_cache_dir
   old_min = jax.config.jax_persistent_cache_min_compile_time_secs
   fn = lambda x: jnp.tanh(x) @ x.T + 3.0  # noqa: E731
+  x = np.ones((8, 8), np.float32)  # a host array: nothing but fn is compiled
   try:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     trainer.use_compilation_cache(str(tmp_path / "a"))
     utils.compilation_cache_counts()  # starts the counting
-    jax.jit(fn)(jnp.ones((8, 8))).block_until_ready()
+    jax.clear_caches()  # earlier tests' in-memory programs would not reach the new directory
+    jax.jit(fn)(x).block_until_ready()
     written = sorted(os.listdir(tmp_path / "a"))
     assert any(name.startswith("jit_") for name in written), written
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     trainer.use_compilation_cache(str(tmp_path / "b"))
     jax.clear_caches()
     before = utils.compilation_cache_counts()
-    jax.jit(fn)(jnp.ones((8, 8))).block_until_ready()
+    jax.jit(fn)(x).block_until_ready()
     after = utils.compilation_cache_counts()
     assert after["hits"] - before["hits"] >= 1 and after["misses"] == before["misses"]
     assert sorted(os.listdir(tmp_path / "b")) == written  # nothing new was compiled
