@@ -116,7 +116,7 @@ def get_config(arg: str | None = None):
   model.diffusion.repeated_diffusion_steps = 16
   # What System 1's action head outputs and L_fast regresses: "epsilon" (the noise: the paper,
   # IDDPM, fis7b.py), "sample" (the clean action x0) or "v" (sqrt(abar) eps - sqrt(1 - abar) x0).
-  # Here x0: at 800 steps it doubled the suite's success, 0.122 -> 0.245 on the same data
+  # Here x0: at 800 steps it beat eps in both training seeds, 0.245 vs 0.122 and 0.127 vs 0.080
   # (docs/results.md, 2026-12-18 morning): eps-prediction's first DDIM step multiplies the
   # model's error by 2.4, and its gripper commands disagreed with the expert 5% of the time.
   model.diffusion.prediction = "sample"
