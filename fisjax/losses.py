@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fisjax import diffusion
+from fisjax import diffusion, sampling
 from fisjax.models.fis import FiSVLA, validate_obs
 
 
@@ -78,11 +78,6 @@ def slow_loss(logits, tokens, token_mask, target_mask, n_action_tokens: int):
   return l_slow, accuracy
 
 
-def prediction_of(model_config) -> str:
-  """``model.diffusion.prediction``, validated; runs saved before the field predict eps."""
-  return diffusion.check_prediction(model_config.diffusion.get("prediction", "epsilon"))
-
-
 def fast_loss(params, model_config, s2, s1_obs, actions, action_mask, t, noise,
               rng_points=None):
   """``L_fast`` for given diffusion draws: R (timestep, noise) pairs per example.
@@ -111,7 +106,7 @@ def fast_loss(params, model_config, s2, s1_obs, actions, action_mask, t, noise,
   x0 = jnp.broadcast_to(actions.astype(jnp.float32)[:, None], noise.shape)
   x_t = diffusion.q_sample(schedule, x0, t, noise)
   model_t = schedule.timestep_map[t]
-  target = diffusion.training_target(schedule, x0, noise, t, prediction_of(c))
+  target = diffusion.training_target(schedule, x0, noise, t, sampling.prediction_of(c))
   if c.variant == "fis":
     rngs = {"points": rng_points} if rng_points is not None else {}
     prefix = model.apply(variables, s2.latent, s2.latent_mask, s1_obs, r * (1 + h),

@@ -30,7 +30,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fisjax import diffusion, losses
+from fisjax import diffusion
 from fisjax.models.fis import FiSVLA
 
 
@@ -44,6 +44,12 @@ def sampling_schedule(model_config) -> diffusion.Schedule:
     if d.sample_timesteps:
       schedule = diffusion.respace(schedule, d.sample_timesteps)
   return schedule
+
+
+def prediction_of(model_config) -> str:
+  """``diffusion.prediction`` (what System 1's head outputs), validated; runs saved before the
+  field predict eps. Read by the loss (its target) and by the sampler alike."""
+  return diffusion.check_prediction(model_config.diffusion.get("prediction", "epsilon"))
 
 
 def system2_fn(params, model_config, obs, rng=None) -> dict:
@@ -152,7 +158,7 @@ def _sample(c, eps_fn, k_noise, b: int) -> jax.Array:
                           sampler=c.diffusion.sampler, eta=c.diffusion.ddim_eta,
                           clip_x0=clip if clip > 0 else None,
                           unroll=schedule.num_timesteps <= 10,
-                          prediction=losses.prediction_of(c))
+                          prediction=prediction_of(c))
 
 
 def greedy_action_tokens(first_logits, decode, cache, position, n: int, first_id: int,

@@ -58,7 +58,7 @@ class Errors:
   decisions: int
   abs_error: np.ndarray
   gap: imitation.Gap | None
-  slope: np.ndarray | None = None
+  slope: np.ndarray
 
 
 def follow_slope(pred: np.ndarray, demo: np.ndarray) -> np.ndarray:
@@ -224,7 +224,7 @@ def table(result: dict[str, Any]) -> str:
                f"{r.gap.gripper:.2f} | ")
     line += " | ".join(f"{e:.4g}" for e in r.abs_error) + " |"
     lines.append(line)
-  with_slope = [r for r in rows if r.slope is not None and r.group == "all"]
+  with_slope = [r for r in rows if r.group == "all"]
   if with_slope:
     lines += ["", "How much of the demonstrations' variation each head follows, per dimension: "
               "the slope of its prediction regressed on the demonstration (1 = all of it, "
