@@ -81,6 +81,11 @@ def get_config(arg: str | None = None):
   model.pointcloud.num_groups = (64, 32, 16)  # FPS centres per tokenizer stage
   model.pointcloud.group_size = (16, 16, 16)  # kNN neighbours per centre, per stage
   model.pointcloud.random_centres = False  # True: random centres as the official code does
+  # Workspace box ((xmin, ymin, zmin), (xmax, ymax, zmax)), world frame, metres: the clouds keep
+  # only points inside it (in the data pipeline, from depth; in the policy; in the sim's own
+  # clouds, for collection and eval). None keeps every seen surface (a typed None, so that
+  # `--config.model.pointcloud.bounds="((0.2, -0.45, 0.005), (0.9, 0.45, 0.6))"` can set it).
+  model.pointcloud.bounds = ml_collections.config_dict.placeholder(tuple)
   # Farthest point sampling: "xla" = a lax loop (M - 1 iterations of small kernels), "pallas" =
   # one Pallas kernel per cloud (fisjax/models/fps_pallas.py; for the GPU, where the loop is
   # launch-bound at batch 1; interpret mode elsewhere, slow), "auto" = "pallas" on the GPU, "xla"

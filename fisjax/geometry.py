@@ -58,6 +58,36 @@ def depth_to_points(depth, intrinsics, extrinsics=None):
   return points, valid.reshape(*depth.shape[:-2], h * w)
 
 
+def check_bounds(bounds, name: str = "bounds"):
+  """A workspace box ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` (metres) -> [2, 3] float32
+  NumPy array, or None for None; ValueError naming ``name`` for anything else."""
+  if bounds is None:
+    return None
+  try:
+    box = np.asarray(bounds, np.float64)
+  except (TypeError, ValueError):
+    box = None
+  if box is None or box.shape != (2, 3) or not np.all(np.isfinite(box)):
+    raise ValueError(f"{name}: expected ((xmin, ymin, zmin), (xmax, ymax, zmax)) in metres, "
+                     f"finite, or None; got {bounds!r}")
+  if np.any(box[0] >= box[1]):
+    raise ValueError(f"{name}: every min must be below its max, got min {tuple(box[0])} and "
+                     f"max {tuple(box[1])}")
+  return box.astype(np.float32)
+
+
+def in_bounds(points, bounds):
+  """[..., N, 3] points -> [..., N] bool: inside the closed box ``bounds`` ([2, 3]: min, max).
+
+  The workspace crop of 3-D policies: on the sim suite's tables ~90% of a camera's points are
+  the table top, which says nothing about where the objects are; a box just above it gives
+  System 1's 256 points to the objects and the gripper instead.
+  """
+  xp = _xp(points)
+  box = xp.asarray(bounds, points.dtype)
+  return xp.all((points >= box[0]) & (points <= box[1]), axis=-1)
+
+
 def points_to_camera(points, extrinsics):
   """World points [..., N, 3] into the camera frame of ``extrinsics`` (camera-to-world)."""
   rot = extrinsics[..., None, :3, :3]

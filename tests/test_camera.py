@@ -195,6 +195,18 @@ def test_point_cloud_lies_on_surfaces(scene, point_cloud_fn):
   np.testing.assert_allclose(cam_pts @ ext[:3, :3].T + ext[:3, 3], world, atol=1e-5)
 
 
+def test_point_cloud_inside_bounds_comes_from_the_surfaces_in_the_box(scene):
+  """A box around the ball only: every point on the ball, none on the red box."""
+  bounds = (tuple(BALL_POS - 1.5 * BALL_R), tuple(BALL_POS + 1.5 * BALL_R))
+  pts = np.asarray(scene["cam"].point_cloud(scene["dx"], scene["depth"], jax.random.key(2), 16,
+                                            bounds=bounds), np.float64)
+  np.testing.assert_allclose(np.linalg.norm(pts - BALL_POS, axis=1), BALL_R, atol=1e-3)
+  everything = scene["cam"].point_cloud(scene["dx"], scene["depth"], jax.random.key(2), 16,
+                                        bounds=((-9.0,) * 3, (9.0,) * 3))
+  np.testing.assert_array_equal(
+      everything, scene["cam"].point_cloud(scene["dx"], scene["depth"], jax.random.key(2), 16))
+
+
 def test_point_cloud_of_empty_depth_is_origin(scene, point_cloud_fn):
   pts = point_cloud_fn(scene["dx"], np.zeros((H, W), np.float32), jax.random.key(1), 8, "world")
   assert np.all(np.asarray(pts) == 0.0)

@@ -100,8 +100,9 @@ class _Dataset:
     self.roles = validation.required_paths(self.source, self.mapping, config.model,
                                            self.use_plan)
     validation.validate_features(self.source, self.mapping, entry, config.model, self.roles)
-    self.cloud_kind = (validation.point_cloud_source(self.source, self.mapping)
+    self.cloud_kind = (validation.point_cloud_source(self.source, self.mapping, config.model)
                        if validation.needs_point_cloud(config.model) else None)
+    self.cloud_bounds = validation.cloud_bounds(config.model)
 
     try:
       action_mask = mappings_lib.action_norm_mask(self.mapping, config.model.action_dim)
@@ -446,12 +447,13 @@ class TrainLoader:
   @staticmethod
   def _clouds(rng, d: _Dataset, block: EpisodeBlock, flat: np.ndarray, num: int) -> np.ndarray:
     if d.cloud_kind == "point_cloud":
-      return np.stack([points_lib.fit_cloud(rng, block.point_cloud[f], num) for f in flat])
+      return np.stack([points_lib.fit_cloud(rng, block.point_cloud[f], num, d.cloud_bounds)
+                       for f in flat])
     cams = list(block.depth)
     return np.stack([points_lib.cloud_from_depth(
         rng, [block.depth[c][f] for c in cams], [block.intrinsics[c][f] for c in cams],
         [block.extrinsics[c][f] if block.extrinsics and c in block.extrinsics else None
-         for c in cams], num) for f in flat])
+         for c in cams], num, d.cloud_bounds) for f in flat])
 
   # -- iteration -----------------------------------------------------------------------------
 

@@ -27,23 +27,31 @@ def sample_points(rng: np.random.Generator, points: np.ndarray, valid: np.ndarra
   return points[pick].astype(np.float32)
 
 
-def fit_cloud(rng: np.random.Generator, cloud: np.ndarray, num: int) -> np.ndarray:
-  """A stored cloud [P, 3] -> [num, 3]: kept as it is when ``P == num``, else resampled."""
-  if cloud.shape[0] == num:
+def fit_cloud(rng: np.random.Generator, cloud: np.ndarray, num: int,
+              bounds: np.ndarray | None = None) -> np.ndarray:
+  """A stored cloud [P, 3] -> [num, 3]: kept as it is when ``P == num`` and there are no
+  ``bounds`` ([2, 3] min, max; metres), else resampled from its finite points inside them."""
+  if cloud.shape[0] == num and bounds is None:
     return cloud.astype(np.float32)
-  return sample_points(rng, cloud, np.all(np.isfinite(cloud), axis=-1), num)
+  valid = np.all(np.isfinite(cloud), axis=-1)
+  if bounds is not None:
+    valid &= geometry.in_bounds(np.nan_to_num(cloud), bounds)
+  return sample_points(rng, cloud, valid, num)
 
 
 def cloud_from_depth(rng: np.random.Generator, depths: Sequence[np.ndarray],
                      intrinsics: Sequence[np.ndarray], extrinsics: Sequence[np.ndarray | None],
-                     num: int) -> np.ndarray:
-  """Back-projects one depth map per camera, fuses them and samples ``num`` points.
+                     num: int, bounds: np.ndarray | None = None) -> np.ndarray:
+  """Back-projects one depth map per camera, fuses them and samples ``num`` points (of those
+  inside ``bounds`` when given).
 
   Args:
     depths: per camera [h, w] z-depth in metres (0 or non-finite: no surface).
     intrinsics: per camera [3, 3] K.
     extrinsics: per camera [4, 4] camera-to-world, or None for the camera frame.
     num: points to return.
+    bounds: optional [2, 3] (min, max) box in the output frame (metres): points outside it are
+      dropped before the sampling (:func:`fisjax.geometry.in_bounds`).
 
   Returns:
     [num, 3] float32, world frame (where extrinsics are given), metres.
@@ -54,4 +62,7 @@ def cloud_from_depth(rng: np.random.Generator, depths: Sequence[np.ndarray],
                                     None if e is None else np.asarray(e, np.float32))
     all_points.append(p)
     all_valid.append(v)
-  return sample_points(rng, np.concatenate(all_points), np.concatenate(all_valid), num)
+  points, valid = np.concatenate(all_points), np.concatenate(all_valid)
+  if bounds is not None:
+    valid &= geometry.in_bounds(points, bounds)
+  return sample_points(rng, points, valid, num)

@@ -21,6 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from fisjax import geometry
 from fisjax.data.mappings import FeatureMapping
 
 
@@ -49,15 +50,28 @@ def needs_point_cloud(model_config) -> bool:
           or "point_cloud" in tuple(model_config.system2_inputs))
 
 
-def point_cloud_source(source, mapping: FeatureMapping) -> str | None:
-  """``"point_cloud"`` or ``"depth"``: where this dataset's clouds come from (None: nowhere)."""
+def cloud_bounds(model_config):
+  """``config.model.pointcloud.bounds`` checked: [2, 3] float32 (min, max; metres) or None."""
+  return geometry.check_bounds(model_config.pointcloud.get("bounds", None),
+                               "config.model.pointcloud.bounds")
+
+
+def point_cloud_source(source, mapping: FeatureMapping, model_config=None) -> str | None:
+  """``"point_cloud"`` or ``"depth"``: where this dataset's clouds come from (None: nowhere).
+
+  A stored cloud is preferred, except when ``model_config`` crops the clouds to a workspace box
+  (``pointcloud.bounds``) and the dataset has depth: a stored cloud was sampled from the whole
+  view, so cropping it would keep only the few of its points that lie in the box, while the
+  depth map gives every pixel inside it to sample from.
+  """
+  depth = mapping.depth or {}
+  has_depth = bool(depth) and all(source.feature(p) is not None for p in depth.values()) and all(
+      source.feature((mapping.intrinsics or {}).get(cam, "")) is not None for cam in depth)
+  if has_depth and model_config is not None and cloud_bounds(model_config) is not None:
+    return "depth"
   if mapping.point_cloud and source.feature(mapping.point_cloud) is not None:
     return "point_cloud"
-  depth = mapping.depth or {}
-  if depth and all(source.feature(p) is not None for p in depth.values()) and all(
-      source.feature((mapping.intrinsics or {}).get(cam, "")) is not None for cam in depth):
-    return "depth"
-  return None
+  return "depth" if has_depth else None
 
 
 def required_paths(source, mapping: FeatureMapping, model_config, use_plan: bool) -> dict:
@@ -74,7 +88,7 @@ def required_paths(source, mapping: FeatureMapping, model_config, use_plan: bool
   if use_plan and mapping.plan:
     roles["plan"] = mapping.plan
   if needs_point_cloud(model_config):
-    kind = point_cloud_source(source, mapping)
+    kind = point_cloud_source(source, mapping, model_config)
     if kind is None:
       wanted = [p for p in [mapping.point_cloud, *(mapping.depth or {}).values()] if p]
       raise ValueError(

@@ -72,7 +72,8 @@ class TaskResult:
 
 
 def make_env(task: str, config):
-  """The task's env from ``config.sim`` (mode, image size, domain) and the model's cameras."""
+  """The task's env from ``config.sim`` (mode, image size, domain), the model's cameras and its
+  point clouds' workspace box (``model.pointcloud.bounds``)."""
   from fisjax import sim  # noqa: PLC0415
 
   s, d = config.sim, config.sim.domain
@@ -82,7 +83,8 @@ def make_env(task: str, config):
                      "the size it was trained on")
   cameras = tuple(config.model.cameras) if _needs_cameras(config.model) else ()
   return sim.make(task, mode=s.mode, image_size=int(s.image_size),
-                  num_points=int(config.model.pointcloud.num_points), cameras=cameras,
+                  num_points=int(config.model.pointcloud.num_points),
+                  point_bounds=config.model.pointcloud.get("bounds", None), cameras=cameras,
                   colours=bool(d.colours), lighting=bool(d.lighting),
                   distractors=int(d.distractors))
 

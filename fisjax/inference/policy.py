@@ -31,7 +31,9 @@ key                           shape, dtype                  meaning
 
 Only the keys the config's systems read are needed (``system1_inputs``, ``system2_inputs``;
 the prompt always). ``depth`` is turned into a cloud of ``N`` points inside ``jit``
-(``fisjax.geometry``, the same sampling as the data pipeline). The instruction is text, which
+(``fisjax.geometry``, the same sampling as the data pipeline). With
+``config.model.pointcloud.bounds`` (a workspace box), only points inside it are kept, from
+``depth`` or from a ``point_cloud`` that reaches outside it (resampled to ``N``). The instruction is text, which
 ``jit`` cannot carry: :meth:`PolicyFn.tokenize` makes the tokens outside ``jit`` (or pass
 ``"instruction": str`` to an un-jitted call, which tokenizes it first). :func:`from_sim_obs`
 turns the simulator's ``State.obs`` into this format.
@@ -163,6 +165,9 @@ class PolicyFn:
     if mc.variant != "fis":  # no System 1 of its own: only System 2's inputs are read
       inputs = set(mc.system2_inputs)
     self.inputs = inputs
+    # The clouds' workspace box (config.model.pointcloud.bounds), as in training: [2, 3] or None.
+    self.cloud_bounds = geometry.check_bounds(mc.pointcloud.get("bounds", None),
+                                              "config.model.pointcloud.bounds")
     self.__name__ = "policy_fn"  # for jax.jit's and profilers' names
 
   # --- text -------------------------------------------------------------------------------------
@@ -298,10 +303,23 @@ class PolicyFn:
       out["state"] = normalization.normalize(add(obs["state"]), self.stats["state"])
     if "point_cloud" in self.inputs:
       if "point_cloud" in obs:
-        out["point_cloud"] = add(obs["point_cloud"]).astype(jnp.float32)
+        out["point_cloud"] = self._crop_cloud(add(obs["point_cloud"]).astype(jnp.float32), rng)
       else:
         out["point_cloud"] = self._cloud_from_depth(obs, add, rng)
     return out
+
+  def _crop_cloud(self, cloud, rng):
+    """[B, N, 3] -> [B, N, 3]: with ``cloud_bounds``, a cloud with points outside the box is
+    resampled from its points inside it (as the data pipeline crops); one already inside (the
+    sim's, made with the same box) is returned as it is."""
+    if self.cloud_bounds is None:
+      return cloud
+    inside = geometry.in_bounds(cloud, self.cloud_bounds)
+    rng = jax.random.PRNGKey(0) if rng is None else rng
+    keys = jax.random.split(rng, cloud.shape[0])
+    n = cloud.shape[1]
+    cropped = jax.vmap(lambda k, p, v: geometry.sample_points(k, p, v, n))(keys, cloud, inside)
+    return jnp.where(jnp.all(inside, axis=1)[:, None, None], cloud, cropped)
 
   def _cloud_from_depth(self, obs, add, rng):
     points, valid = [], []
@@ -311,6 +329,8 @@ class PolicyFn:
       points.append(p)
       valid.append(v)
     points, valid = jnp.concatenate(points, axis=1), jnp.concatenate(valid, axis=1)
+    if self.cloud_bounds is not None:
+      valid = valid & geometry.in_bounds(points, self.cloud_bounds)
     rng = jax.random.PRNGKey(0) if rng is None else rng
     keys = jax.random.split(rng, points.shape[0])
     n = self.model_config.pointcloud.num_points

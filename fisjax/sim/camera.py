@@ -263,7 +263,7 @@ class Camera:
     return jax.vmap(cast, in_axes=(None, None, None, 0))(model, data, origin, rays)
 
   def point_cloud(self, data: mjx.Data, depth: jax.Array, rng: jax.Array, num_points: int,
-                  frame: str = "world") -> jax.Array:
+                  frame: str = "world", bounds=None) -> jax.Array:
     """A fixed-size point cloud from a rendered depth map, inside jit.
 
     Args:
@@ -272,10 +272,12 @@ class Camera:
       rng: PRNG key for the uniform subsampling (:func:`fisjax.geometry.sample_points`).
       num_points: N, the number of points returned.
       frame: "world" (world frame) or "camera" (OpenCV camera frame); metres.
+      bounds: optional ((xmin, ymin, zmin), (xmax, ymax, zmax)) box in ``frame`` (metres): only
+        the pixels whose points lie inside it are sampled (:func:`fisjax.geometry.in_bounds`).
 
     Returns:
-      [N, 3] float32 points on the seen surfaces, drawn without replacement while there are at
-      least N valid pixels (N copies of the origin if nothing was hit).
+      [N, 3] float32 points on the seen surfaces (inside ``bounds``), drawn without replacement
+      while there are at least N such pixels (N copies of the origin if there is none).
     """
     if frame not in ("world", "camera"):
       raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
@@ -284,4 +286,7 @@ class Camera:
     ext = self.extrinsics(data) if frame == "world" else None
     points, valid = geometry.depth_to_points(jnp.asarray(depth, jnp.float32),
                                              jnp.asarray(self.intrinsics), ext)
+    box = geometry.check_bounds(bounds, "bounds")
+    if box is not None:
+      valid = valid & geometry.in_bounds(points, box)
     return geometry.sample_points(rng, points, valid, int(num_points)).astype(jnp.float32)

@@ -43,6 +43,7 @@ from typing import Any, Iterator, Sequence
 import jax
 import numpy as np
 
+from fisjax import geometry
 from fisjax.sim import env as env_lib
 from fisjax.sim import tasks as tasks_lib
 
@@ -66,6 +67,8 @@ class Settings:
     mode: ``"keyframe"`` or ``"dense"`` (see :class:`fisjax.sim.Env`).
     image_size: square camera image side, pixels.
     num_points: points per point cloud.
+    point_bounds: the clouds' workspace box ``((xmin, ymin, zmin), (xmax, ymax, zmax))``
+      (world frame, metres) or None (see :class:`fisjax.sim.Env`).
     colours, lighting, distractors: domain randomisation (see :class:`fisjax.sim.Env`).
   """
   batch: int = 16
@@ -73,6 +76,7 @@ class Settings:
   mode: str = "keyframe"
   image_size: int = 64
   num_points: int = 256
+  point_bounds: tuple | None = None
   colours: bool = False
   lighting: bool = False
   distractors: int = 0
@@ -82,6 +86,9 @@ class Settings:
       value = getattr(self, name)
       if int(value) != value or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    box = geometry.check_bounds(self.point_bounds, "point_bounds")
+    if box is not None:  # hashable and JSON-stable: the settings key caches and the shards
+      object.__setattr__(self, "point_bounds", tuple(tuple(float(x) for x in r) for r in box))
     if self.mode not in env_lib.MODES:
       raise ValueError(f"mode must be one of {env_lib.MODES}, got {self.mode!r}")
 
@@ -94,6 +101,7 @@ def settings_from_config(config, **overrides) -> Settings:
   # and eval.py then run the same env programs, which the compilation cache shares.
   values = dict(batch=int(config.eval.episodes), seed=int(config.seed), mode=str(sim.mode),
                 image_size=int(sim.image_size), num_points=int(sim.num_points),
+                point_bounds=config.model.pointcloud.get("bounds", None),
                 colours=bool(domain.colours), lighting=bool(domain.lighting),
                 distractors=int(domain.distractors))
   values.update(overrides)
@@ -129,7 +137,8 @@ def resolve_tasks(tasks: str | Sequence[str], warn=True) -> tuple[str, ...]:
 @functools.lru_cache(maxsize=None)
 def make_env(task: str, settings: Settings) -> env_lib.Env:
   return env_lib.Env(task, mode=settings.mode, image_size=settings.image_size,
-                     num_points=settings.num_points, cameras=("front",),
+                     num_points=settings.num_points, point_bounds=settings.point_bounds,
+                     cameras=("front",),
                      colours=settings.colours, lighting=settings.lighting,
                      distractors=settings.distractors)
 
@@ -238,7 +247,7 @@ def staging_dir(out: str, name: str = DATASET) -> str:
 
 def _check_settings(stage: str, settings: Settings) -> None:
   path = os.path.join(stage, "settings.json")
-  wanted = dataclasses.asdict(settings)
+  wanted = json.loads(json.dumps(dataclasses.asdict(settings)))  # tuples as JSON lists
   if os.path.exists(path):
     with open(path) as f:
       found = json.load(f)

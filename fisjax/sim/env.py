@@ -22,6 +22,7 @@ import mujoco
 from mujoco import mjx
 import numpy as np
 
+from fisjax import geometry
 from fisjax.sim import panda
 from fisjax.sim.controller import Controller, euler_to_mat, mat_to_euler, rotation_error
 from fisjax.sim.controller import rotvec_to_mat
@@ -81,6 +82,9 @@ class Env:
       gripper).
     image_size: square image side (pixels).
     num_points: points per ``point_cloud``.
+    point_bounds: optional workspace box ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` (world
+      frame, metres): ``point_cloud`` samples only the seen surfaces inside it (the table top
+      below it is ~90% of the view). None: every seen surface.
     cameras: camera names to render (``"front"``, ``"wrist"``); ``()`` renders nothing and the
       observation has only ``state`` and ``joint_pos``.
     colours: randomise the colours of the task's recolourable geoms (and distractors) per episode.
@@ -90,7 +94,8 @@ class Env:
   """
 
   def __init__(self, task: str, *, mode: str = "keyframe", control: str = "ee",
-               image_size: int = 64, num_points: int = 256, cameras=("front",),
+               image_size: int = 64, num_points: int = 256, point_bounds=None,
+               cameras=("front",),
                colours: bool = False, lighting: bool = False, distractors: int = 0,
                substeps: int = 5, move_steps: int = 25, hold_steps: int = 10):
     task_cls = get_task(task)
@@ -110,6 +115,7 @@ class Env:
     if distractors and not task_cls.distractor_regions:
       raise ValueError(f"task {task!r} declares no distractor_regions; use distractors=0")
 
+    self.point_bounds = geometry.check_bounds(point_bounds, "point_bounds")
     self.mode, self.control = mode, control
     self.image_size, self.num_points, self.camera_names = image_size, num_points, cameras
     self.colours, self.lighting, self.num_distractors = colours, lighting, distractors
@@ -287,7 +293,7 @@ class Env:
       depth0 = depth if i == 0 else depth0
     if self.cameras:
       obs["point_cloud"] = self.cameras[0].point_cloud(data, depth0, rng, self.num_points,
-                                                       frame="world")
+                                                       frame="world", bounds=self.point_bounds)
     return obs
 
   # --- domain variation -------------------------------------------------------------------------
