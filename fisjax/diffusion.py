@@ -128,7 +128,11 @@ def space_timesteps(num_timesteps: int, spacing: str | Sequence[int]) -> list[in
   Args:
     num_timesteps: length of the schedule being respaced.
     spacing: ``"ddimN"`` (the DDIM paper's fixed integer stride giving exactly N steps:
-      ``"ddim4"`` on 100 steps keeps {0, 25, 50, 75}); a string of comma-separated section
+      ``"ddim4"`` on 100 steps keeps {0, 25, 50, 75}); ``"trailingN"`` (N steps ending at the
+      last timestep, ``round(T - j T / N) - 1`` for j < N: ``"trailing4"`` keeps
+      {24, 49, 74, 99}, so sampling starts where the noise is pure, as it is when sampling
+      starts; Lin et al. 2024, "Common diffusion noise schedules and sample steps are flawed",
+      table 2); a string of comma-separated section
       counts (``"10,20"``: the first half strided to 10 steps, the second to 20, each section's
       ends included); or an explicit sequence of the indices to keep.
 
@@ -136,9 +140,15 @@ def space_timesteps(num_timesteps: int, spacing: str | Sequence[int]) -> list[in
     Sorted list of kept indices.
   """
   if isinstance(spacing, str):
-    if not re.fullmatch(r"ddim\d+|\d+(,\d+)*", spacing.strip()):
-      raise ValueError(f"spacing {spacing!r}: expected 'ddimN' or comma-separated section "
-                       "counts such as '10,5'")
+    if not re.fullmatch(r"ddim\d+|trailing\d+|\d+(,\d+)*", spacing.strip()):
+      raise ValueError(f"spacing {spacing!r}: expected 'ddimN', 'trailingN' or comma-separated "
+                       "section counts such as '10,5'")
+    if spacing.startswith("trailing"):
+      count = int(spacing[len("trailing"):])
+      if not 1 <= count <= num_timesteps:
+        raise ValueError(f"spacing {spacing!r}: expected 1 to {num_timesteps} steps")
+      step = num_timesteps / count
+      return sorted({int(round(num_timesteps - j * step)) - 1 for j in range(count)})
     if spacing.startswith("ddim"):
       count = int(spacing[len("ddim"):])
       for stride in range(1, num_timesteps):

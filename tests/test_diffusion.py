@@ -73,7 +73,22 @@ def test_space_timesteps_sections_and_errors():
   with pytest.raises(ValueError, match=r"\[0, 100\)"):
     diffusion.space_timesteps(100, [0, 100])
   for bad in ("ddimX", "ddim", "4 steps", ""):
-    with pytest.raises(ValueError, match="expected 'ddimN' or comma-separated"):
+    with pytest.raises(ValueError, match="expected 'ddimN', 'trailingN' or comma-separated"):
+      diffusion.space_timesteps(100, bad)
+
+
+def test_trailing_spacing_ends_at_the_last_step():
+  # The "trailing" spacing of Lin et al. (diffusers' timestep_spacing="trailing"), in NumPy:
+  # N points counted down from T by T / N, rounded, minus one.
+  for t_steps, n in [(100, 1), (100, 3), (100, 4), (100, 7), (1000, 50), (10, 10)]:
+    want = sorted((np.round(np.arange(t_steps, 0, -t_steps / n)) - 1).astype(int).tolist())
+    got = diffusion.space_timesteps(t_steps, f"trailing{n}")
+    assert got == want and got[-1] == t_steps - 1 and len(got) == n
+  assert diffusion.space_timesteps(100, "trailing4") == [24, 49, 74, 99]
+  sched = diffusion.respace(diffusion.make_schedule("squaredcos_cap_v2", T), "trailing1")
+  np.testing.assert_array_equal(np.asarray(sched.timestep_map), [T - 1])
+  for bad in ("trailing0", "trailing101"):
+    with pytest.raises(ValueError, match="expected 1 to 100 steps"):
       diffusion.space_timesteps(100, bad)
 
 
