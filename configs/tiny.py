@@ -85,6 +85,9 @@ def get_config(arg: str | None = None):
   # only points inside it (in the data pipeline, from depth; in the policy; in the sim's own
   # clouds, for collection and eval). None keeps every seen surface (a typed None, so that
   # `--config.model.pointcloud.bounds="((0.2, -0.45, 0.005), (0.9, 0.45, 0.6))"` can set it).
+  # That box puts all 256 points on the objects and the robot instead of ~10% (the rest is the
+  # table top) and lowers L_fast, but did not raise success at 800 steps (docs/results.md,
+  # "Cropping the point cloud ..."), so it is off here.
   model.pointcloud.bounds = ml_collections.config_dict.placeholder(tuple)
   # Farthest point sampling: "xla" = a lax loop (M - 1 iterations of small kernels), "pallas" =
   # one Pallas kernel per cloud (fisjax/models/fps_pallas.py; for the GPU, where the loop is
@@ -126,7 +129,9 @@ def get_config(arg: str | None = None):
   # model's error by 2.4, and its gripper commands disagreed with the expert 5% of the time.
   model.diffusion.prediction = "sample"
   model.diffusion.sampler = "ddim"  # or "ddpm"
-  model.diffusion.sample_timesteps = "ddim4"  # IDDPM respacing string: {0, 25, 50, 75}
+  # IDDPM respacing string: "ddim4" = {0, 25, 50, 75}; "trailing4" = {24, 49, 74, 99} starts at
+  # the pure-noise end, but gave the same success (0.227 vs 0.245, docs/results.md).
+  model.diffusion.sample_timesteps = "ddim4"
   model.diffusion.ddim_eta = 0.0
   # Clip each step's x0 estimate to [-c, c] (normalised units) before the update: IDDPM's
   # clip_denoised. 0 = never, as the official code samples (it clips only the final action).
