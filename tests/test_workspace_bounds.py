@@ -161,6 +161,18 @@ def test_collect_settings_take_the_models_box_and_resume_with_it(tmp_path):
                                                                         batch=2))
   with pytest.raises(ValueError, match="point_bounds: expected"):
     collect_lib.Settings(point_bounds=(1.0, 2.0))
+  # Shards staged before point_bounds existed resume as the default (no box), not as a mismatch.
+  old = str(tmp_path / "old")
+  plain = collect_lib.settings_from_config(policy_config(), batch=2)
+  collect_lib._check_settings(old, plain)
+  with open(f"{old}/settings.json") as f:
+    stored = json.load(f)
+  del stored["point_bounds"]
+  with open(f"{old}/settings.json", "w") as f:
+    json.dump(stored, f)
+  collect_lib._check_settings(old, plain)
+  with pytest.raises(ValueError, match="other settings"):
+    collect_lib._check_settings(old, settings)
 
 
 def test_eval_envs_crop_their_clouds_to_the_models_box():

@@ -251,6 +251,9 @@ def _check_settings(stage: str, settings: Settings) -> None:
   if os.path.exists(path):
     with open(path) as f:
       found = json.load(f)
+    # A setting added since those shards were written has its default there.
+    defaults = json.loads(json.dumps(dataclasses.asdict(Settings())))
+    found = {**defaults, **found}
     if found != wanted:
       diff = {k: (found.get(k), wanted[k]) for k in wanted if found.get(k) != wanted[k]}
       raise ValueError(
