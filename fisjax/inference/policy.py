@@ -33,10 +33,10 @@ Only the keys the config's systems read are needed (``system1_inputs``, ``system
 the prompt always). ``depth`` is turned into a cloud of ``N`` points inside ``jit``
 (``fisjax.geometry``, the same sampling as the data pipeline). With
 ``config.model.pointcloud.bounds`` (a workspace box), only points inside it are kept, from
-``depth`` or from a ``point_cloud`` that reaches outside it (resampled to ``N``). The instruction is text, which
-``jit`` cannot carry: :meth:`PolicyFn.tokenize` makes the tokens outside ``jit`` (or pass
-``"instruction": str`` to an un-jitted call, which tokenizes it first). :func:`from_sim_obs`
-turns the simulator's ``State.obs`` into this format.
+``depth`` or from a ``point_cloud`` that reaches outside it (resampled to ``N``). The
+instruction is text, which ``jit`` cannot carry: :meth:`PolicyFn.tokenize` makes the tokens
+outside ``jit`` (or pass ``"instruction": str`` to an un-jitted call, which tokenizes it
+first). :func:`from_sim_obs` turns the simulator's ``State.obs`` into this format.
 
 The output: ``actions [(B,) H, A]`` float32 in the robot's units (BOUNDS_Q99 un-normalised,
 clipped to the data's ``[q01, q99]`` range on the normalised dimensions, gripper binarised at
@@ -64,7 +64,7 @@ import ml_collections
 import numpy as np
 
 from fisjax import geometry, sampling, tokenizers
-from fisjax.data import normalization
+from fisjax.data import normalization, validation
 
 STAT_KEYS = ("q01", "q99", "mask")
 
@@ -166,8 +166,7 @@ class PolicyFn:
       inputs = set(mc.system2_inputs)
     self.inputs = inputs
     # The clouds' workspace box (config.model.pointcloud.bounds), as in training: [2, 3] or None.
-    self.cloud_bounds = geometry.check_bounds(mc.pointcloud.get("bounds", None),
-                                              "config.model.pointcloud.bounds")
+    self.cloud_bounds = validation.cloud_bounds(mc)
     self.__name__ = "policy_fn"  # for jax.jit's and profilers' names
 
   # --- text -------------------------------------------------------------------------------------
