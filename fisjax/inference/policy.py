@@ -314,10 +314,7 @@ class PolicyFn:
     if self.cloud_bounds is None:
       return cloud
     inside = geometry.in_bounds(cloud, self.cloud_bounds)
-    rng = jax.random.PRNGKey(0) if rng is None else rng
-    keys = jax.random.split(rng, cloud.shape[0])
-    n = cloud.shape[1]
-    cropped = jax.vmap(lambda k, p, v: geometry.sample_points(k, p, v, n))(keys, cloud, inside)
+    cropped = self._sample(cloud, inside, rng, cloud.shape[1])
     return jnp.where(jnp.all(inside, axis=1)[:, None, None], cloud, cropped)
 
   def _cloud_from_depth(self, obs, add, rng):
@@ -330,9 +327,14 @@ class PolicyFn:
     points, valid = jnp.concatenate(points, axis=1), jnp.concatenate(valid, axis=1)
     if self.cloud_bounds is not None:
       valid = valid & geometry.in_bounds(points, self.cloud_bounds)
+    return self._sample(points, valid, rng, self.model_config.pointcloud.num_points)
+
+  @staticmethod
+  def _sample(points, valid, rng, n: int):
+    """[B, P, 3], [B, P] bool -> [B, n, 3]: ``n`` of each cloud's valid points
+    (:func:`fisjax.geometry.sample_points`), one key per cloud (``rng`` None: key 0)."""
     rng = jax.random.PRNGKey(0) if rng is None else rng
     keys = jax.random.split(rng, points.shape[0])
-    n = self.model_config.pointcloud.num_points
     return jax.vmap(lambda k, p, v: geometry.sample_points(k, p, v, n))(keys, points, valid)
 
   def system2(self, params, model_obs: dict, rng: jax.Array) -> dict:
