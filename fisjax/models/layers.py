@@ -42,9 +42,35 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) 
   Returns:
     [B, T, N, Hd] in the dtype of ``q``. Logits and softmax are float32 (jax's XLA path).
   """
+  if jax.default_backend() != "cpu":
+    if mask is not None:
+      mask = mask[:, None, :, :]  # one mask for all heads: [B, 1, T, S]
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
+  return _heads_major_attention(q, k, v, mask)
+
+
+def _heads_major_attention(q, k, v, mask):
+  """:func:`attention` with the heads moved in front of the tokens first, for XLA:CPU.
+
+  The same arithmetic as jax.nn.dot_product_attention's XLA path (float32 logits scaled by
+  1/sqrt(Hd), masked with -0.7 * float32 max, float32 softmax, probabilities cast to the value
+  dtype), but the two products are batched matmuls over leading ``[B, K, G]`` axes: XLA:CPU
+  runs the ``BTNH,BSNH->BNTS`` form with transposed copies around its products, and this one
+  (forward + backward) 1.24x faster at the tiny System 1 shapes ([16, 241, 4, 48]; docs/
+  benchmarks.md, "Model"). ``G = N / K`` query heads share each key/value head.
+  """
+  b, t, n, hd = q.shape
+  kv_heads = k.shape[2]
+  qh = jnp.transpose(q, (0, 2, 1, 3)).reshape(b, kv_heads, n // kv_heads, t, hd)
+  kh = jnp.transpose(k, (0, 2, 1, 3))  # [B, K, S, Hd]
+  vh = jnp.transpose(v, (0, 2, 1, 3))
+  logits = jnp.einsum("bkgth,bksh->bkgts", qh, kh, preferred_element_type=jnp.float32)
+  logits = logits * jnp.float32(hd ** -0.5)
   if mask is not None:
-    mask = mask[:, None, :, :]  # one mask for all heads: [B, 1, T, S]
-  return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
+    logits = jnp.where(mask[:, None, None], logits, -0.7 * jnp.finfo(jnp.float32).max)
+  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+  out = jnp.einsum("bkgts,bksh->bkgth", probs, vh)  # [B, K, G, T, Hd]
+  return jnp.transpose(out.reshape(b, n, t, hd), (0, 2, 1, 3)).astype(q.dtype)
 
 
 def causal_mask(valid: jax.Array) -> jax.Array:
@@ -88,6 +114,26 @@ def activation(name: str):
   raise ValueError(f"activation: expected 'gelu', 'gelu_tanh' or 'silu', got {name!r}")
 
 
+class Dense(nn.Dense):
+  """``nn.Dense`` (same params, same numbers) that multiplies a 2-D ``[N, in]`` matrix: the
+  leading axes of ``[..., in]`` are merged before the matmul and restored after.
+
+  Why: XLA:CPU turns the weight gradient of a dot_general over ``[B, T, in]`` (a contraction
+  over two axes) into a transposed copy of its operand, and fuses that copy into the elementwise
+  ops that produce it, where it runs at tens of ns per element. With the 2-D product the copy
+  is gone: the LLM's SwiGLU MLP at the tiny config's System 1 shapes ([16, 241, 192], hidden
+  512) runs forward + backward in 85 ms instead of 179 on 2 CPU cores, with bit-identical
+  gradients (docs/benchmarks.md, "Model"). On the GPU the reshape is a free bitcast.
+  """
+
+  def __call__(self, inputs: jax.Array) -> jax.Array:
+    if inputs.ndim <= 2:
+      return super().__call__(inputs)
+    lead = inputs.shape[:-1]
+    out = super().__call__(inputs.reshape(-1, inputs.shape[-1]))
+    return out.reshape(*lead, out.shape[-1])
+
+
 def dense(features: int, dtype, name: str, use_bias: bool = True, std: float | None = 0.02,
           zero: bool = False) -> nn.Dense:
   """A Dense layer with float32 params; init normal(std) (or lecun-normal when std is None)."""
@@ -97,8 +143,8 @@ def dense(features: int, dtype, name: str, use_bias: bool = True, std: float | N
     init = nn.initializers.lecun_normal()
   else:
     init = nn.initializers.normal(std)
-  return nn.Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
-                  kernel_init=init, name=name)
+  return Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
+               kernel_init=init, name=name)
 
 
 class MLP(nn.Module):

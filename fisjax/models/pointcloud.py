@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fisjax.models import layers
+
 
 def validate_point_cloud(points, num_points: int | None = None, name: str = "point_cloud"):
   """Checks a point cloud before it enters the model; call it outside ``jit`` for the NaN check.
@@ -287,10 +289,10 @@ class PointTokenizer(nn.Module):
         centre_idx = farthest_point_sample(points, groups, valid, impl=self.fps)
       centres, nbr_feats, offsets = group(points, feats, centre_idx, k, valid)
       h = jnp.concatenate([nbr_feats.astype(self.dtype), offsets.astype(self.dtype)], axis=-1)
-      h = nn.Dense(w, dtype=self.dtype, name=f"stage_{i}_dense_in")(h)
+      h = layers.Dense(w, dtype=self.dtype, name=f"stage_{i}_dense_in")(h)
       h = nn.LayerNorm(dtype=self.dtype, name=f"stage_{i}_norm")(h)
       h = nn.gelu(h)
-      h = nn.Dense(w, dtype=self.dtype, name=f"stage_{i}_dense_out")(h)
+      h = layers.Dense(w, dtype=self.dtype, name=f"stage_{i}_dense_out")(h)
       feats = jnp.max(h, axis=2)  # [B, G, w]: pool over the group
       points, valid = centres, None  # centres are valid points
     return feats, points
