@@ -42,35 +42,9 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) 
   Returns:
     [B, T, N, Hd] in the dtype of ``q``. Logits and softmax are float32 (jax's XLA path).
   """
-  if jax.default_backend() != "cpu":
-    if mask is not None:
-      mask = mask[:, None, :, :]  # one mask for all heads: [B, 1, T, S]
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
-  return _heads_major_attention(q, k, v, mask)
-
-
-def _heads_major_attention(q, k, v, mask):
-  """:func:`attention` with the heads moved in front of the tokens first, for XLA:CPU.
-
-  The same arithmetic as jax.nn.dot_product_attention's XLA path (float32 logits scaled by
-  1/sqrt(Hd), masked with -0.7 * float32 max, float32 softmax, probabilities cast to the value
-  dtype), but the two products are batched matmuls over leading ``[B, K, G]`` axes: XLA:CPU
-  runs the ``BTNH,BSNH->BNTS`` form with transposed copies around its products, and this one
-  (forward + backward) 1.24x faster at the tiny System 1 shapes ([16, 241, 4, 48]; docs/
-  benchmarks.md, "Model"). ``G = N / K`` query heads share each key/value head.
-  """
-  b, t, n, hd = q.shape
-  kv_heads = k.shape[2]
-  qh = jnp.transpose(q, (0, 2, 1, 3)).reshape(b, kv_heads, n // kv_heads, t, hd)
-  kh = jnp.transpose(k, (0, 2, 1, 3))  # [B, K, S, Hd]
-  vh = jnp.transpose(v, (0, 2, 1, 3))
-  logits = jnp.einsum("bkgth,bksh->bkgts", qh, kh, preferred_element_type=jnp.float32)
-  logits = logits * jnp.float32(hd ** -0.5)
   if mask is not None:
-    logits = jnp.where(mask[:, None, None], logits, -0.7 * jnp.finfo(jnp.float32).max)
-  probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  out = jnp.einsum("bkgts,bksh->bkgth", probs, vh)  # [B, K, G, T, Hd]
-  return jnp.transpose(out.reshape(b, n, t, hd), (0, 2, 1, 3)).astype(q.dtype)
+    mask = mask[:, None, :, :]  # one mask for all heads: [B, 1, T, S]
+  return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
 
 
 def causal_mask(valid: jax.Array) -> jax.Array:
@@ -122,8 +96,9 @@ class Dense(nn.Dense):
   over two axes) into a transposed copy of its operand, and fuses that copy into the elementwise
   ops that produce it, where it runs at tens of ns per element. With the 2-D product the copy
   is gone: the LLM's SwiGLU MLP at the tiny config's System 1 shapes ([16, 241, 192], hidden
-  512) runs forward + backward in 85 ms instead of 179 on 2 CPU cores, with bit-identical
-  gradients (docs/benchmarks.md, "Model"). On the GPU the reshape is a free bitcast.
+  512) runs forward + backward 2.05x faster on 2 CPU cores with bit-identical gradients, the
+  whole tiny train step 1.3x (docs/benchmarks.md, "Model"). On the GPU the reshape is a free
+  bitcast.
   """
 
   def __call__(self, inputs: jax.Array) -> jax.Array:
