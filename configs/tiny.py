@@ -163,9 +163,9 @@ def get_config(arg: str | None = None):
   )
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
-  # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~16 min on
-  # 2 CPU cores (0.84 steps/s with 16 diffusion draws, 0.90 with 4; batch 32 gave the same
-  # samples/s).
+  # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~10 min on
+  # 2 CPU cores (622 s in the main job, compile included; docs/results.md). Batch 32 gave the
+  # same samples/s (measured before the 2-D Dense of fisjax/models/layers.py).
   data.batch_size = 16
   data.shuffle_seed = 0  # seeds shuffling, System 2 offsets j, mixture draws, augmentation
   # Episodes decoded into memory at once per dataset and host: a smaller shard stays in memory
