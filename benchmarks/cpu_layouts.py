@@ -1,12 +1,12 @@
 """Two ways to write the same Dense layers for XLA:CPU, timed side by side (forward + backward).
 
     python benchmarks/cpu_layouts.py                 # the tiny config's System 1 shapes
-    python benchmarks/cpu_layouts.py --batch 16 --tokens 241 --width 192 --hidden 512 --heads 4
+    python benchmarks/cpu_layouts.py --batch 16 --tokens 2    # a denoising suffix
 
 Rows: a jitted ``jax.grad`` of ``sum(sin(mlp(x)))`` with respect to the params and the input,
 for the LLaMA SwiGLU MLP ``down(silu(gate(x)) * up(x))`` built from flax's ``nn.Dense`` on
 ``[B, T, D]`` and from ``fisjax.models.layers.Dense`` (the leading axes merged into one, a 2-D
-matmul); timed in one process, interleaved over repeats, medians. The two outputs are compared
+matmul); timed in one process, the two interleaved over repeats, medians of medians. The two outputs are compared
 too, so the ratio is between the same arithmetic.
 """
 
@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -25,6 +24,7 @@ import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from policy_pieces import median_ms  # noqa: E402  (benchmarks/, on the path as the script's dir)
 
 from fisjax.models import layers  # noqa: E402
 
@@ -37,15 +37,6 @@ def swiglu(dense_cls, hidden: int, width: int):
       up = dense_cls(hidden, use_bias=False, name="up")(x)
       return dense_cls(width, use_bias=False, name="down")(nn.silu(gate) * up)
   return SwiGLU()
-
-
-def timed(fn, args, calls: int) -> float:
-  jax.block_until_ready(fn(*args))
-  t0 = time.perf_counter()
-  for _ in range(calls):
-    out = fn(*args)
-  jax.block_until_ready(out)
-  return (time.perf_counter() - t0) / calls
 
 
 def main():
@@ -61,30 +52,26 @@ def main():
   keys = jax.random.split(jax.random.PRNGKey(0), 2)
   x = jax.random.normal(keys[0], (b, t, d))
 
-  pairs = {}
   mlps = {name: swiglu(cls, args.hidden, d) for name, cls in
           (("nn.Dense on [B, T, D]", nn.Dense), ("layers.Dense (2-D)", layers.Dense))}
   params = next(iter(mlps.values())).init(keys[1], x)
-  pairs["SwiGLU MLP"] = {
-      name: (jax.jit(jax.grad(lambda p, x, m=m: jnp.sum(jnp.sin(m.apply(p, x))), (0, 1))),
-             (params, x), jax.jit(m.apply), (params, x)) for name, m in mlps.items()}
+  outs = [np.asarray(jax.jit(m.apply)(params, x)) for m in mlps.values()]
+  diff = float(np.max(np.abs(outs[0] - outs[1])))
+  grads = {name: jax.jit(jax.grad(lambda p, x, m=m: jnp.sum(jnp.sin(m.apply(p, x))), (0, 1)))
+           for name, m in mlps.items()}
+  times = {name: [] for name in grads}
+  for _ in range(args.repeats):
+    for name, fn in grads.items():
+      times[name].append(median_ms(fn, params, x, iters=args.calls))
 
   print(f"{jax.devices()[0].device_kind}, {os.cpu_count()} cpus, jax {jax.__version__}; "
         f"B={b} T={t} D={d} hidden={args.hidden}")
   print("| layer | form | forward + backward (ms) | ratio | max abs output difference |")
   print("| --- | --- | --- | --- | --- |")
-  for layer, forms in pairs.items():
-    outs = [np.asarray(f(*a)) for _, _, f, a in forms.values()]
-    diff = float(np.max(np.abs(outs[0] - outs[1])))
-    times = {name: [] for name in forms}
-    for _ in range(args.repeats):
-      for name, (grad_fn, grad_args, _, _) in forms.items():
-        times[name].append(timed(grad_fn, grad_args, args.calls))
-    medians = {name: float(np.median(ts)) for name, ts in times.items()}
-    first = next(iter(medians.values()))
-    for name, ms in medians.items():
-      print(f"| {layer} | {name} | {ms * 1e3:.1f} | {first / ms:.2f}x | {diff:.1e} |")
-
+  medians = {name: float(np.median(ts)) for name, ts in times.items()}
+  first = next(iter(medians.values()))
+  for name, ms in medians.items():
+    print(f"| SwiGLU MLP | {name} | {ms:.1f} | {first / ms:.2f}x | {diff:.1e} |")
 
 if __name__ == "__main__":
   main()

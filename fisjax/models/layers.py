@@ -96,7 +96,7 @@ class Dense(nn.Dense):
   over two axes) into a transposed copy of its operand, and fuses that copy into the elementwise
   ops that produce it, where it runs at tens of ns per element. With the 2-D product the copy
   is gone: the LLM's SwiGLU MLP at the tiny config's System 1 shapes ([16, 241, 192], hidden
-  512) runs forward + backward 2.05x faster on 2 CPU cores with bit-identical gradients, the
+  512) runs forward + backward 2.1x faster on 2 CPU cores with bit-identical gradients, the
   whole tiny train step 1.3x (docs/benchmarks.md, "Model"). On the GPU the reshape is a free
   bitcast.
   """
