@@ -266,3 +266,50 @@ def test_a_committed_policy_action_reuses_the_env_programs():
   controller = rollout.ScriptedController(lambda env, state: committed)
   rollout.rollout_task(env, controller, episodes=episodes, seeds=1, reset=env.reset, step=step)
   assert len(new) == horizon and sum(new) == 0
+
+
+def test_tolerance_perturbation_statistics_and_errors():
+  """The perturbed expert's noise has the requested std per axis (closed form), the withheld
+  rotation components are 0, the gripper is untouched; the mean distance matches a float64
+  Monte Carlo estimate; bad input is refused with the argument's name."""
+  from fisjax.eval import tolerance  # noqa: PLC0415
+
+  rng = np.random.default_rng(0)
+  sample = rng.normal(size=(400_000, 3))
+  np.testing.assert_allclose(tolerance.mean_distance_mm(0.01),
+                             1000 * 0.01 * np.linalg.norm(sample, axis=1).mean(), rtol=3e-3)
+
+  action = jnp.asarray(rng.normal(size=(20_000, 7)), jnp.float32)
+  keep = jnp.array([1, 1, 1, 1, 1, 0, 1], jnp.float32)  # "no_yaw"
+  out = np.asarray(tolerance.perturb(action, jax.random.key(1), 0.02, keep))
+  delta = out[:, :3] - np.asarray(action[:, :3])
+  np.testing.assert_allclose(delta.std(axis=0), 0.02, rtol=0.03)
+  np.testing.assert_allclose(delta.mean(axis=0), 0.0, atol=1e-3)
+  np.testing.assert_array_equal(out[:, 5], 0.0)
+  np.testing.assert_array_equal(out[:, [3, 4, 6]], np.asarray(action[:, [3, 4, 6]]))
+  same = tolerance.perturb(action, jax.random.key(1), 0.0, jnp.ones(7))
+  np.testing.assert_array_equal(np.asarray(same), np.asarray(action))
+
+  with pytest.raises(ValueError, match="sigma"):
+    tolerance.Perturbation(sigma=-0.01)
+  with pytest.raises(ValueError, match="rotation must be one of"):
+    tolerance.Perturbation(rotation="no_roll")
+  with pytest.raises(ValueError, match="--noise"):
+    tolerance.parse_noise("0,1cm")
+  assert tolerance.parse_noise("0, 0.01") == [0.0, 0.01]
+  assert tolerance.Perturbation(0.01, "no_yaw").label == "sigma 1 cm (mean 16 mm), no yaw"
+
+
+@pytest.mark.slow
+def test_tolerance_expert_rates_on_close_box():
+  """close_box's expert through the tolerance rollout: unperturbed it succeeds in every episode
+  (its expert's rate, tests/test_tasks_*), and 30 cm of noise at every decision breaks it."""
+  import sim_cache  # noqa: PLC0415
+  from fisjax.eval import tolerance  # noqa: PLC0415
+
+  env = sim_cache.env("close_box")
+  reset, step, _ = sim_cache.batched("close_box")
+  rates = tolerance.task_rates(env, reset, step, [tolerance.Perturbation(),
+                                                  tolerance.Perturbation(sigma=0.3)],
+                               episodes=4, seed=3)
+  assert rates[0] == 1.0 and rates[1] < 1.0, rates

@@ -1,0 +1,192 @@
+"""How precise must a policy be? The scripted expert's success when its actions are perturbed.
+
+    python -m fisjax.eval.tolerance [--tasks all --episodes 50 --noise 0,0.005,0.01,0.02,0.04]
+
+A trained policy lands its keyframes some centimetres from the expert's
+(``python -m fisjax.eval.imitation``); whether that is close enough depends on the task. This
+diagnostic needs no policy: it runs the scripted expert closed-loop with Gaussian noise of
+standard deviation ``sigma`` (m, per axis, fresh at every decision) added to its translation,
+and, separately, with its rotation or only its yaw withheld (those components set to 0). The
+gripper command is never perturbed. In keyframe mode the expert re-plans from the reached pose
+at every decision, as a policy does, so the errors do not accumulate.
+
+The mean distance of such a perturbation is ``sigma * sqrt(8 / pi)`` (about 1.6 sigma; the mean
+of a 3-D Gaussian's norm), which is what the imitation diagnostic's translation error measures.
+The initial states are those ``eval.py`` uses (:func:`fisjax.eval.rollout.reset_keys`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: Action components withheld by each rotation variant (indices into the 7-D ee action).
+ROTATION_MASKS = {"expert": (), "no_yaw": (5,), "no_rotation": (3, 4, 5)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Perturbation:
+  """Translation noise ``sigma`` (m, per axis) and the rotation components withheld."""
+  sigma: float = 0.0
+  rotation: str = "expert"  # a key of ROTATION_MASKS
+
+  def __post_init__(self):
+    if not (math.isfinite(self.sigma) and self.sigma >= 0):
+      raise ValueError(f"Perturbation.sigma must be a finite number >= 0 (m), got {self.sigma!r}")
+    if self.rotation not in ROTATION_MASKS:
+      raise ValueError(f"Perturbation.rotation must be one of {sorted(ROTATION_MASKS)}, got "
+                       f"{self.rotation!r}")
+
+  @property
+  def label(self) -> str:
+    parts = []
+    if self.sigma:
+      parts.append(f"sigma {self.sigma * 100:g} cm (mean {mean_distance_mm(self.sigma):.0f} mm)")
+    if self.rotation != "expert":
+      parts.append(self.rotation.replace("_", " "))
+    return ", ".join(parts) or "expert"
+
+
+def mean_distance_mm(sigma: float) -> float:
+  """Mean norm (mm) of a 3-D isotropic Gaussian of per-axis std ``sigma`` (m): sigma sqrt(8/pi)."""
+  return 1000.0 * sigma * math.sqrt(8.0 / math.pi)
+
+
+def perturb(action: jax.Array, rng: jax.Array, sigma, keep: jax.Array) -> jax.Array:
+  """``action`` [B, 7] with N(0, sigma^2) added to its translation and ``keep`` [7] (0 or 1)
+  multiplied in (the withheld rotation components)."""
+  noise = sigma * jax.random.normal(rng, action[:, :3].shape, action.dtype)
+  return action.at[:, :3].add(noise) * keep.astype(action.dtype)
+
+
+class NoisyExpert:
+  """A rollout controller (:func:`fisjax.eval.rollout.rollout_task`): the batched scripted
+  expert of ``env`` under one :class:`Perturbation`. ``fn`` is shared between perturbations of
+  a task (sigma and the mask are arguments, so it compiles once)."""
+
+  policy = None
+  traces = None  # unknown: the first call of each task counts as compiling
+
+  def __init__(self, fn, perturbation: Perturbation, action_dim: int = 7):
+    self._fn = fn
+    self._sigma = np.float32(perturbation.sigma)
+    keep = np.ones(action_dim, np.float32)
+    keep[list(ROTATION_MASKS[perturbation.rotation])] = 0.0
+    self._keep = keep
+
+  @staticmethod
+  def make_fn(env):
+    expert = jax.vmap(env.expert)
+    return jax.jit(lambda state, rng, sigma, keep: perturb(expert(state)[0], rng, sigma, keep))
+
+  def init(self, env, state, prompt, rng):
+    del env, state, prompt
+    return rng
+
+  def act(self, env, carry, state, prompt):
+    del env, prompt
+    rng, key = jax.random.split(carry)
+    return rng, self._fn(state, key, self._sigma, self._keep)
+
+
+def task_rates(env, reset, step, perturbations: Sequence[Perturbation], episodes: int,
+               seed: int = 0) -> np.ndarray:
+  """Success rates ``[len(perturbations)]`` of ``env``'s perturbed expert, ``episodes`` vmapped
+  episodes each, from the same initial states; ``reset``/``step`` are ``env``'s batched
+  (``fisjax.sim.batched``) functions."""
+  from fisjax.eval import rollout  # noqa: PLC0415
+
+  fn = NoisyExpert.make_fn(env)
+  return np.array([
+      rollout.rollout_task(env, NoisyExpert(fn, p, env.action_dim), episodes=episodes, seeds=1,
+                           seed=seed, reset=reset, step=step).success.mean()
+      for p in perturbations])
+
+
+def tolerance_table(tasks: Sequence[str], perturbations: Sequence[Perturbation], episodes: int,
+                    seed: int = 0, mode: str = "keyframe", progress: bool = True) -> np.ndarray:
+  """Success rates ``[len(tasks), len(perturbations)]`` of the perturbed expert, ``episodes``
+  vmapped episodes per cell, the same initial states in every column of a task."""
+  from fisjax import sim  # noqa: PLC0415
+
+  rates = np.zeros((len(tasks), len(perturbations)))
+  for i, task in enumerate(tasks):
+    t0 = time.perf_counter()
+    env = sim.make(task, mode=mode, cameras=())  # no rendering: the expert reads the state
+    fns = sim.batched(env)
+    rates[i] = task_rates(env, fns.reset, fns.step, perturbations, episodes, seed)
+    if progress:
+      print(f"tolerance: {task}: {' '.join(f'{r:.2f}' for r in rates[i])} "
+            f"({time.perf_counter() - t0:.0f} s)", flush=True)
+  return rates
+
+
+def table(tasks: Sequence[str], perturbations: Sequence[Perturbation], rates: np.ndarray) -> str:
+  """Markdown: a row per task plus the mean, a column per perturbation."""
+  head = "| task | " + " | ".join(p.label for p in perturbations) + " |"
+  lines = [head, "|---" * (len(perturbations) + 1) + "|"]
+  for task, row in zip(tasks, rates):
+    lines.append(f"| {task} | " + " | ".join(f"{r:.2f}" for r in row) + " |")
+  lines.append("| **mean** | " + " | ".join(f"**{r:.2f}**" for r in rates.mean(axis=0)) + " |")
+  return "\n".join(lines)
+
+
+def parse_noise(text: str) -> list[float]:
+  """``"0,0.01,0.02"`` -> [0.0, 0.01, 0.02] (m); a clear error for anything else."""
+  try:
+    values = [float(x) for x in text.split(",") if x.strip()]
+  except ValueError:
+    raise ValueError(f"--noise: expected comma-separated standard deviations in metres, e.g. "
+                     f"0,0.01,0.02; got {text!r}") from None
+  if not values or any(not (math.isfinite(v) and v >= 0) for v in values):
+    raise ValueError(f"--noise: expected finite values >= 0 (m), got {text!r}")
+  return values
+
+
+def main(argv=None) -> int:
+  from fisjax.eval import resolve_tasks  # noqa: PLC0415
+
+  parser = argparse.ArgumentParser("python -m fisjax.eval.tolerance",
+                                   description=__doc__.split("\n\n")[1])
+  parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
+  parser.add_argument("--episodes", type=int, default=50, help="episodes per task and column")
+  parser.add_argument("--noise", default="0,0.005,0.01,0.02,0.04",
+                      help="translation noise std per axis (m), comma-separated")
+  parser.add_argument("--rotation", default="no_yaw,no_rotation",
+                      help="rotation variants without translation noise, comma-separated among "
+                           f"{sorted(ROTATION_MASKS)} ('' for none)")
+  parser.add_argument("--mode", default="keyframe", help="sim mode: keyframe or dense")
+  parser.add_argument("--seed", type=int, default=0, help="initial states: eval.py's of this seed")
+  parser.add_argument("--out", default="", help="also write the Markdown table to this file")
+  args = parser.parse_args(argv)
+  if args.episodes < 1:
+    parser.error(f"--episodes must be >= 1, got {args.episodes}")
+  try:
+    perturbations = [Perturbation(sigma=s) for s in parse_noise(args.noise)]
+    perturbations += [Perturbation(rotation=r) for r in args.rotation.split(",") if r.strip()]
+  except ValueError as e:
+    parser.error(str(e))
+  tasks, skipped = resolve_tasks(args.tasks)
+  for t, why in skipped.items():
+    print(f"tolerance: skipping {t!r}: {why}")
+
+  rates = tolerance_table(tasks, perturbations, args.episodes, seed=args.seed, mode=args.mode)
+  text = table(tasks, perturbations, rates)
+  if args.out:
+    with open(args.out, "w") as f:
+      f.write(f"Scripted expert under perturbed actions, {args.episodes} episodes per cell, "
+              f"{args.mode} mode (`python -m fisjax.eval.tolerance`).\n\n{text}\n")
+  print(text)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
