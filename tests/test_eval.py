@@ -289,11 +289,21 @@ def test_tolerance_perturbation_statistics_and_errors():
   np.testing.assert_array_equal(out[:, [3, 4, 6]], np.asarray(action[:, [3, 4, 6]]))
   same = tolerance.perturb(action, jax.random.key(1), 0.0, jnp.ones(7))
   np.testing.assert_array_equal(np.asarray(same), np.asarray(action))
+  # follow f: f * a + (1 - f) * (the mean over the alive episodes), by hand in float64.
+  a64 = np.asarray(action[:6], np.float64)
+  alive = np.array([1, 1, 0, 1, 0, 1], bool)
+  pulled = np.asarray(tolerance.perturb(action[:6], jax.random.key(2), 0.0, jnp.ones(7), 0.6,
+                                        jnp.asarray(alive)))
+  np.testing.assert_allclose(pulled[:, :3], 0.6 * a64[:, :3] + 0.4 * a64[alive, :3].mean(axis=0),
+                             rtol=0, atol=1e-6)
+  np.testing.assert_array_equal(pulled[:, 3:], np.asarray(action[:6, 3:]))
 
   with pytest.raises(ValueError, match="sigma"):
     tolerance.Perturbation(sigma=-0.01)
   with pytest.raises(ValueError, match="rotation must be one of"):
     tolerance.Perturbation(rotation="no_roll")
+  with pytest.raises(ValueError, match="follow must be in"):
+    tolerance.Perturbation(follow=1.5)
   with pytest.raises(ValueError, match="--noise"):
     tolerance.parse_noise("0,1cm")
   assert tolerance.parse_noise("0, 0.01") == [0.0, 0.01]

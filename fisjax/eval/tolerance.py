@@ -6,9 +6,14 @@ A trained policy lands its keyframes some centimetres from the expert's
 (``python -m fisjax.eval.imitation``); whether that is close enough depends on the task. This
 diagnostic needs no policy: it runs the scripted expert closed-loop with Gaussian noise of
 standard deviation ``sigma`` (m, per axis, fresh at every decision) added to its translation,
-and, separately, with its rotation or only its yaw withheld (those components set to 0). The
-gripper command is never perturbed. In keyframe mode the expert re-plans from the reached pose
-at every decision, as a policy does, so the errors do not accumulate.
+with its rotation or only its yaw withheld (those components set to 0), and with its translation
+pulled towards the batch's mean (``follow`` f < 1: ``f * expert + (1 - f) * mean`` over the
+episodes at the same decision, i.e. the same keyframe of the plan). The last one models a
+systematic error: a policy that follows only a fraction f of how the demonstrations vary with
+the objects' placement (``fisjax.eval.offline``'s follow slopes), the same way at every
+decision, so that re-planning does not average it out. The gripper command is never perturbed.
+In keyframe mode the expert re-plans from the reached pose at every decision, as a policy does,
+so that independent errors do not accumulate.
 
 The mean distance of such a perturbation is ``sigma * sqrt(8 / pi)`` (about 1.6 sigma; the mean
 of a 3-D Gaussian's norm), which is what the imitation diagnostic's translation error measures.
@@ -34,9 +39,11 @@ ROTATION_MASKS = {"expert": (), "no_yaw": (5,), "no_rotation": (3, 4, 5)}
 
 @dataclasses.dataclass(frozen=True)
 class Perturbation:
-  """Translation noise ``sigma`` (m, per axis) and the rotation components withheld."""
+  """Translation noise ``sigma`` (m, per axis), the rotation components withheld, and the
+  fraction ``follow`` of the translation's deviation from the batch mean that is kept."""
   sigma: float = 0.0
   rotation: str = "expert"  # a key of ROTATION_MASKS
+  follow: float = 1.0
 
   def __post_init__(self):
     if not (math.isfinite(self.sigma) and self.sigma >= 0):
@@ -44,6 +51,8 @@ class Perturbation:
     if self.rotation not in ROTATION_MASKS:
       raise ValueError(f"Perturbation.rotation must be one of {sorted(ROTATION_MASKS)}, got "
                        f"{self.rotation!r}")
+    if not (math.isfinite(self.follow) and 0 <= self.follow <= 1):
+      raise ValueError(f"Perturbation.follow must be in [0, 1], got {self.follow!r}")
 
   @property
   def label(self) -> str:
@@ -52,6 +61,8 @@ class Perturbation:
       parts.append(f"sigma {self.sigma * 100:g} cm (mean {mean_distance_mm(self.sigma):.0f} mm)")
     if self.rotation != "expert":
       parts.append(self.rotation.replace("_", " "))
+    if self.follow != 1:
+      parts.append(f"follow {self.follow:g}")
     return ", ".join(parts) or "expert"
 
 
@@ -60,11 +71,17 @@ def mean_distance_mm(sigma: float) -> float:
   return 1000.0 * sigma * math.sqrt(8.0 / math.pi)
 
 
-def perturb(action: jax.Array, rng: jax.Array, sigma, keep: jax.Array) -> jax.Array:
-  """``action`` [B, 7] with N(0, sigma^2) added to its translation and ``keep`` [7] (0 or 1)
-  multiplied in (the withheld rotation components)."""
-  noise = sigma * jax.random.normal(rng, action[:, :3].shape, action.dtype)
-  return action.at[:, :3].add(noise) * keep.astype(action.dtype)
+def perturb(action: jax.Array, rng: jax.Array, sigma, keep: jax.Array, follow=1.0,
+            alive: jax.Array | None = None) -> jax.Array:
+  """``action`` [B, 7] with its translation pulled towards the mean over the ``alive`` [B] (bool;
+  default all) episodes (``follow``: the fraction of the deviation kept), then N(0, sigma^2)
+  added to it, and ``keep`` [7] (0 or 1) multiplied in (the withheld rotation components)."""
+  move = action[:, :3]
+  w = (jnp.ones(move.shape[0]) if alive is None else alive.astype(move.dtype))[:, None]
+  mean = jnp.sum(w * move, axis=0, keepdims=True) / jnp.maximum(jnp.sum(w), 1.0)
+  move = follow * move + (1 - follow) * mean
+  noise = sigma * jax.random.normal(rng, move.shape, action.dtype)
+  return action.at[:, :3].set(move + noise) * keep.astype(action.dtype)
 
 
 class NoisyExpert:
@@ -78,6 +95,7 @@ class NoisyExpert:
   def __init__(self, fn, perturbation: Perturbation, action_dim: int = 7):
     self._fn = fn
     self._sigma = np.float32(perturbation.sigma)
+    self._follow = np.float32(perturbation.follow)
     keep = np.ones(action_dim, np.float32)
     keep[list(ROTATION_MASKS[perturbation.rotation])] = 0.0
     self._keep = keep
@@ -85,7 +103,8 @@ class NoisyExpert:
   @staticmethod
   def make_fn(env):
     expert = jax.vmap(env.expert)
-    return jax.jit(lambda state, rng, sigma, keep: perturb(expert(state)[0], rng, sigma, keep))
+    return jax.jit(lambda state, rng, sigma, keep, follow:
+                   perturb(expert(state)[0], rng, sigma, keep, follow, state.done == 0))
 
   def init(self, env, state, prompt, rng):
     del env, state, prompt
@@ -94,7 +113,7 @@ class NoisyExpert:
   def act(self, env, carry, state, prompt):
     del env, prompt
     rng, key = jax.random.split(carry)
-    return rng, self._fn(state, key, self._sigma, self._keep)
+    return rng, self._fn(state, key, self._sigma, self._keep, self._follow)
 
 
 def task_rates(env, reset, step, perturbations: Sequence[Perturbation], episodes: int,
@@ -163,6 +182,9 @@ def main(argv=None) -> int:
   parser.add_argument("--rotation", default="no_yaw,no_rotation",
                       help="rotation variants without translation noise, comma-separated among "
                            f"{sorted(ROTATION_MASKS)} ('' for none)")
+  parser.add_argument("--follow", default="0.8,0.6",
+                      help="fractions of the translation's deviation from the batch mean kept, "
+                           "without noise, comma-separated ('' for none)")
   parser.add_argument("--mode", default="keyframe", help="sim mode: keyframe or dense")
   parser.add_argument("--seed", type=int, default=0, help="initial states: eval.py's of this seed")
   parser.add_argument("--out", default="", help="also write the Markdown table to this file")
@@ -172,6 +194,7 @@ def main(argv=None) -> int:
   try:
     perturbations = [Perturbation(sigma=s) for s in parse_noise(args.noise)]
     perturbations += [Perturbation(rotation=r) for r in args.rotation.split(",") if r.strip()]
+    perturbations += [Perturbation(follow=float(f)) for f in args.follow.split(",") if f.strip()]
   except ValueError as e:
     parser.error(str(e))
   tasks, skipped = resolve_tasks(args.tasks)
