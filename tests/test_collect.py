@@ -7,6 +7,7 @@ One collector compile (close_box, 16 px images, batch 4) serves every test here.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import warnings
@@ -189,6 +190,46 @@ def test_eval_builds_the_collections_env_programs(collected):
   b = eval_step._fn.lower(*args).as_text()
   assert "tensor<4x16x16x3xui8>" in a  # the whole program, camera included
   assert a == b, _first_difference(a, b)
+
+
+@pytest.mark.slow
+def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(collected):
+  """With ``action_noise`` each stored action is the clean expert action of the state reached,
+  and the executed one is that plus sigma times batch k's standard normals (a generator seeded
+  by its reset keys): an independent replay that steps exactly that from the same keys meets
+  every stored state. The noise leaves the expert's own path, and the collection's compiled
+  programs serve the noisy rollout (no compile)."""
+  sigma = 0.02
+  noisy = dataclasses.replace(SETTINGS, action_noise=sigma)
+  keys = collect_lib.episode_keys(TASK, 0, noisy)
+  collect_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
+  compiles = []
+  jax.monitoring.register_event_duration_secs_listener(
+      lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration")
+      else None)
+  out = collect_lib.rollout(TASK, noisy, keys)
+  assert not compiles, compiles
+  steps = out["steps"]
+  t_max = steps["action"].shape[1]
+
+  reset, step, expert = sim_cache.batched(TASK)
+  noise = np.random.default_rng(np.asarray(keys).ravel().tolist())
+  state = reset(keys)
+  for t in range(t_max):
+    action, _ = expert(state)
+    valid = steps["valid"][:, t]
+    np.testing.assert_allclose(steps["obs"]["state"][valid, t],
+                               np.asarray(state.obs["state"])[valid], atol=1e-4)
+    np.testing.assert_allclose(steps["action"][valid, t], np.asarray(action)[valid], atol=1e-4)
+    executed = np.array(action)
+    executed[:, :3] += sigma * noise.standard_normal((BATCH, 3))
+    state = step(state, executed)
+
+  clean_states = _replay(keys, t_max)[0]
+  moved = np.abs(steps["obs"]["state"][:, 1, :3] - clean_states[:, 1, :3]).max()
+  assert moved > 0.005, moved  # 2 cm of noise per axis moved the first keyframe reached
+  with pytest.raises(ValueError, match="action_noise"):
+    collect_lib.Settings(action_noise=-0.01)
 
 
 def test_successful_episodes_keeps_successes_and_their_valid_prefix():

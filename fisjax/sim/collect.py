@@ -10,6 +10,12 @@ the env's jitted batched reset, expert and step (:func:`fisjax.sim.batched`, the
 evaluation runs too) alternate for at most the task's horizon. Only successful episodes are kept,
 ``--episodes`` per task.
 
+``--action-noise SIGMA`` (m; ``config.data.collect_action_noise``) collects DART-style
+(Laskey et al., 2017): the executed translation gets N(0, SIGMA^2) per axis at every decision,
+while the stored action stays the expert's clean one for the state reached. The expert re-plans
+from that state, so the data holds states off the expert's own path with the corrections back
+to it, which a policy's own errors lead it into.
+
 An episode of ``T`` steps holds, at step ``t``, the observation before the ``t``-th action, that
 action (the expert's), the plan text of the expert's phase, and the reward of the transition
 (1 on the last step, where the task succeeded). ``is_first`` is set at step 0, ``is_last`` and
@@ -32,6 +38,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import math
 import os
 import shutil
 import sys
@@ -70,6 +77,8 @@ class Settings:
     point_bounds: the clouds' workspace box ``((xmin, ymin, zmin), (xmax, ymax, zmax))``
       (world frame, metres) or None (see :class:`fisjax.sim.Env`).
     colours, lighting, distractors: domain randomisation (see :class:`fisjax.sim.Env`).
+    action_noise: std (m, per axis) of the Gaussian noise added to the *executed* translation
+      at every decision (DART); the stored action is the expert's. 0: none.
   """
   batch: int = 16
   seed: int = 0
@@ -80,8 +89,13 @@ class Settings:
   colours: bool = False
   lighting: bool = False
   distractors: int = 0
+  action_noise: float = 0.0
 
   def __post_init__(self):
+    if not (isinstance(self.action_noise, (int, float)) and math.isfinite(self.action_noise)
+            and self.action_noise >= 0):
+      raise ValueError(f"action_noise must be a finite number >= 0 (m), got "
+                       f"{self.action_noise!r}")
     for name, low in (("batch", 1), ("image_size", 1), ("num_points", 1), ("distractors", 0)):
       value = getattr(self, name)
       if int(value) != value or value < low:
@@ -103,7 +117,8 @@ def settings_from_config(config, **overrides) -> Settings:
                 image_size=int(sim.image_size), num_points=int(sim.num_points),
                 point_bounds=config.model.pointcloud.get("bounds", None),
                 colours=bool(domain.colours), lighting=bool(domain.lighting),
-                distractors=int(domain.distractors))
+                distractors=int(domain.distractors),
+                action_noise=float(config.data.get("collect_action_noise", 0.0)))
   values.update(overrides)
   return Settings(**values)
 
@@ -134,8 +149,18 @@ def resolve_tasks(tasks: str | Sequence[str], warn=True) -> tuple[str, ...]:
 # ------------------------------------------------------------------------------------------------
 # Rollouts.
 
-@functools.lru_cache(maxsize=None)
+def _env_settings(settings: Settings) -> Settings:
+  """``settings`` without what only the rollout uses (the DART noise): the key under which envs
+  and their compiled programs are shared."""
+  return dataclasses.replace(settings, action_noise=0.0)
+
+
 def make_env(task: str, settings: Settings) -> env_lib.Env:
+  return _make_env(task, _env_settings(settings))
+
+
+@functools.lru_cache(maxsize=None)
+def _make_env(task: str, settings: Settings) -> env_lib.Env:
   return env_lib.Env(task, mode=settings.mode, image_size=settings.image_size,
                      num_points=settings.num_points, point_bounds=settings.point_bounds,
                      cameras=("front",),
@@ -143,8 +168,12 @@ def make_env(task: str, settings: Settings) -> env_lib.Env:
                      distractors=settings.distractors)
 
 
-@functools.lru_cache(maxsize=None)
 def _batched(task: str, settings: Settings) -> env_lib.Batched:
+  return _batched_env(task, _env_settings(settings))
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_env(task: str, settings: Settings) -> env_lib.Batched:
   fns = env_lib.batched(make_env(task, settings))
   env_lib.warm_up(fns, settings.batch)  # in evaluation's order (see warm_up)
   return fns
@@ -176,9 +205,17 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   first = {"instruction": np.asarray(state.info["instruction"]),
            "extrinsics": np.stack(extrinsics)}
   steps = []
+  # DART noise from the episodes' own reset keys: batch k of a task always gets the same noise.
+  keys = jax.random.key_data(rngs) if jax.dtypes.issubdtype(rngs.dtype,
+                                                            jax.dtypes.prng_key) else rngs
+  noise = np.random.default_rng(np.asarray(keys).ravel().tolist())
   for _ in range(env.horizon):
     action, phase = expert(state)
-    new = step(state, action)
+    executed = action
+    if settings.action_noise > 0:  # on the host, as eval.py steps (the same env program)
+      executed = np.array(action)
+      executed[:, :3] += settings.action_noise * noise.standard_normal((len(executed), 3))
+    new = step(state, executed)
     done = np.asarray(state.done) > 0
     steps.append(jax.device_get({"obs": {k: state.obs[k] for k in _OBS_KEYS},
                                  "action": action, "phase": phase, "reward": new.reward}))
@@ -460,6 +497,9 @@ def main(argv=None) -> int:
                       help="default: the config's sim.mode (keyframe in configs/tiny.py)")
   parser.add_argument("--image-size", type=int, default=None, help="default: sim.image_size")
   parser.add_argument("--num-points", type=int, default=None, help="default: sim.num_points")
+  parser.add_argument("--action-noise", type=float, default=None,
+                      help="std (m) of DART noise on the executed translation; default "
+                           "data.collect_action_noise")
   parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
   parser.add_argument("--keep-shards", action="store_true",
                       help="keep the per-batch shards after writing the dataset")
@@ -469,7 +509,8 @@ def main(argv=None) -> int:
   config = config_lib.load_config(args.config)
   overrides = {k: v for k, v in (("batch", args.batch), ("seed", args.seed), ("mode", args.mode),
                                  ("image_size", args.image_size),
-                                 ("num_points", args.num_points)) if v is not None}
+                                 ("num_points", args.num_points),
+                                 ("action_noise", args.action_noise)) if v is not None}
   settings = settings_from_config(config, **overrides)
   collect(args.tasks, args.episodes, args.out, settings=settings, overwrite=args.overwrite,
           keep_shards=args.keep_shards)
