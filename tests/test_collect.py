@@ -204,10 +204,15 @@ def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(c
   keys = collect_lib.episode_keys(TASK, 0, noisy)
   collect_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
   compiles = []
-  jax.monitoring.register_event_duration_secs_listener(
-      lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration")
-      else None)
-  out = collect_lib.rollout(TASK, noisy, keys)
+
+  def on_event(name, secs, **kw):
+    if name.endswith("backend_compile_duration"):
+      compiles.append(name)
+  jax.monitoring.register_event_duration_secs_listener(on_event)
+  try:
+    out = collect_lib.rollout(TASK, noisy, keys)
+  finally:
+    jax.monitoring.unregister_event_duration_listener(on_event)
   assert not compiles, compiles
   steps = out["steps"]
   t_max = steps["action"].shape[1]
