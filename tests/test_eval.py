@@ -307,6 +307,11 @@ def test_tolerance_perturbation_statistics_and_errors():
   with pytest.raises(ValueError, match="--noise"):
     tolerance.parse_noise("0,1cm")
   assert tolerance.parse_noise("0, 0.01") == [0.0, 0.01]
+  assert tolerance.parse_combined("0.02:no_yaw:0.6") == tolerance.Perturbation(0.02, "no_yaw", 0.6)
+  with pytest.raises(ValueError, match="--combined.*rotation must be one of"):
+    tolerance.parse_combined("0.02:yaw:0.6")
+  with pytest.raises(ValueError, match="--combined"):
+    tolerance.parse_combined("0.02:no_yaw")
   assert tolerance.Perturbation(0.01, "no_yaw").label == "sigma 1 cm (mean 16 mm), no yaw"
 
 

@@ -170,6 +170,19 @@ def parse_noise(text: str) -> list[float]:
   return values
 
 
+def parse_combined(text: str) -> Perturbation:
+  """``"0.02:no_yaw:0.6"`` -> ``Perturbation(0.02, "no_yaw", 0.6)``; a clear error otherwise."""
+  parts = text.strip().split(":")
+  try:
+    if len(parts) != 3:
+      raise ValueError
+    return Perturbation(float(parts[0]), parts[1].strip() or "expert", float(parts[2]))
+  except ValueError as e:
+    why = f" ({e})" if str(e) else ""
+    raise ValueError(f"--combined: expected 'sigma:rotation:follow' (e.g. 0.02:no_yaw:0.6), got "
+                     f"{text!r}{why}") from None
+
+
 def main(argv=None) -> int:
   from fisjax.eval import resolve_tasks  # noqa: PLC0415
 
@@ -185,6 +198,9 @@ def main(argv=None) -> int:
   parser.add_argument("--follow", default="0.8,0.6",
                       help="fractions of the translation's deviation from the batch mean kept, "
                            "without noise, comma-separated ('' for none)")
+  parser.add_argument("--combined", default="",
+                      help="extra columns combining the three, ';'-separated "
+                           "'sigma:rotation:follow' triples, e.g. '0.0275:no_yaw:0.6'")
   parser.add_argument("--mode", default="keyframe", help="sim mode: keyframe or dense")
   parser.add_argument("--seed", type=int, default=0, help="initial states: eval.py's of this seed")
   parser.add_argument("--out", default="", help="also write the Markdown table to this file")
@@ -195,6 +211,7 @@ def main(argv=None) -> int:
     perturbations = [Perturbation(sigma=s) for s in parse_noise(args.noise)]
     perturbations += [Perturbation(rotation=r) for r in args.rotation.split(",") if r.strip()]
     perturbations += [Perturbation(follow=float(f)) for f in args.follow.split(",") if f.strip()]
+    perturbations += [parse_combined(c) for c in args.combined.split(";") if c.strip()]
   except ValueError as e:
     parser.error(str(e))
   tasks, skipped = resolve_tasks(args.tasks)
