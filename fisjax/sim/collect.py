@@ -205,14 +205,14 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   first = {"instruction": np.asarray(state.info["instruction"]),
            "extrinsics": np.stack(extrinsics)}
   steps = []
-  # DART noise from the episodes' own reset keys: batch k of a task always gets the same noise.
-  keys = jax.random.key_data(rngs) if jax.dtypes.issubdtype(rngs.dtype,
-                                                            jax.dtypes.prng_key) else rngs
-  noise = np.random.default_rng(np.asarray(keys).ravel().tolist())
+  # DART noise from the episodes' own (raw, episode_keys') reset keys: batch k of a task always
+  # gets the same noise.
+  noise = (np.random.default_rng(np.asarray(rngs).ravel().tolist())
+           if settings.action_noise > 0 else None)
   for _ in range(env.horizon):
     action, phase = expert(state)
     executed = action
-    if settings.action_noise > 0:  # on the host, as eval.py steps (the same env program)
+    if noise is not None:  # on the host, as eval.py steps (the same env program)
       executed = np.array(action)
       executed[:, :3] += settings.action_noise * noise.standard_normal((len(executed), 3))
     new = step(state, executed)
