@@ -307,6 +307,9 @@ def test_tolerance_perturbation_statistics_and_errors():
   with pytest.raises(ValueError, match="--noise"):
     tolerance.parse_noise("0,1cm")
   assert tolerance.parse_noise("0, 0.01") == [0.0, 0.01]
+  with pytest.raises(ValueError, match=r"--follow: expected finite values in \[0, 1.0\]"):
+    tolerance.parse_floats("0.6,1.5", "--follow", high=1.0, allow_empty=True)
+  assert tolerance.parse_floats("", "--follow", high=1.0, allow_empty=True) == []
   assert tolerance.parse_combined("0.02:no_yaw:0.6") == tolerance.Perturbation(0.02, "no_yaw", 0.6)
   with pytest.raises(ValueError, match="--combined.*rotation must be one of"):
     tolerance.parse_combined("0.02:yaw:0.6")

@@ -158,16 +158,24 @@ def table(tasks: Sequence[str], perturbations: Sequence[Perturbation], rates: np
   return "\n".join(lines)
 
 
-def parse_noise(text: str) -> list[float]:
-  """``"0,0.01,0.02"`` -> [0.0, 0.01, 0.02] (m); a clear error for anything else."""
+def parse_floats(text: str, flag: str = "--noise", high: float = math.inf,
+                 allow_empty: bool = False) -> list[float]:
+  """``"0,0.01,0.02"`` -> [0.0, 0.01, 0.02]: comma-separated finite values in ``[0, high]``;
+  an error naming ``flag`` for anything else."""
   try:
     values = [float(x) for x in text.split(",") if x.strip()]
   except ValueError:
-    raise ValueError(f"--noise: expected comma-separated standard deviations in metres, e.g. "
-                     f"0,0.01,0.02; got {text!r}") from None
-  if not values or any(not (math.isfinite(v) and v >= 0) for v in values):
-    raise ValueError(f"--noise: expected finite values >= 0 (m), got {text!r}")
+    raise ValueError(f"{flag}: expected comma-separated numbers, e.g. 0,0.01,0.02; got "
+                     f"{text!r}") from None
+  if (not values and not allow_empty) or any(not (math.isfinite(v) and 0 <= v <= high)
+                                             for v in values):
+    raise ValueError(f"{flag}: expected finite values in [0, {high}], got {text!r}")
   return values
+
+
+def parse_noise(text: str) -> list[float]:
+  """``--noise``: standard deviations (m), ``"0,0.01,0.02"`` -> [0.0, 0.01, 0.02]."""
+  return parse_floats(text, "--noise")
 
 
 def parse_combined(text: str) -> Perturbation:
@@ -210,7 +218,8 @@ def main(argv=None) -> int:
   try:
     perturbations = [Perturbation(sigma=s) for s in parse_noise(args.noise)]
     perturbations += [Perturbation(rotation=r) for r in args.rotation.split(",") if r.strip()]
-    perturbations += [Perturbation(follow=float(f)) for f in args.follow.split(",") if f.strip()]
+    perturbations += [Perturbation(follow=f)
+                      for f in parse_floats(args.follow, "--follow", high=1.0, allow_empty=True)]
     perturbations += [parse_combined(c) for c in args.combined.split(";") if c.strip()]
   except ValueError as e:
     parser.error(str(e))
