@@ -286,3 +286,40 @@ def test_task_selection_and_bad_arguments(monkeypatch):
     collect_lib.Settings(mode="fast")
   with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
     collect_lib.collect(TASK, 0, "unused", progress=False)
+
+
+def test_train_refuses_a_dataset_collected_with_other_settings(collected):
+  """train.py's ensure_dataset reads the collector's metadata.json: a config that matches the
+  collection passes; each changed collection setting (which would not rebuild the dataset) is
+  an error naming the config key, both values and the --set flag that matches the dataset."""
+  from fisjax.training import trainer  # noqa: PLC0415
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
+      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
+      "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
+      "data.episodes_per_task": EPISODES})
+  ds = config.data.datasets[0]
+  ds.data_dir = str(collected[0])
+  assert trainer.sim_dataset_mismatches(config, ds) == {}
+  trainer.ensure_dataset(config, log=lambda *_: None)  # present and matching: nothing to do
+  config.seed = 7  # chooses other episodes, not another kind: not compared
+  assert trainer.sim_dataset_mismatches(config, ds) == {}
+
+  changed = {"data.collect_action_noise": 0.01, "sim.image_size": 32, "sim.domain.colours": True,
+             "data.episodes_per_task": 50, "sim.tasks": "close_box,phone_on_base"}
+  fisjax.config.apply_overrides(config, changed)
+  diff = trainer.sim_dataset_mismatches(config, ds)
+  assert diff == {"data.collect_action_noise": (0.0, 0.01), "sim.image_size": (16, 32),
+                  "sim.domain.colours": (False, True), "data.episodes_per_task": (EPISODES, 50),
+                  "sim.tasks": ([TASK], ["close_box", "phone_on_base"])}
+  with pytest.raises(trainer.UnavailableError) as e:
+    trainer.ensure_dataset(config, log=lambda *_: None)
+  msg = str(e.value)
+  assert "sim.image_size: dataset 16, config 32" in msg
+  for flag in ("data.collect_action_noise=0.0", "sim.image_size=16", "sim.domain.colours=False",
+               f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}"):
+    assert f"--set {flag}" in msg
+  # The flags, parsed as train.py parses them, make the config match the dataset again.
+  flags = msg.split("matching the config (")[1].rstrip(").").split("--set ")[1:]
+  fisjax.config.apply_overrides(config, fisjax.config.parse_overrides([f.strip() for f in flags]))
+  assert trainer.sim_dataset_mismatches(config, ds) == {}

@@ -10,6 +10,7 @@ part in every checkpoint, and only process 0 writes logs, the progress bar and t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -48,11 +49,91 @@ def _dataset_present(ds) -> bool:
   return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None) is not None
 
 
+# What the collector records in the sim dataset's metadata.json -> the config key that sets it.
+# batch and seed only choose which episodes are drawn, not what kind: not compared.
+_SIM_SETTING_KEYS = {
+    "tasks": "sim.tasks", "episodes_per_task": "data.episodes_per_task", "mode": "sim.mode",
+    "image_size": "sim.image_size", "num_points": "sim.num_points",
+    "point_bounds": "model.pointcloud.bounds", "colours": "sim.domain.colours",
+    "lighting": "sim.domain.lighting", "distractors": "sim.domain.distractors",
+    "action_noise": "data.collect_action_noise"}
+
+
+def _jsonable(value):
+  return json.loads(json.dumps(value))  # tuples -> lists, numpy scalars are not expected here
+
+
+def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, tuple[Any, Any]]:
+  """``{config key: (dataset's value, config's value)}`` for each collection setting in which the
+  sim dataset present under ``ds.data_dir`` differs from ``config``.
+
+  Read from the ``metadata.json`` that :func:`fisjax.sim.collect.collect` writes. A dataset
+  without it (written by another tool) is not checked: ``{}``. A setting an older collector did
+  not record counts as :class:`fisjax.sim.collect.Settings`' default, which it then was.
+  """
+  from fisjax.data import rlds  # noqa: PLC0415
+  from fisjax.sim import collect as collect_lib  # noqa: PLC0415
+  path = rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None)
+  meta_path = None if path is None else os.path.join(str(path), "metadata.json")
+  if meta_path is None or not os.path.exists(meta_path):
+    return {}
+  with open(meta_path) as f:
+    meta = json.load(f)
+  if not isinstance(meta, dict) or not isinstance(meta.get("settings"), dict):
+    return {}
+  stored = dataclasses.asdict(collect_lib.Settings())
+  stored.update(meta["settings"])
+  stored.update(tasks=meta.get("tasks"), episodes_per_task=meta.get("episodes_per_task"))
+  wanted = dataclasses.asdict(collect_lib.settings_from_config(config))
+  wanted.update(tasks=list(collect_lib.resolve_tasks(config.sim.tasks, warn=False)),
+                episodes_per_task=int(config.data.episodes_per_task))
+  out = {}
+  for key, config_key in _SIM_SETTING_KEYS.items():
+    have, want = _jsonable(stored.get(key)), _jsonable(wanted[key])
+    if have is None and key in ("tasks", "episodes_per_task"):
+      continue  # not recorded: nothing to compare with
+    if have != want:
+      out[config_key] = (have, want)
+  return out
+
+
+def _set_flag(key: str, value) -> str:
+  """The train.py ``--set`` flag that gives ``key`` the value ``value`` (parsed back by
+  :func:`fisjax.config.parse_overrides`: a literal, else a bare string)."""
+  if key == "sim.tasks":
+    text = ",".join(value)  # resolve_tasks splits the string at commas
+  elif isinstance(value, str):
+    text = value
+  else:
+    text = repr(value).replace(" ", "")  # one shell word
+  return f"--set {key}={text}"
+
+
+def _check_sim_dataset(config: ml_collections.ConfigDict, ds) -> None:
+  """An error when the sim dataset present was collected with other settings than the config's:
+  train.py would otherwise train on it silently (a changed setting does not rebuild it)."""
+  diff = sim_dataset_mismatches(config, ds)
+  if not diff:
+    return
+  lines = "; ".join(f"{k}: dataset {have!r}, config {want!r}" for k, (have, want) in diff.items())
+  sets = " ".join(_set_flag(k, have) for k, (have, _) in diff.items())
+  raise UnavailableError(
+      f"dataset {ds.name!r} under {ds.data_dir!r} was collected with other settings than the "
+      f"config's ({lines}). Either rebuild it for this config (delete "
+      f"{os.path.join(ds.data_dir, ds.name)!r}, or point data_dir elsewhere, and train.py "
+      f"collects it again), or train on it as it is by matching the config ({sets}).")
+
+
 def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
   """Builds the built-in sim dataset first if it is configured, missing and
-  ``config.data.build_if_missing``. Other datasets are the user's; the loader reports them."""
+  ``config.data.build_if_missing``; checks that a sim dataset present was collected with the
+  config's settings (:func:`sim_dataset_mismatches`). Other datasets are the user's; the loader
+  reports them."""
   for ds in config.data.datasets:
-    if ds.name != SIM_DATASET or _dataset_present(ds):
+    if ds.name != SIM_DATASET:
+      continue
+    if _dataset_present(ds):
+      _check_sim_dataset(config, ds)
       continue
     if not config.data.build_if_missing:
       raise UnavailableError(
