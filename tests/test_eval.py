@@ -177,6 +177,12 @@ def test_action_gap_against_hand_computed_errors():
   np.testing.assert_allclose(gap.rotation_deg, 30 / 3)
   np.testing.assert_allclose(gap.gripper, 2 / 3)
   np.testing.assert_allclose(gap.expert_mm, 100.0)
+  # Per decision: t=0 over both episodes (5 mm, 0 mm), t=1 over the first only (20 mm).
+  np.testing.assert_allclose(gap.by_decision_mm, [2.5, 20.0])
+  other = imitation.action_gap("t", "unseen", expert, expert, np.array([[True, False]] * 2))
+  assert other.by_decision_mm == (0.0,)  # a decision no episode reached is left out
+  text = imitation.decision_table([gap, other])
+  assert "| t=0 | t=1 |" in text and "| t | 2.5 / 0.0 | 20.0 / - |" in text
   with pytest.raises(ValueError, match=r"\[B, T, 7\]"):
     imitation.action_gap("t", "train", policy[..., :6], expert[..., :6], valid)
   with pytest.raises(ValueError, match="no valid decision"):

@@ -47,6 +47,9 @@ class Gap:
     rotation_deg: mean |policy droll,dpitch,dyaw - expert's| (L2, degrees).
     gripper: fraction of decisions where the binarised gripper commands agree.
     expert_mm: mean |expert dxyz| (mm): the error of a policy that never moves.
+    by_decision_mm: the translation error (mm) at each decision index t (the t-th keyframe in
+      keyframe mode), averaged over the episodes still running there: where in the task the
+      policy is off, which a closed-loop failure at one critical decision needs.
   """
   task: str
   split: str
@@ -56,6 +59,7 @@ class Gap:
   rotation_deg: float
   gripper: float
   expert_mm: float
+  by_decision_mm: tuple[float, ...] = ()
 
 
 def action_gap(task: str, split: str, policy_actions: np.ndarray, expert_actions: np.ndarray,
@@ -69,6 +73,10 @@ def action_gap(task: str, split: str, policy_actions: np.ndarray, expert_actions
                      f"[B, T, 7] with valid {valid.shape} = [B, T]")
   if not valid.any():
     raise ValueError(f"{task}/{split}: no valid decision to compare")
+  per_step = np.linalg.norm(p[..., :3] - e[..., :3], axis=-1)  # [B, T]
+  counts = valid.sum(axis=0)
+  by_decision = (np.where(valid, per_step, 0.0).sum(axis=0)[counts > 0]
+                 / counts[counts > 0] * 1e3)
   p, e = p[valid], e[valid]
   trans = np.linalg.norm(p[:, :3] - e[:, :3], axis=-1)
   rot = np.linalg.norm(p[:, 3:6] - e[:, 3:6], axis=-1)
@@ -77,7 +85,8 @@ def action_gap(task: str, split: str, policy_actions: np.ndarray, expert_actions
              on_target=float((trans < ON_TARGET_M).mean()),
              rotation_deg=float(np.degrees(rot.mean())),
              gripper=float(((p[:, 6] > 0.5) == (e[:, 6] > 0.5)).mean()),
-             expert_mm=float(np.linalg.norm(e[:, :3], axis=-1).mean() * 1e3))
+             expert_mm=float(np.linalg.norm(e[:, :3], axis=-1).mean() * 1e3),
+             by_decision_mm=tuple(float(x) for x in by_decision))
 
 
 def teacher_forced(fns, act: Callable, keys: jax.Array) -> tuple[np.ndarray, np.ndarray,
@@ -184,6 +193,24 @@ def table(gaps: Sequence[Gap]) -> str:
                 f"{un.translation_mm:.1f} | {tr.on_target:.2f} / {un.on_target:.2f} | "
                 f"{tr.rotation_deg:.1f} / {un.rotation_deg:.1f} | {tr.gripper:.2f} / "
                 f"{un.gripper:.2f} | {tr.expert_mm:.0f} |")
+  return "\n".join(rows) + "\n\n" + decision_table(gaps)
+
+
+def decision_table(gaps: Sequence[Gap]) -> str:
+  """A Markdown table of each task's translation error (mm) per decision index, train / unseen
+  (a decision no episode of a split reached: "-")."""
+  width = max((len(g.by_decision_mm) for g in gaps), default=0)
+  rows = ["Translation error (mm) at each decision t, train / unseen:", "",
+          "| task | " + " | ".join(f"t={t}" for t in range(width)) + " |",
+          "|---|" + "---|" * width]
+  by_task: dict[str, dict[str, Gap]] = {}
+  for g in gaps:
+    by_task.setdefault(g.task, {})[g.split] = g
+  cell = lambda v, t: f"{v[t]:.1f}" if t < len(v) else "-"  # noqa: E731
+  for task, s in by_task.items():
+    tr, un = s["train"].by_decision_mm, s["unseen"].by_decision_mm
+    rows.append(f"| {task} | " + " | ".join(f"{cell(tr, t)} / {cell(un, t)}"
+                                            for t in range(width)) + " |")
   return "\n".join(rows)
 
 
