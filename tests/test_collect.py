@@ -318,8 +318,19 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   assert "sim.image_size: dataset 16, config 32" in msg
   for flag in ("data.collect_action_noise=0.0", "sim.image_size=16", "sim.domain.colours=False",
                f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}"):
-    assert f"--set {flag}" in msg
-  # The flags, parsed as train.py parses them, make the config match the dataset again.
-  flags = msg.split("matching the config (")[1].rstrip(").").split("--set ")[1:]
-  fisjax.config.apply_overrides(config, fisjax.config.parse_overrides([f.strip() for f in flags]))
-  assert trainer.sim_dataset_mismatches(config, ds) == {}
+    assert f"--config.{flag}" in msg
+  # The flags, parsed by train.py's own parser (ml_collections' config_flags), give the
+  # dataset's values.
+  from absl import flags as absl_flags  # noqa: PLC0415
+  from ml_collections import config_flags  # noqa: PLC0415
+  given = msg.split("matching the config (train.py ")[1].rstrip(").").split()
+  config_path = os.path.join(root, "configs", "tiny.py")
+  argv = ["train.py", f"--config={config_path}", *given]
+  values = absl_flags.FlagValues()  # the override flags are defined from the argv they parse
+  config_flags.DEFINE_config_file("config", config_path, flag_values=values, sys_argv=argv)
+  values(argv)
+  for key, (have, _) in diff.items():
+    node = values.config
+    for part in key.split("."):
+      node = node[part]
+    assert (node.split(",") if key == "sim.tasks" else node) == have, key

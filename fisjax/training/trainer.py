@@ -97,16 +97,16 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   return out
 
 
-def _set_flag(key: str, value) -> str:
-  """The train.py ``--set`` flag that gives ``key`` the value ``value`` (parsed back by
-  :func:`fisjax.config.parse_overrides`: a literal, else a bare string)."""
+def _train_flag(key: str, value) -> str:
+  """The train.py flag (``--config.<key>=...``, ml_collections' config_flags) that gives ``key``
+  the value ``value``."""
   if key == "sim.tasks":
     text = ",".join(value)  # resolve_tasks splits the string at commas
   elif isinstance(value, str):
     text = value
   else:
     text = repr(value).replace(" ", "")  # one shell word
-  return f"--set {key}={text}"
+  return f"--config.{key}={text}"
 
 
 def _check_sim_dataset(config: ml_collections.ConfigDict, ds) -> None:
@@ -116,12 +116,12 @@ def _check_sim_dataset(config: ml_collections.ConfigDict, ds) -> None:
   if not diff:
     return
   lines = "; ".join(f"{k}: dataset {have!r}, config {want!r}" for k, (have, want) in diff.items())
-  sets = " ".join(_set_flag(k, have) for k, (have, _) in diff.items())
+  flags = " ".join(_train_flag(k, have) for k, (have, _) in diff.items())
   raise UnavailableError(
       f"dataset {ds.name!r} under {ds.data_dir!r} was collected with other settings than the "
       f"config's ({lines}). Either rebuild it for this config (delete "
       f"{os.path.join(ds.data_dir, ds.name)!r}, or point data_dir elsewhere, and train.py "
-      f"collects it again), or train on it as it is by matching the config ({sets}).")
+      f"collects it again), or train on it as it is by matching the config (train.py {flags}).")
 
 
 def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
