@@ -291,7 +291,7 @@ def test_task_selection_and_bad_arguments(monkeypatch):
 def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   """train.py's ensure_dataset reads the collector's metadata.json: a config that matches the
   collection passes; each changed collection setting (which would not rebuild the dataset) is
-  an error naming the config key, both values and the --set flag that matches the dataset."""
+  an error naming the config key, both values and the train.py flag that matches the dataset."""
   from fisjax.training import trainer  # noqa: PLC0415
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {

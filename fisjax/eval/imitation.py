@@ -77,8 +77,8 @@ def action_gap(task: str, split: str, policy_actions: np.ndarray, expert_actions
   counts = valid.sum(axis=0)
   by_decision = (np.where(valid, per_step, 0.0).sum(axis=0)[counts > 0]
                  / counts[counts > 0] * 1e3)
+  trans = per_step[valid]
   p, e = p[valid], e[valid]
-  trans = np.linalg.norm(p[:, :3] - e[:, :3], axis=-1)
   rot = np.linalg.norm(p[:, 3:6] - e[:, 3:6], axis=-1)
   return Gap(task=task, split=split, decisions=int(valid.sum()),
              translation_mm=float(trans.mean() * 1e3),
@@ -179,15 +179,20 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
   return gaps
 
 
+def _by_task(gaps: Sequence[Gap]) -> dict[str, dict[str, Gap]]:
+  """``{task: {split: gap}}``, tasks in their first appearance's order."""
+  by_task: dict[str, dict[str, Gap]] = {}
+  for g in gaps:
+    by_task.setdefault(g.task, {})[g.split] = g
+  return by_task
+
+
 def table(gaps: Sequence[Gap]) -> str:
   """A Markdown table of the gaps, train and unseen side by side per task."""
   rows = ["| task | decisions | translation error (mm) train / unseen | within 1 cm train / "
           "unseen | rotation error (deg) train / unseen | gripper agrees train / unseen | "
           "expert move (mm) |", "|---|---|---|---|---|---|---|"]
-  by_task: dict[str, dict[str, Gap]] = {}
-  for g in gaps:
-    by_task.setdefault(g.task, {})[g.split] = g
-  for task, s in by_task.items():
+  for task, s in _by_task(gaps).items():
     tr, un = s["train"], s["unseen"]
     rows.append(f"| {task} | {tr.decisions} / {un.decisions} | {tr.translation_mm:.1f} / "
                 f"{un.translation_mm:.1f} | {tr.on_target:.2f} / {un.on_target:.2f} | "
@@ -203,11 +208,8 @@ def decision_table(gaps: Sequence[Gap]) -> str:
   rows = ["Translation error (mm) at each decision t, train / unseen:", "",
           "| task | " + " | ".join(f"t={t}" for t in range(width)) + " |",
           "|---|" + "---|" * width]
-  by_task: dict[str, dict[str, Gap]] = {}
-  for g in gaps:
-    by_task.setdefault(g.task, {})[g.split] = g
   cell = lambda v, t: f"{v[t]:.1f}" if t < len(v) else "-"  # noqa: E731
-  for task, s in by_task.items():
+  for task, s in _by_task(gaps).items():
     tr, un = s["train"].by_decision_mm, s["unseen"].by_decision_mm
     rows.append(f"| {task} | " + " | ".join(f"{cell(tr, t)} / {cell(un, t)}"
                                             for t in range(width)) + " |")

@@ -44,9 +44,14 @@ class UnavailableError(RuntimeError):
 SIM_DATASET = "fisjax_sim"
 
 
-def _dataset_present(ds) -> bool:
+def _version_dir(ds):
+  """The dataset's ``<data_dir>/<name>/<version>`` folder, or None when it is not there."""
   from fisjax.data import rlds  # noqa: PLC0415
-  return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None) is not None
+  return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None)
+
+
+def _dataset_present(ds) -> bool:
+  return _version_dir(ds) is not None
 
 
 # What the collector records in the sim dataset's metadata.json -> the config key that sets it.
@@ -71,9 +76,8 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   without it (written by another tool) is not checked: ``{}``. A setting an older collector did
   not record counts as :class:`fisjax.sim.collect.Settings`' default, which it then was.
   """
-  from fisjax.data import rlds  # noqa: PLC0415
   from fisjax.sim import collect as collect_lib  # noqa: PLC0415
-  path = rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None)
+  path = _version_dir(ds)
   meta_path = None if path is None else os.path.join(str(path), "metadata.json")
   if meta_path is None or not os.path.exists(meta_path):
     return {}
