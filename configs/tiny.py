@@ -166,6 +166,8 @@ def get_config(arg: str | None = None):
   # DART-style collection: std (m, per axis) of the noise on the executed translation at every
   # decision; the stored actions stay the expert's corrections (fisjax/sim/collect.py). 0: none.
   data.collect_action_noise = 0.0
+  # ... plus this much std per metre of the expert's move (the approach, the carry get most).
+  data.collect_action_noise_relative = 0.0
   # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~10 min on
   # 2 CPU cores (622 s in the main job, compile included; docs/results.md). Batch 32 gave the
   # same samples/s (measured before the 2-D Dense of fisjax/models/layers.py).

@@ -194,13 +194,13 @@ def test_eval_builds_the_collections_env_programs(collected):
 
 @pytest.mark.slow
 def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(collected):
-  """With ``action_noise`` each stored action is the clean expert action of the state reached,
-  and the executed one is that plus sigma times batch k's standard normals (a generator seeded
-  by its reset keys): an independent replay that steps exactly that from the same keys meets
-  every stored state. The noise leaves the expert's own path, and the collection's compiled
-  programs serve the noisy rollout (no compile)."""
-  sigma = 0.02
-  noisy = dataclasses.replace(SETTINGS, action_noise=sigma)
+  """With ``action_noise`` and ``action_noise_relative`` each stored action is the clean expert
+  action of the state reached, and the executed one is that plus (sigma + r |clean dxyz|) times
+  batch k's standard normals (a generator seeded by its reset keys): an independent replay that
+  steps exactly that from the same keys meets every stored state. The noise leaves the expert's
+  own path, and the collection's compiled programs serve the noisy rollout (no compile)."""
+  sigma, relative = 0.01, 0.1
+  noisy = dataclasses.replace(SETTINGS, action_noise=sigma, action_noise_relative=relative)
   keys = collect_lib.episode_keys(TASK, 0, noisy)
   collect_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
   compiles = []
@@ -226,15 +226,18 @@ def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(c
     np.testing.assert_allclose(steps["obs"]["state"][valid, t],
                                np.asarray(state.obs["state"])[valid], atol=1e-4)
     np.testing.assert_allclose(steps["action"][valid, t], np.asarray(action)[valid], atol=1e-4)
-    executed = np.array(action)
-    executed[:, :3] += sigma * noise.standard_normal((BATCH, 3))
-    state = step(state, executed)
+    executed = np.array(action, np.float64)
+    std = [sigma + relative * float(np.sqrt(np.sum(executed[b, :3] ** 2))) for b in range(BATCH)]
+    executed[:, :3] += np.asarray(std)[:, None] * noise.standard_normal((BATCH, 3))
+    state = step(state, executed.astype(np.float32))
 
   clean_states = _replay(keys, t_max)[0]
   moved = np.abs(steps["obs"]["state"][:, 1, :3] - clean_states[:, 1, :3]).max()
-  assert moved > 0.005, moved  # 2 cm of noise per axis moved the first keyframe reached
+  assert moved > 0.005, moved  # >= 1 cm of noise per axis moved the first keyframe reached
   with pytest.raises(ValueError, match="action_noise"):
     collect_lib.Settings(action_noise=-0.01)
+  with pytest.raises(ValueError, match="action_noise_relative"):
+    collect_lib.Settings(action_noise_relative=float("nan"))
 
 
 def test_successful_episodes_keeps_successes_and_their_valid_prefix():
@@ -305,18 +308,21 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   config.seed = 7  # chooses other episodes, not another kind: not compared
   assert trainer.sim_dataset_mismatches(config, ds) == {}
 
-  changed = {"data.collect_action_noise": 0.01, "sim.image_size": 32, "sim.domain.colours": True,
+  changed = {"data.collect_action_noise": 0.01, "data.collect_action_noise_relative": 0.2,
+             "sim.image_size": 32, "sim.domain.colours": True,
              "data.episodes_per_task": 50, "sim.tasks": "close_box,phone_on_base"}
   fisjax.config.apply_overrides(config, changed)
   diff = trainer.sim_dataset_mismatches(config, ds)
-  assert diff == {"data.collect_action_noise": (0.0, 0.01), "sim.image_size": (16, 32),
+  assert diff == {"data.collect_action_noise": (0.0, 0.01),
+                  "data.collect_action_noise_relative": (0.0, 0.2), "sim.image_size": (16, 32),
                   "sim.domain.colours": (False, True), "data.episodes_per_task": (EPISODES, 50),
                   "sim.tasks": ([TASK], ["close_box", "phone_on_base"])}
   with pytest.raises(trainer.UnavailableError) as e:
     trainer.ensure_dataset(config, log=lambda *_: None)
   msg = str(e.value)
   assert "sim.image_size: dataset 16, config 32" in msg
-  for flag in ("data.collect_action_noise=0.0", "sim.image_size=16", "sim.domain.colours=False",
+  for flag in ("data.collect_action_noise=0.0", "data.collect_action_noise_relative=0.0",
+               "sim.image_size=16", "sim.domain.colours=False",
                f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}"):
     assert f"--config.{flag}" in msg
   # The flags, parsed by train.py's own parser (ml_collections' config_flags), give the

@@ -12,7 +12,10 @@ evaluation runs too) alternate for at most the task's horizon. Only successful e
 
 ``--action-noise SIGMA`` (m; ``config.data.collect_action_noise``) collects DART-style
 (Laskey et al., 2017): the executed translation gets N(0, SIGMA^2) per axis at every decision,
-while the stored action stays the expert's clean one for the state reached. The expert re-plans
+while the stored action stays the expert's clean one for the state reached.
+``--action-noise-relative R`` (``config.data.collect_action_noise_relative``) adds R times the
+length of the expert's move to that std, so that the long moves (the approach from the home
+pose, the carry after a grasp), which a policy misses by the most, get the most noise. The expert re-plans
 from that state, so the data holds states off the expert's own path with the corrections back
 to it, which a policy's own errors lead it into.
 
@@ -79,6 +82,8 @@ class Settings:
     colours, lighting, distractors: domain randomisation (see :class:`fisjax.sim.Env`).
     action_noise: std (m, per axis) of the Gaussian noise added to the *executed* translation
       at every decision (DART); the stored action is the expert's. 0: none.
+    action_noise_relative: more std per metre of the expert's move: a decision whose clean
+      translation is ``d`` gets ``action_noise + action_noise_relative * |d|`` (m, per axis).
   """
   batch: int = 16
   seed: int = 0
@@ -90,12 +95,13 @@ class Settings:
   lighting: bool = False
   distractors: int = 0
   action_noise: float = 0.0
+  action_noise_relative: float = 0.0
 
   def __post_init__(self):
-    if not (isinstance(self.action_noise, (int, float)) and math.isfinite(self.action_noise)
-            and self.action_noise >= 0):
-      raise ValueError(f"action_noise must be a finite number >= 0 (m), got "
-                       f"{self.action_noise!r}")
+    for name, unit in (("action_noise", " (m)"), ("action_noise_relative", "")):
+      value = getattr(self, name)
+      if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0{unit}, got {value!r}")
     for name, low in (("batch", 1), ("image_size", 1), ("num_points", 1), ("distractors", 0)):
       value = getattr(self, name)
       if int(value) != value or value < low:
@@ -107,18 +113,32 @@ class Settings:
       raise ValueError(f"mode must be one of {env_lib.MODES}, got {self.mode!r}")
 
 
+#: Each :class:`Settings` field but batch and seed -> the config key that sets it. train.py
+#: compares these with a present dataset's metadata (fisjax.training.trainer); batch and seed
+#: only choose which episodes are drawn, not what kind.
+CONFIG_KEYS = {
+    "mode": "sim.mode", "image_size": "sim.image_size", "num_points": "sim.num_points",
+    "point_bounds": "model.pointcloud.bounds", "colours": "sim.domain.colours",
+    "lighting": "sim.domain.lighting", "distractors": "sim.domain.distractors",
+    "action_noise": "data.collect_action_noise",
+    "action_noise_relative": "data.collect_action_noise_relative"}
+
+
 def settings_from_config(config, **overrides) -> Settings:
-  """The :class:`Settings` of a config's ``sim`` section (``configs/tiny.py``), with
-  ``config.eval.episodes`` as the batch."""
-  sim, domain = config.sim, config.sim.domain
+  """The :class:`Settings` of a config's keys (:data:`CONFIG_KEYS`; ``configs/tiny.py``), with
+  ``config.eval.episodes`` as the batch. A key an older config lacks takes the field's default."""
+  defaults = Settings()
   # The batch is evaluation's (config.eval.episodes, one seed's episodes at once): collection
   # and eval.py then run the same env programs, which the compilation cache shares.
-  values = dict(batch=int(config.eval.episodes), seed=int(config.seed), mode=str(sim.mode),
-                image_size=int(sim.image_size), num_points=int(sim.num_points),
-                point_bounds=config.model.pointcloud.get("bounds", None),
-                colours=bool(domain.colours), lighting=bool(domain.lighting),
-                distractors=int(domain.distractors),
-                action_noise=float(config.data.get("collect_action_noise", 0.0)))
+  values = dict(batch=int(config.eval.episodes), seed=int(config.seed))
+  for field, key in CONFIG_KEYS.items():
+    node = config
+    for part in key.split("."):
+      node = node.get(part, None) if node is not None else None
+    default = getattr(defaults, field)
+    values[field] = (default if node is None
+                     else type(default)(node) if isinstance(default, (bool, int, float, str))
+                     else node)
   values.update(overrides)
   return Settings(**values)
 
@@ -152,7 +172,7 @@ def resolve_tasks(tasks: str | Sequence[str], warn=True) -> tuple[str, ...]:
 def _env_settings(settings: Settings) -> Settings:
   """``settings`` without what only the rollout uses (the DART noise): the key under which envs
   and their compiled programs are shared."""
-  return dataclasses.replace(settings, action_noise=0.0)
+  return dataclasses.replace(settings, action_noise=0.0, action_noise_relative=0.0)
 
 
 def make_env(task: str, settings: Settings) -> env_lib.Env:
@@ -208,13 +228,15 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   # DART noise from the episodes' own (raw, episode_keys') reset keys: batch k of a task always
   # gets the same noise.
   noise = (np.random.default_rng(np.asarray(rngs).ravel().tolist())
-           if settings.action_noise > 0 else None)
+           if settings.action_noise > 0 or settings.action_noise_relative > 0 else None)
   for _ in range(env.horizon):
     action, phase = expert(state)
     executed = action
     if noise is not None:  # on the host, as eval.py steps (the same env program)
       executed = np.array(action)
-      executed[:, :3] += settings.action_noise * noise.standard_normal((len(executed), 3))
+      std = (settings.action_noise + settings.action_noise_relative
+             * np.linalg.norm(executed[:, :3], axis=1, keepdims=True))  # [B, 1], m
+      executed[:, :3] += std * noise.standard_normal((len(executed), 3))
     new = step(state, executed)
     done = np.asarray(state.done) > 0
     steps.append(jax.device_get({"obs": {k: state.obs[k] for k in _OBS_KEYS},
@@ -500,6 +522,9 @@ def main(argv=None) -> int:
   parser.add_argument("--action-noise", type=float, default=None,
                       help="std (m) of DART noise on the executed translation; default "
                            "data.collect_action_noise")
+  parser.add_argument("--action-noise-relative", type=float, default=None,
+                      help="DART std added per metre of the expert's move; default "
+                           "data.collect_action_noise_relative")
   parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
   parser.add_argument("--keep-shards", action="store_true",
                       help="keep the per-batch shards after writing the dataset")
@@ -510,7 +535,9 @@ def main(argv=None) -> int:
   overrides = {k: v for k, v in (("batch", args.batch), ("seed", args.seed), ("mode", args.mode),
                                  ("image_size", args.image_size),
                                  ("num_points", args.num_points),
-                                 ("action_noise", args.action_noise)) if v is not None}
+                                 ("action_noise", args.action_noise),
+                                 ("action_noise_relative", args.action_noise_relative))
+               if v is not None}
   settings = settings_from_config(config, **overrides)
   collect(args.tasks, args.episodes, args.out, settings=settings, overwrite=args.overwrite,
           keep_shards=args.keep_shards)

@@ -54,14 +54,11 @@ def _dataset_present(ds) -> bool:
   return _version_dir(ds) is not None
 
 
-# What the collector records in the sim dataset's metadata.json -> the config key that sets it.
-# batch and seed only choose which episodes are drawn, not what kind: not compared.
-_SIM_SETTING_KEYS = {
-    "tasks": "sim.tasks", "episodes_per_task": "data.episodes_per_task", "mode": "sim.mode",
-    "image_size": "sim.image_size", "num_points": "sim.num_points",
-    "point_bounds": "model.pointcloud.bounds", "colours": "sim.domain.colours",
-    "lighting": "sim.domain.lighting", "distractors": "sim.domain.distractors",
-    "action_noise": "data.collect_action_noise"}
+def _sim_setting_keys(collect_lib) -> dict[str, str]:
+  """What the collector records in the sim dataset's metadata.json -> the config key that sets
+  it: the tasks, the episodes per task and :data:`fisjax.sim.collect.CONFIG_KEYS`."""
+  return {"tasks": "sim.tasks", "episodes_per_task": "data.episodes_per_task",
+          **collect_lib.CONFIG_KEYS}
 
 
 def _jsonable(value):
@@ -92,7 +89,7 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   wanted.update(tasks=list(collect_lib.resolve_tasks(config.sim.tasks, warn=False)),
                 episodes_per_task=int(config.data.episodes_per_task))
   out = {}
-  for key, config_key in _SIM_SETTING_KEYS.items():
+  for key, config_key in _sim_setting_keys(collect_lib).items():
     have, want = _jsonable(stored.get(key)), _jsonable(wanted[key])
     if have is None and key in ("tasks", "episodes_per_task"):
       continue  # not recorded: nothing to compare with
