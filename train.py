@@ -39,9 +39,12 @@ def main(argv):
   distributed.maybe_initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
   try:
     trainer.train(_CONFIG.value, _WORKDIR.value)
-  except (trainer.NonFiniteError, trainer.UnavailableError) as e:
+  except (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError) as e:
+    if flags.FLAGS["verbosity"].present:  # asked for detail: the traceback too
+      raise
     # Errors the user acts on: said plainly, without a traceback through the trainer.
-    print(f"train.py: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+    print(f"train.py: {type(e).__name__}: {e} (--verbosity=1 shows the traceback)",
+          file=sys.stderr, flush=True)
     return 1
   return 0
 

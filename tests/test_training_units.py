@@ -220,3 +220,18 @@ def test_compilation_cache_hits_from_another_directory(tmp_path):
       trainer.use_compilation_cache(old_dir)
     else:
       jax.config.update("jax_compilation_cache_dir", None)
+
+
+def test_train_reports_a_bad_config_before_it_collects_the_dataset(tmp_path):
+  """A config error (the schedule's warmup, the model's System 1 share) is a ConfigError from
+  ``trainer.train`` before the loader runs: the missing sim dataset is not collected first."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  data_dir = tmp_path / "data"
+  for override, match in (({"train.steps": 4}, r"warmup_steps must be in \[0, train.steps=4\)"),
+                          ({"model.s1_blocks": 9}, r"s1_blocks: expected 1 <= k < llm.depth")):
+    config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), override)
+    config.data.datasets[0].data_dir = str(data_dir)
+    assert config.data.build_if_missing
+    with pytest.raises(trainer.ConfigError, match=match):
+      trainer.train(config, str(tmp_path / "run"), progress=False)
+    assert not data_dir.exists()  # nothing collected

@@ -34,6 +34,11 @@ class NonFiniteError(FloatingPointError):
   """The loss or the gradients became NaN/Inf; training stopped without checkpointing."""
 
 
+class ConfigError(ValueError):
+  """The config is invalid (the message names the key, what was expected and what came). Raised
+  before any data is read or collected, so a bad flag costs seconds, not a collection."""
+
+
 class UnavailableError(RuntimeError):
   """Something this run needs (the dataset, a part of fisjax) is missing and cannot be made here."""
 
@@ -253,6 +258,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     train state, sharded over the mesh).
 
   Raises:
+    ConfigError: the config is invalid (found before any data is read).
     NonFiniteError: the loss or gradients of some step were NaN/Inf. The message names the step
       and the metrics; no checkpoint of that state (or any later one) is written.
   """
@@ -269,18 +275,23 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
       validate_batch = default_validate  # shapes and dtypes, outside jit, before compiling
     init_fn, loss_fn = init_fn or default_init, loss_fn or default_loss
 
-  mesh = sharding_lib.make_mesh(tc.mesh)
-  divisor = math.lcm(sharding_lib.batch_divisor(mesh), jax.process_count())
-  if int(config.data.batch_size) % divisor:
-    raise ValueError(
-        f"config.data.batch_size={config.data.batch_size} (the global batch) must be a multiple "
-        f"of {divisor}: the mesh {dict(mesh.shape)} splits the batch over "
-        f"{sharding_lib.batch_divisor(mesh)} devices and {jax.process_count()} processes")
+  # The mesh, the optimizer and the abstract model first: they check the config (the schedule's
+  # warmup, the model's sizes), and the loader may spend minutes collecting the dataset.
+  try:
+    mesh = sharding_lib.make_mesh(tc.mesh)
+    divisor = math.lcm(sharding_lib.batch_divisor(mesh), jax.process_count())
+    if int(config.data.batch_size) % divisor:
+      raise ValueError(
+          f"config.data.batch_size={config.data.batch_size} (the global batch) must be a "
+          f"multiple of {divisor}: the mesh {dict(mesh.shape)} splits the batch over "
+          f"{sharding_lib.batch_divisor(mesh)} devices and {jax.process_count()} processes")
+    training = train_step_lib.make_training(config, init_fn, loss_fn, mesh)
+  except ValueError as e:
+    raise ConfigError(str(e)) from e
   own_loader = loader is None
   if own_loader:
     loader = make_loader(config, _print0)
 
-  training = train_step_lib.make_training(config, init_fn, loss_fn, mesh)
   config_json = json.loads(config.to_json_best_effort())
   ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
   restored = ckpt.restore_latest(training.abstract_state)
