@@ -177,6 +177,10 @@ def get_config(arg: str | None = None):
   # for the whole run; a larger one streams through blocks of this many episodes.
   data.cache_episodes = 2000
   data.prefetch = 2  # batches prepared ahead by a background thread (0: none)
+  # Windows whose first action moves the end effector far appear more often in an epoch:
+  # 1 + round(R |dxyz|) times, R per metre (0: each once). The long moves (the approach from the
+  # home pose, the carry) are where a trained policy is furthest off (docs/results.md).
+  data.repeats_per_metre = 0.0
   data.augment = False  # random shift + colour jitter of the training images
   data.augment_shift = 4  # pixels, max shift each way (edge-padded)
   data.augment_brightness = 0.2  # factors uniform in [1 - x, 1 + x]

@@ -157,6 +157,36 @@ def test_one_epoch_takes_every_window_once(sim_dir, cache_episodes):
   assert sorted(pairs[:num_windows]) == want
 
 
+def test_long_moves_repeat_in_an_epoch(sim_dir):
+  """With ``data.repeats_per_metre`` R, one epoch takes window (episode, t) 1 + round(R |dxyz|)
+  times, |dxyz| the (q01/q99-clipped) translation of its action, computed here in float64 from
+  the raw actions read with plain tfds."""
+  config = fx.tiny_config(sim_dir)
+  config.data.prefetch = 0
+  config.data.repeats_per_metre = 0.3
+  loader = make_train_loader(config, return_info=True, log=lambda _: None)
+  source = tfds.builder_from_directory(str(sim_dir / "fisjax_sim" / "1.0.0")).as_data_source(
+      "train")
+  raw = {(k, t): np.asarray(step["action"][:3], np.float64)
+         for k in range(len(source)) for t, step in enumerate(source[k]["steps"])}
+  everything = np.stack(list(raw.values()))
+  lo, hi = np.quantile(everything, [0.01, 0.99], axis=0)
+  want = {key: 1 + int(np.rint(0.3 * np.linalg.norm(np.clip(a, lo, hi))))
+          for key, a in raw.items()}
+  assert max(want.values()) >= 3 and min(want.values()) == 1  # the fixture spans both
+  total = sum(want.values())
+  batches = _batches(loader, -(-total // config.data.batch_size))
+  pairs = [(int(e), int(t)) for b in batches for e, t in zip(b["info"]["episode"], b["info"]["t"])]
+  counts = {}
+  for pair in pairs[:total]:
+    counts[pair] = counts.get(pair, 0) + 1
+  assert counts == want
+  loader.close()
+  config.data.repeats_per_metre = -1.0
+  with pytest.raises(ValueError, match="repeats_per_metre must be a finite number >= 0"):
+    make_train_loader(config, log=lambda _: None)
+
+
 @pytest.mark.parametrize("cache_episodes, augment", [(2000, False), (5, True)])
 def test_resume_reproduces_the_uninterrupted_sequence(sim_dir, cache_episodes, augment):
   config = fx.tiny_config(sim_dir)

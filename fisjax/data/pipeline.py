@@ -73,6 +73,11 @@ def _rng(*entropy: int) -> np.random.Generator:
   return np.random.default_rng(np.random.SeedSequence([int(e) for e in entropy]))
 
 
+def _sliced(stats: Mapping[str, Any], n: int) -> dict[str, Any]:
+  """Normalisation stats of the first ``n`` dimensions (scalar entries, the counts, as they are)."""
+  return {k: np.asarray(v)[:n] if np.ndim(v) else v for k, v in stats.items()}
+
+
 def _per_step(value, num_steps: int, path: str, kind: str = "array"):
   """A per-episode value repeated over the steps, or a per-step value as it is."""
   if path.startswith("steps/"):
@@ -97,6 +102,10 @@ class _Dataset:
     self.source = rlds.RldsSource(self.name, entry["data_dir"], entry.get("version", None) or None,
                                   entry.get("split", "train"))
     self.use_plan = bool(config.model.loss.plan_tokens)
+    self.repeats_per_metre = float(config.data.get("repeats_per_metre", 0.0))
+    if not (math.isfinite(self.repeats_per_metre) and self.repeats_per_metre >= 0):
+      raise ValueError(f"config.data.repeats_per_metre must be a finite number >= 0 (per m), "
+                       f"got {self.repeats_per_metre!r}")
     self.roles = validation.required_paths(self.source, self.mapping, config.model,
                                            self.use_plan)
     validation.validate_features(self.source, self.mapping, entry, config.model, self.roles)
@@ -264,13 +273,25 @@ class _Dataset:
     n = self.hi - self.lo
     return episodes[n * b // self.num_blocks:n * (b + 1) // self.num_blocks]
 
+  def window_repeats(self, block: EpisodeBlock) -> np.ndarray:
+    """[N] int64 >= 1: how often each window of ``block`` appears in an epoch,
+    ``1 + round(repeats_per_metre * |dxyz|)`` with ``dxyz`` the raw translation (m) of its first
+    action (``config.data.repeats_per_metre``; 0: once each)."""
+    if self.repeats_per_metre <= 0:
+      return np.ones(block.num_steps, np.int64)
+    raw = normalization.unnormalize(block.actions[:, :3], _sliced(self.stats["action"], 3))
+    metres = np.sqrt(np.sum(np.square(raw, dtype=np.float64), axis=1))
+    return 1 + np.rint(self.repeats_per_metre * metres).astype(np.int64)
+
   def window_order(self, epoch: int, key: tuple[int, int]) -> np.ndarray:
     """The permutation of block ``key``'s windows (flat step ids) in ``epoch``."""
     cache_key = (epoch, *key)
     order = self._orders.get(cache_key)
     if order is None:
+      block = self.block(key)
+      ids = np.repeat(np.arange(block.num_steps), self.window_repeats(block))
       order = _rng(self.seed, _WINDOW_ORDER, self.index, self.process, epoch, *key).permutation(
-          self.block(key).num_steps)
+          ids)
       self._orders[cache_key] = order
       while len(self._orders) > 4:  # current and next blocks' orders, nothing older
         del self._orders[next(iter(self._orders))]
