@@ -12,12 +12,12 @@ evaluation runs too) alternate for at most the task's horizon. Only successful e
 
 ``--action-noise SIGMA`` (m; ``config.data.collect_action_noise``) collects DART-style
 (Laskey et al., 2017): the executed translation gets N(0, SIGMA^2) per axis at every decision,
-while the stored action stays the expert's clean one for the state reached.
-``--action-noise-relative R`` (``config.data.collect_action_noise_relative``) adds R times the
-length of the expert's move to that std, so that the long moves (the approach from the home
-pose, the carry after a grasp), which a policy misses by the most, get the most noise. The expert re-plans
+while the stored action stays the expert's clean one for the state reached. The expert re-plans
 from that state, so the data holds states off the expert's own path with the corrections back
-to it, which a policy's own errors lead it into.
+to it, which a policy's own errors lead it into. ``--action-noise-relative R``
+(``config.data.collect_action_noise_relative``) adds R times the length of the expert's move to
+that std, so that the long moves (the approach from the home pose, the carry after a grasp),
+which a policy misses by the most, get the most noise.
 
 An episode of ``T`` steps holds, at step ``t``, the observation before the ``t``-th action, that
 action (the expert's), the plan text of the expert's phase, and the reward of the transition
