@@ -190,10 +190,11 @@ def test_action_gap_against_hand_computed_errors():
 
 
 @pytest.mark.slow
-def test_teacher_forced_follows_the_expert_and_compares_each_decision():
+def test_paired_rollout_follows_its_driver_and_compares_each_decision():
   """close_box's expert drives; a 'policy' answering the expert's action shifted by 5 mm and
   0.1 rad is 5 mm / 5.73 degrees off at every decision, over exactly the decisions a plain
-  expert rollout takes before it is done."""
+  expert rollout takes before it is done. With the policy driving, the states are the shifted
+  actions' and the expert is asked at each of them."""
   import types  # noqa: PLC0415
 
   import sim_cache  # noqa: PLC0415
@@ -204,7 +205,7 @@ def test_teacher_forced_follows_the_expert_and_compares_each_decision():
   fns = types.SimpleNamespace(env=env, reset=reset, step=step, expert=expert)
   offset = jnp.array([0.003, -0.004, 0.0, 0.0, 0.1, 0.0, 0.0])
   keys = jax.random.split(jax.random.key(0), 4)  # tests/test_sim_env.py's batch
-  policy, experts, valid = imitation.teacher_forced(fns, lambda s: expert(s)[0] + offset, keys)
+  policy, experts, valid = imitation.paired_rollout(fns, lambda s: expert(s)[0] + offset, keys)
   # The reference: the expert alone, counting the decisions taken while not done.
   state, taken, moves = reset(keys), np.zeros(4, int), []
   for _ in range(env.horizon):
@@ -221,6 +222,21 @@ def test_teacher_forced_follows_the_expert_and_compares_each_decision():
   np.testing.assert_allclose(gap.rotation_deg, np.degrees(0.1), rtol=1e-4)
   assert gap.on_target == 1.0 and gap.gripper == 1.0
   np.testing.assert_allclose(gap.expert_mm, 1e3 * np.mean(moves), rtol=1e-5)
+
+  # The policy drives: the states are those of stepping expert + offset, and at each one the
+  # expert is asked again (it re-plans from where the policy went).
+  offset = jnp.array([0.02, -0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
+  policy, experts, valid = imitation.paired_rollout(fns, lambda s: expert(s)[0] + offset, keys,
+                                                    drive="policy")
+  state, asked = reset(keys), []
+  for t in range(policy.shape[1]):
+    action, _ = expert(state)
+    asked.append(np.asarray(action))
+    state = step(state, action + offset)
+  np.testing.assert_allclose(experts, np.stack(asked, axis=1), atol=1e-5)
+  np.testing.assert_allclose(policy - experts, np.broadcast_to(offset, policy.shape), atol=1e-5)
+  with pytest.raises(ValueError, match="drive must be one of"):
+    imitation.paired_rollout(fns, lambda s: expert(s)[0], keys, drive="both")
 
 
 def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):

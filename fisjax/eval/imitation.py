@@ -1,6 +1,6 @@
 """How far a trained policy's actions are from the expert's, along the expert's own episodes.
 
-    python -m fisjax.eval.imitation --workdir runs/tiny [--tasks all --step 800]
+    python -m fisjax.eval.imitation --workdir runs/tiny [--tasks all --step 800 --drive policy]
 
 A closed-loop success rate says *that* a policy fails, not why. This diagnostic runs the
 scripted expert (teacher forcing: the expert's action is the one executed) and at every decision
@@ -17,6 +17,11 @@ Small errors on both mean the policy imitates well and fails for closed-loop rea
 data (more steps or a larger model); small on ``train`` and large on ``unseen`` mean it
 memorised (more data). The translation error is the distance between the policy's and the
 expert's end-effector displacement (mm); in keyframe mode that is where the next keyframe lands.
+
+``--drive policy`` lets the policy act instead (its first action, System 2 fresh at every
+decision) and asks the expert, at each state the policy reached, what it would do from there.
+Where the policy's errors on the expert's episodes are small but grow along its own, the
+failure is covariate shift: its own misses lead into states it has not learned to correct from.
 """
 
 from __future__ import annotations
@@ -89,29 +94,40 @@ def action_gap(task: str, split: str, policy_actions: np.ndarray, expert_actions
              by_decision_mm=tuple(float(x) for x in by_decision))
 
 
-def teacher_forced(fns, act: Callable, keys: jax.Array) -> tuple[np.ndarray, np.ndarray,
-                                                                 np.ndarray]:
-  """Runs the expert from ``fns.reset(keys)`` and asks ``act(state) -> [B, 7]`` at each decision.
+#: Who acts along the compared episodes: the expert (teacher forcing: the policy is asked, the
+#: expert's action is executed) or the policy (its own episodes; the expert is asked what it
+#: would do from each state the policy reached, as DAgger labels them).
+DRIVERS = ("expert", "policy")
+
+
+def paired_rollout(fns, act: Callable, keys: jax.Array, drive: str = "expert"
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Runs from ``fns.reset(keys)``, asking both the expert and ``act(state) -> [B, 7]`` at each
+  decision and executing the action of ``drive`` (:data:`DRIVERS`).
 
   Args:
     fns: the env's :class:`fisjax.sim.env.Batched` functions.
     act: the policy's batched action in the given state (robot units).
     keys: [B] reset keys.
+    drive: ``"expert"`` (teacher forcing) or ``"policy"`` (the policy's own episodes).
 
   Returns:
     ``(policy [B, T, 7], expert [B, T, 7], valid [B, T])``: ``valid`` marks the decisions taken
     before the episode was done.
   """
+  if drive not in DRIVERS:
+    raise ValueError(f"drive must be one of {DRIVERS}, got {drive!r}")
   state = fns.reset(keys)
   policy, expert, valid = [], [], []
   for _ in range(fns.env.horizon):
     if np.all(np.asarray(state.done) > 0):
       break
     a_expert, _ = fns.expert(state)
-    policy.append(np.asarray(act(state)))
+    a_policy = np.asarray(act(state))
+    policy.append(a_policy)
     expert.append(np.asarray(a_expert))
     valid.append(np.asarray(state.done) == 0)
-    state = fns.step(state, a_expert)
+    state = fns.step(state, a_expert if drive == "expert" else a_policy)
   return tuple(np.stack(x, axis=1) for x in (policy, expert, valid))
 
 
@@ -130,7 +146,7 @@ def first_action_fn(policy_fn) -> Callable:
 
 
 def policy_action(first_action, params, env, prompts: dict) -> Callable:
-  """``act(state) -> [B, 7]`` for :func:`teacher_forced`: ``first_action`` (from
+  """``act(state) -> [B, 7]`` for :func:`paired_rollout`: ``first_action`` (from
   :func:`first_action_fn`) on each env's instruction, ``prompts`` being the tokenised
   ``env.task.instructions``."""
   cameras = tuple(env.camera_names)
@@ -143,9 +159,10 @@ def policy_action(first_action, params, env, prompts: dict) -> Callable:
   return act
 
 
-def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
-                   log=print) -> list[Gap]:
-  """:class:`Gap` of every task on its ``train`` and ``unseen`` initial states (module doc).
+def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=print,
+                   drive: str = "expert") -> list[Gap]:
+  """:class:`Gap` of every task on its ``train`` and ``unseen`` initial states (module doc),
+  along the episodes of ``drive`` (:data:`DRIVERS`).
 
   ``episodes`` per split, at most the collection's batch (``config.eval.episodes``); equal to
   it, the env programs are the collection's and load from the compilation cache.
@@ -170,7 +187,7 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int,
     splits = {"train": collect.episode_keys(task, 0, settings)[:episodes],
               "unseen": rollout_lib.reset_keys(0, 0, task, episodes)}
     for split, keys in splits.items():
-      gap = action_gap(task, split, *teacher_forced(fns, act, keys))
+      gap = action_gap(task, split, *paired_rollout(fns, act, keys, drive))
       gaps.append(gap)
       log(f"{task:>20s} {split:>6s}: {gap.translation_mm:6.1f} mm off "
           f"({100 * gap.on_target:3.0f}% within {ON_TARGET_M * 1e3:.0f} mm), "
@@ -223,6 +240,10 @@ def main(argv=None) -> int:
   parser = cli.policy_parser("python -m fisjax.eval.imitation", __doc__.split("\n\n")[1],
                              "imitation.md")
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
+  parser.add_argument("--drive", choices=DRIVERS, default="expert",
+                      help="who acts: the expert (teacher forcing, the default) or the policy "
+                           "(its own episodes, each decision compared with the expert's from "
+                           "the state the policy reached)")
   args = parser.parse_args(argv)
 
   policy, overrides = cli.load_policy(args, "imitation")
@@ -234,10 +255,11 @@ def main(argv=None) -> int:
   for t, why in skipped.items():
     print(f"imitation: skipping {t!r}: {why}")
   episodes = int(config.eval.episodes)
-  gaps = imitation_gaps(policy, config, tasks, episodes)
+  gaps = imitation_gaps(policy, config, tasks, episodes, drive=args.drive)
+  along = "the expert's episodes" if args.drive == "expert" else "the policy's own episodes"
   text = (f"Policy {policy.path} ({cli.describe(policy, overrides)}) against the scripted "
-          f"expert along the expert's episodes, {episodes} per split "
-          "(`python -m fisjax.eval.imitation`).\n\n"
+          f"expert along {along}, {episodes} per split "
+          f"(`python -m fisjax.eval.imitation --drive {args.drive}`).\n\n"
           + table(gaps) + "\n")
   out = cli.out_path(args, "imitation.md")
   with open(out, "w") as f:
