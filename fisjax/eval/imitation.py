@@ -243,7 +243,8 @@ def main(argv=None) -> int:
   parser.add_argument("--drive", choices=DRIVERS, default="expert",
                       help="who acts: the expert (teacher forcing, the default) or the policy "
                            "(its own episodes, each decision compared with the expert's from "
-                           "the state the policy reached)")
+                           "the state the policy reached; its table defaults to "
+                           "<workdir>/imitation_policy.md)")
   args = parser.parse_args(argv)
 
   policy, overrides = cli.load_policy(args, "imitation")
@@ -261,7 +262,8 @@ def main(argv=None) -> int:
           f"expert along {along}, {episodes} per split "
           f"(`python -m fisjax.eval.imitation --drive {args.drive}`).\n\n"
           + table(gaps) + "\n")
-  out = cli.out_path(args, "imitation.md")
+  # Each driver its own default file: a policy-driven run does not overwrite the teacher-forced one.
+  out = cli.out_path(args, "imitation.md" if args.drive == "expert" else "imitation_policy.md")
   with open(out, "w") as f:
     f.write(text)
   print(table(gaps))
