@@ -73,11 +73,6 @@ def _rng(*entropy: int) -> np.random.Generator:
   return np.random.default_rng(np.random.SeedSequence([int(e) for e in entropy]))
 
 
-def _sliced(stats: Mapping[str, Any], n: int) -> dict[str, Any]:
-  """Normalisation stats of the first ``n`` dimensions (scalar entries, the counts, as they are)."""
-  return {k: np.asarray(v)[:n] if np.ndim(v) else v for k, v in stats.items()}
-
-
 def _per_step(value, num_steps: int, path: str, kind: str = "array"):
   """A per-episode value repeated over the steps, or a per-step value as it is."""
   if path.startswith("steps/"):
@@ -279,7 +274,7 @@ class _Dataset:
     action (``config.data.repeats_per_metre``; 0: once each)."""
     if self.repeats_per_metre <= 0:
       return np.ones(block.num_steps, np.int64)
-    raw = normalization.unnormalize(block.actions[:, :3], _sliced(self.stats["action"], 3))
+    raw = normalization.unnormalize(block.actions, self.stats["action"])[:, :3]
     metres = np.sqrt(np.sum(np.square(raw, dtype=np.float64), axis=1))
     return 1 + np.rint(self.repeats_per_metre * metres).astype(np.int64)
 
