@@ -59,13 +59,6 @@ def _dataset_present(ds) -> bool:
   return _version_dir(ds) is not None
 
 
-def _sim_setting_keys(collect_lib) -> dict[str, str]:
-  """What the collector records in the sim dataset's metadata.json -> the config key that sets
-  it: the tasks, the episodes per task and :data:`fisjax.sim.collect.CONFIG_KEYS`."""
-  return {"tasks": "sim.tasks", "episodes_per_task": "data.episodes_per_task",
-          **collect_lib.CONFIG_KEYS}
-
-
 def _jsonable(value):
   return json.loads(json.dumps(value))  # tuples -> lists, numpy scalars are not expected here
 
@@ -93,8 +86,12 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   wanted = dataclasses.asdict(collect_lib.settings_from_config(config))
   wanted.update(tasks=list(collect_lib.resolve_tasks(config.sim.tasks, warn=False)),
                 episodes_per_task=int(config.data.episodes_per_task))
+  # What the collector records -> the config key that sets it: the tasks, the episodes per task
+  # and the Settings fields (collect.CONFIG_KEYS).
+  keys = {"tasks": "sim.tasks", "episodes_per_task": "data.episodes_per_task",
+          **collect_lib.CONFIG_KEYS}
   out = {}
-  for key, config_key in _sim_setting_keys(collect_lib).items():
+  for key, config_key in keys.items():
     have, want = _jsonable(stored.get(key)), _jsonable(wanted[key])
     if have is None and key in ("tasks", "episodes_per_task"):
       continue  # not recorded: nothing to compare with
