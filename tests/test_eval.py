@@ -229,7 +229,7 @@ def test_paired_rollout_follows_its_driver_and_compares_each_decision():
   policy, experts, valid = imitation.paired_rollout(fns, lambda s: expert(s)[0] + offset, keys,
                                                     drive="policy")
   state, asked = reset(keys), []
-  for t in range(policy.shape[1]):
+  for _ in range(policy.shape[1]):
     action, _ = expert(state)
     asked.append(np.asarray(action))
     state = step(state, action + offset)
