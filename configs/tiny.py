@@ -3,6 +3,7 @@
     python train.py --config configs/tiny.py --workdir runs/tiny
     python eval.py  --config configs/tiny.py --workdir runs/tiny
     python train.py --config configs/tiny.py:variant1 --workdir runs/tiny_v1   # input variant 1
+    python train.py --config configs/tiny.py:dagger --workdir runs/tiny_dagger  # + DAgger data
 
 Every field is documented where it is defined; `configs/fis7b.py` starts from this file and
 changes only values (mostly sizes). Units: metres, radians, pixels; images are uint8 RGB.
@@ -22,13 +23,26 @@ INPUT_VARIANTS = {
 }
 
 
+#: The DAgger round's dataset (``python -m fisjax.training.dagger``): the states a trained policy
+#: reached, labelled by the expert. Normalised with the demonstrations' statistics (stats_from),
+#: so that the policy un-normalises its actions with one set of them.
+DAGGER_DATASET = dict(name="fisjax_sim_dagger", data_dir="data", weight=1.0,
+                      mapping="fisjax_sim", version="", split="train", image_size=None,
+                      stats_from="fisjax_sim")
+
+
 def get_config(arg: str | None = None):
-  """The config; ``arg`` (the part after ``:`` in ``--config configs/tiny.py:<arg>``) names an
-  entry of :data:`INPUT_VARIANTS` (default ``paper``)."""
-  inputs = INPUT_VARIANTS.get(arg or "paper")
+  """The config; ``arg`` (the part after ``:`` in ``--config configs/tiny.py:<arg>``) is
+  comma-separated options: at most one entry of :data:`INPUT_VARIANTS` (default ``paper``) and
+  ``dagger`` (also train on :data:`DAGGER_DATASET`, weight 1 beside the demonstrations')."""
+  options = [a.strip() for a in (arg or "").split(",") if a.strip()]
+  dagger = "dagger" in options
+  variants = [a for a in options if a != "dagger"] or ["paper"]
+  inputs = INPUT_VARIANTS.get(variants[0]) if len(variants) == 1 else None
   if inputs is None:
     raise ValueError(f"configs/tiny.py:{arg}: unknown input variant; expected one of "
-                     f"{sorted(INPUT_VARIANTS)}")
+                     f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger' (e.g. "
+                     "'variant1,dagger')")
   config = ml_collections.ConfigDict()
   config.seed = 0
 
@@ -159,8 +173,13 @@ def get_config(arg: str | None = None):
           # Stored image size (H, W) when it differs from model.image_size: such images are
           # resized to the model's size. None: images must already be model.image_size.
           image_size=None,
+          # Normalise with another dataset's statistics (a name listed before this one); ""
+          # computes this dataset's own.
+          stats_from="",
       )),
   )
+  if dagger:
+    data.datasets += (ml_collections.ConfigDict(DAGGER_DATASET),)
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
   # DART-style collection: std (m, per axis) of the noise on the executed translation at every

@@ -35,8 +35,8 @@ PATHS = ("steps/observation/image", "steps/observation/depth", "steps/observatio
          "episode_metadata/intrinsics", "episode_metadata/extrinsics")
 
 
-def _read(path):
-  source = rlds.RldsSource(collect_lib.DATASET, path)
+def _read(path, name=collect_lib.DATASET):
+  source = rlds.RldsSource(name, path)
   return source, list(source.read(0, source.num_episodes, PATHS))
 
 
@@ -240,6 +240,102 @@ def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(c
     collect_lib.Settings(action_noise_relative=float("nan"))
 
 
+def test_dagger_driver_acts_first_and_the_expert_labels_every_state(collected):
+  """With a driver (DAgger), the driver's action is executed for each episode's first
+  ``lead_decisions`` decisions and the expert's afterwards, and every stored action is the
+  expert's for the state reached: an independent replay that executes exactly that from the same
+  keys meets every stored state. The episodes start from states of their own, and the
+  collection's compiled programs serve the rollout."""
+  push = np.array([0.03, -0.02, 0.01, 0.0, 0.0, 0.1, 1.0], np.float32)  # a "policy" that misses
+  driven = dataclasses.replace(SETTINGS, driver="a constant push")
+  keys = collect_lib.episode_keys(TASK, 0, driven)
+  assert not np.array_equal(np.asarray(keys), np.asarray(collect_lib.episode_keys(TASK, 0,
+                                                                                  SETTINGS)))
+  env = collect_lib.make_env(TASK, SETTINGS)
+  lead = collect_lib.lead_decisions(env, keys)
+  assert lead.shape == (BATCH,) and lead.min() >= 1 and lead.max() <= env.task.num_waypoints
+  np.testing.assert_array_equal(lead, collect_lib.lead_decisions(env, keys))  # keys fix it
+  collect_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
+  compiles, calls = [], []
+
+  def on_event(name, secs, **kw):
+    if name.endswith("backend_compile_duration"):
+      compiles.append(name)
+
+  def act(state):
+    calls.append(int(np.asarray(state.info["step"]).max()))
+    return np.tile(push, (BATCH, 1))
+
+  jax.monitoring.register_event_duration_secs_listener(on_event)
+  try:
+    out = collect_lib.rollout(TASK, driven, keys, act)
+  finally:
+    jax.monitoring.unregister_event_duration_listener(on_event)
+  assert not compiles, compiles
+  assert len(calls) == lead.max()  # asked only while some episode is led by it
+  steps = out["steps"]
+  reset, step, expert = sim_cache.batched(TASK)
+  state = reset(keys)
+  for t in range(steps["action"].shape[1]):
+    action, _ = expert(state)
+    valid = steps["valid"][:, t]
+    np.testing.assert_allclose(steps["obs"]["state"][valid, t],
+                               np.asarray(state.obs["state"])[valid], atol=1e-4)
+    np.testing.assert_allclose(steps["action"][valid, t], np.asarray(action)[valid], atol=1e-4)
+    executed = np.where((t < lead)[:, None], push, np.asarray(action))
+    state = step(state, executed.astype(np.float32))
+  np.testing.assert_array_equal(out["success"], np.asarray(state.metrics["success"]) > 0)
+
+
+def test_dagger_collection_counts_rollouts_and_records_its_driver(collected, tmp_path):
+  """``collect(driver=...)``: ``episodes`` rollouts per task, the successful ones written (with
+  the expert as the driver every one succeeds that the expert's would), the driver recorded in
+  the metadata; a resume with another driver is refused."""
+  fns = collect_lib._batched(TASK, SETTINGS)
+  driver = collect_lib.Driver("the expert", lambda task, env: lambda s: fns.expert(s)[0])
+  result = collect_lib.collect(TASK, BATCH, str(tmp_path), settings=SETTINGS, driver=driver,
+                               name="fisjax_sim_dagger", progress=False, log=lambda *_: None)
+  stats = result["stats"][TASK]
+  assert stats["attempts"] == BATCH and stats["kept"] == stats["successes"] >= 1
+  source, episodes = _read(tmp_path, "fisjax_sim_dagger")
+  assert source.num_episodes == stats["kept"]
+  meta = source.builder.info.metadata
+  assert meta["settings"]["driver"] == "the expert" and meta["rollouts_per_task"] == BATCH
+  assert meta["episodes"] == {TASK: stats["kept"]} and "episodes_per_task" not in meta
+  clean = _read(collected[0])[1]  # the clean collection's first actions: other initial states
+  assert not any(np.array_equal(a["steps/action"][0], b["steps/action"][0])
+                 for a in episodes for b in clean)
+
+  # train.py (configs/tiny.py:dagger) checks the round's settings as the demonstrations'; a
+  # missing round is an error that names the command making it (never collected silently).
+  from fisjax.training import trainer  # noqa: PLC0415
+  config = fisjax.load_config("tiny:dagger", {
+      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
+      "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
+      "data.episodes_per_task": EPISODES})
+  config.data.datasets[0].data_dir = str(collected[0])
+  config.data.datasets[1].data_dir = str(tmp_path)
+  trainer.ensure_dataset(config, log=lambda *_: None)
+  config.sim.image_size = 32
+  with pytest.raises(trainer.UnavailableError, match="'fisjax_sim'.*sim.image_size: dataset 16"):
+    trainer.ensure_dataset(config, log=lambda *_: None)
+  config.data.datasets = config.data.datasets[1:]  # the round alone: its own check
+  with pytest.raises(trainer.UnavailableError, match="'fisjax_sim_dagger'.*sim.image_size"):
+    trainer.ensure_dataset(config, log=lambda *_: None)
+  config.data.datasets[0].data_dir = str(tmp_path / "elsewhere")
+  with pytest.raises(trainer.UnavailableError, match="python -m fisjax.training.dagger"):
+    trainer.ensure_dataset(config, log=lambda *_: None)
+
+  other = collect_lib.Driver("another policy", driver.act_for)
+  stage = collect_lib.staging_dir(str(tmp_path / "resume"))
+  os.makedirs(stage)
+  with open(os.path.join(stage, "settings.json"), "w") as f:
+    json.dump(dataclasses.asdict(dataclasses.replace(SETTINGS, driver="the expert")), f)
+  with pytest.raises(ValueError, match=r"'driver': \('the expert', 'another policy'\)"):
+    collect_lib.collect(TASK, BATCH, str(tmp_path / "resume"), settings=SETTINGS,
+                        driver=other, progress=False, log=lambda *_: None)
+
+
 def test_successful_episodes_keeps_successes_and_their_valid_prefix():
   horizon = 5
   valid = np.arange(horizon) < np.array([3, 5, 2])[:, None]
@@ -340,3 +436,20 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
     for part in key.split("."):
       node = node[part]
     assert (node.split(",") if key == "sim.tasks" else node) == have, key
+
+
+def test_dagger_cli_loads_the_run_and_rejects_bad_arguments(trained_run, tmp_path, capsys):
+  """``python -m fisjax.training.dagger``'s path up to the first env: the run's policy loads and
+  becomes a driver named by its checkpoint; a bad task is an error naming the valid ones, and a
+  rollout count below 1 is refused by the parser (the rollouts: the driver tests above)."""
+  from fisjax.training import dagger  # noqa: PLC0415
+
+  with pytest.raises(ValueError, match=r"unknown task 'closebox'"):
+    dagger.main(["--workdir", trained_run["workdir"], "--tasks", "closebox",
+                 "--data-dir", str(tmp_path)])
+  with pytest.raises(SystemExit):
+    dagger.main(["--workdir", trained_run["workdir"], "--rollouts", "0"])
+  assert "--rollouts must be >= 1, got 0" in capsys.readouterr().err
+  policy = fisjax.load_policy(trained_run["workdir"])
+  driver = dagger.policy_driver(policy)
+  assert driver.name == f"policy step {policy.step} of {policy.path}"

@@ -281,6 +281,46 @@ def test_mixture_weights_respected(mix_dir):
   loader.close()
 
 
+def test_stats_from_normalises_with_another_datasets_statistics(sim_dir, tmp_path):
+  """A dataset with ``stats_from`` (a DAgger round beside its demonstrations) is normalised with
+  the named dataset's statistics, not its own: its actions against a float64 reference of the
+  other's quantiles; the checkpointed stats agree; a name not listed before it is an error."""
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  from fisjax.data import rlds_writer  # pylint: disable=g-import-not-at-top
+  far = [fx.sim_episode(i) for i in range(40, 46)]  # action[1] = i: far outside sim_dir's 0..11
+  for e in far:
+    e["steps"]["action"][:, 0] *= 3.0
+  rlds_writer.write_rlds_dataset(tmp_path, "far", iter(far), rlds_writer.sim_features(
+      image_size=fx.IMAGE, num_points=fx.POINTS))
+  config = fx.tiny_config(sim_dir)
+  first = dict(config.data.datasets[0])
+  second = dict(first, name="far", data_dir=str(tmp_path), stats_from="fisjax_sim")
+  config.data.datasets = tuple(ml_collections.ConfigDict(e) for e in (first, second))
+  loader = make_train_loader(config, return_info=True, log=lambda _: None)
+  assert loader.norm_stats["far"] == loader.norm_stats["fisjax_sim"]
+  sim_actions = np.concatenate([fx.sim_episode(i)["steps"]["action"]
+                                for i in range(SIM_EPISODES)])
+  a_stats = _q99_stats(sim_actions, np.arange(7) < 6)
+  originals = _original_index(tmp_path, "far")
+  h_count, checked = config.model.action_chunk, 0
+  for batch in _batches(loader, 4):
+    info = batch["info"]
+    for k in np.flatnonzero(info["dataset"] == 1):
+      ep = far[originals[info["episode"][k]] - 40]["steps"]
+      t, length = int(info["t"][k]), len(ep["action"])
+      steps = [min(t + h, length - 1) for h in range(h_count)]
+      np.testing.assert_allclose(batch["actions"][k],
+                                 _ref_normalize(ep["action"][steps].astype(np.float64), a_stats),
+                                 atol=1e-5)
+      checked += 1
+  assert checked > 0
+  loader.close()
+  config.data.datasets = tuple(ml_collections.ConfigDict(e) for e in
+                               (dict(second, stats_from="bridge"), first))
+  with pytest.raises(ValueError, match=r"stats_from='bridge' must name a dataset listed before"):
+    make_train_loader(config, log=lambda _: None)
+
+
 def test_tfrecord_bridge_mixed_with_array_record_sim(mix_dir):
   import ml_collections  # pylint: disable=g-import-not-at-top
   config = _bridge_config(mix_dir)

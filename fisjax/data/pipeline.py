@@ -86,7 +86,7 @@ class _Dataset:
   """One dataset of the mixture: its source, mapping, stats, shard and decoded blocks."""
 
   def __init__(self, index: int, entry, config, seed: int, process_index: int,
-               process_count: int, log: Callable[[str], None]):
+               process_count: int, log: Callable[[str], None], stats: dict | None = None):
     self.index = index
     self.seed, self.process = seed, process_index
     self.entry = entry
@@ -113,11 +113,20 @@ class _Dataset:
       state_mask = mappings_lib.state_norm_mask(self.mapping, config.model.state_dim)
     except ValueError as e:
       raise ValueError(f"dataset {self.name!r}, mapping {self.mapping_name!r}: {e}") from None
-    self.stats = normalization.load_or_compute_stats(
-        dataset=self.name, version_dir=self.source.version_dir, mapping_name=self.mapping_name,
-        fingerprint=self.mapping.fingerprint(), num_episodes=self.source.num_episodes,
-        read_action_state=self._read_action_state, action_mask=action_mask,
-        state_mask=state_mask, log=log)
+    if stats is not None:  # another dataset's (stats_from): its normalisation masks must agree
+      for part, mask in (("action", action_mask), ("state", state_mask)):
+        if list(stats[part]["mask"]) != [bool(m) for m in mask]:
+          raise ValueError(
+              f"dataset {self.name!r}: stats_from={entry['stats_from']!r} normalises {part} "
+              f"dimensions {stats[part]['mask']}, this dataset's mapping "
+              f"{self.mapping_name!r} {[bool(m) for m in mask]}")
+      self.stats = stats
+    else:
+      self.stats = normalization.load_or_compute_stats(
+          dataset=self.name, version_dir=self.source.version_dir,
+          mapping_name=self.mapping_name, fingerprint=self.mapping.fingerprint(),
+          num_episodes=self.source.num_episodes, read_action_state=self._read_action_state,
+          action_mask=action_mask, state_mask=state_mask, log=log)
 
     n = self.source.num_episodes
     if n < process_count:
@@ -332,8 +341,17 @@ class TrainLoader:
     for key in _DEFAULT_AUGMENT:
       if f"augment_{key}" in data:
         self._augment[key] = data[f"augment_{key}"]
-    self._datasets = [_Dataset(i, e, config, self.seed, process_index, process_count, log)
-                      for i, e in enumerate(entries)]
+    self._datasets: list[_Dataset] = []
+    for i, e in enumerate(entries):
+      # stats_from: normalised with an earlier dataset's statistics (e.g. DAgger data beside the
+      # demonstrations it corrects), so one set of statistics un-normalises the policy's actions.
+      source = e.get("stats_from", "") or None
+      if source is not None and source not in names[:i]:
+        raise ValueError(f"config.data.datasets[{i}] ({names[i]!r}): stats_from={source!r} "
+                         f"must name a dataset listed before it, one of {names[:i]}")
+      stats = None if source is None else self._datasets[names.index(source)].stats
+      self._datasets.append(_Dataset(i, e, config, self.seed, process_index, process_count,
+                                     log, stats))
     self.norm_stats = {d.name: copy.deepcopy(d.stats) for d in self._datasets}
     self._position = self._initial_position()
     self._prefetch = max(0, int(data.get("prefetch", 2)))

@@ -9,13 +9,17 @@ import os
 from typing import Any
 
 
-def policy_parser(prog: str, description: str, out_name: str) -> argparse.ArgumentParser:
-  """A parser with ``--workdir``, ``--step``, ``--out`` (default ``<workdir>/<out_name>``) and
-  ``--set model.KEY=VALUE`` (repeatable); the caller adds its own arguments."""
+def policy_parser(prog: str, description: str,
+                  out_name: str | None = None) -> argparse.ArgumentParser:
+  """A parser with ``--workdir``, ``--step``, ``--out`` (default ``<workdir>/<out_name>``; none
+  when ``out_name`` is None) and ``--set model.KEY=VALUE`` (repeatable); the caller adds its own
+  arguments."""
   parser = argparse.ArgumentParser(prog=prog, description=description)
   parser.add_argument("--workdir", default="runs/tiny", help="the training run")
   parser.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
-  parser.add_argument("--out", default=None, help=f"Markdown table (default <workdir>/{out_name})")
+  if out_name is not None:
+    parser.add_argument("--out", default=None,
+                        help=f"Markdown table (default <workdir>/{out_name})")
   parser.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
                       help="an inference-time model setting on top of the run's (repeatable; "
                            "a Python literal or a bare string), e.g. "

@@ -136,7 +136,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
 
   t_start = time.perf_counter()
   cache_before = utils.compilation_cache_counts()
-  policy_fn = policy.policy_fn(dataset=_sim_dataset(policy))
+  policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
   loop_options = {"temporal_ensemble": bool(ev.temporal_ensemble)}
   if "ensemble_weight" in ev:
     loop_options["ensemble_weight"] = float(ev.ensemble_weight)
@@ -222,7 +222,7 @@ def _method_name(policy) -> str:
   return f"fisjax {mc.variant} (step {policy.step})"
 
 
-def _sim_dataset(policy) -> str | None:
+def sim_stats_dataset(policy) -> str | None:
   """The statistics to act with: the sim dataset's when the run trained on several."""
   stats = policy.norm_stats
   if "action" in stats or len(stats) <= 1:

@@ -169,9 +169,10 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
   """
   from fisjax import sim  # noqa: PLC0415
   from fisjax.eval import rollout as rollout_lib  # noqa: PLC0415
+  from fisjax.eval.evaluate import sim_stats_dataset  # noqa: PLC0415
   from fisjax.sim import collect  # noqa: PLC0415
 
-  policy_fn = policy.policy_fn()
+  policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
   first_action = first_action_fn(policy_fn)
   settings = collect.settings_from_config(config)
   if not 1 <= episodes <= settings.batch:

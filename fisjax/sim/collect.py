@@ -24,6 +24,14 @@ action (the expert's), the plan text of the expert's phase, and the reward of th
 (1 on the last step, where the task succeeded). ``is_first`` is set at step 0, ``is_last`` and
 ``is_terminal`` at step ``T - 1``: its action reaches success, and no step after it is stored.
 
+``driver`` (:class:`Driver`; ``python -m fisjax.training.dagger``) collects a DAgger round (Ross et
+al., 2011): a trained policy acts for the first decisions of each episode (one to the task's
+number of keyframes, drawn per episode) and the expert for the rest, while every step stores the
+expert's action for the state reached. The states are the policy's own, misses included, and the
+labels the expert's way on from them. ``episodes`` then counts rollouts per task, and the
+successful ones are kept (the expert's labels from a state it could not recover from would teach
+nothing); their initial states are new, drawn from the driver's name.
+
 Resumable. Each batch is written as its own shard (``<out>/.collect.fisjax_sim/<task>/
 <k>.npz``, atomically: written under a temporary name, then renamed), and a re-run with the
 same settings skips the shards present, so an interrupted run continues where it stopped and
@@ -48,7 +56,8 @@ import sys
 import time
 import types
 import warnings
-from typing import Any, Iterator, Sequence
+import zlib
+from typing import Any, Callable, Iterator, Sequence
 
 import jax
 import numpy as np
@@ -84,6 +93,8 @@ class Settings:
       at every decision (DART); the stored action is the expert's. 0: none.
     action_noise_relative: more std per metre of the expert's move: a decision whose clean
       translation is ``d`` gets ``action_noise + action_noise_relative * |d|`` (m, per axis).
+    driver: the name of the :class:`Driver` whose policy leads the episodes (DAgger), set by
+      :func:`collect`; "" for the expert's own demonstrations.
   """
   batch: int = 16
   seed: int = 0
@@ -96,6 +107,7 @@ class Settings:
   distractors: int = 0
   action_noise: float = 0.0
   action_noise_relative: float = 0.0
+  driver: str = ""
 
   def __post_init__(self):
     for name, unit in (("action_noise", " (m)"), ("action_noise_relative", "")):
@@ -113,9 +125,9 @@ class Settings:
       raise ValueError(f"mode must be one of {env_lib.MODES}, got {self.mode!r}")
 
 
-#: Each :class:`Settings` field but batch and seed -> the config key that sets it. train.py
-#: compares these with a present dataset's metadata (fisjax.training.trainer); batch and seed
-#: only choose which episodes are drawn, not what kind.
+#: Each :class:`Settings` field but batch, seed and driver -> the config key that sets it.
+#: train.py compares these with a present dataset's metadata (fisjax.training.trainer); batch and
+#: seed only choose which episodes are drawn, not what kind, and driver is the collection's.
 CONFIG_KEYS = {
     "mode": "sim.mode", "image_size": "sim.image_size", "num_points": "sim.num_points",
     "point_bounds": "model.pointcloud.bounds", "colours": "sim.domain.colours",
@@ -169,10 +181,33 @@ def resolve_tasks(tasks: str | Sequence[str], warn=True) -> tuple[str, ...]:
 # ------------------------------------------------------------------------------------------------
 # Rollouts.
 
+@dataclasses.dataclass(frozen=True)
+class Driver:
+  """A policy that acts instead of the expert for each episode's first decisions (DAgger).
+
+  Attributes:
+    name: what identifies the policy (e.g. its checkpoint): recorded as ``Settings.driver``, so a
+      resume with another policy is refused, and folded into the reset keys.
+    act_for: ``(task, env) -> act``, ``act(state) -> [B, 7]`` the policy's actions (robot
+      units) for a batch of the task's env states.
+  """
+  name: str
+  act_for: Callable[[str, env_lib.Env], Callable[[Any], Any]]
+
+
+def lead_decisions(env: env_lib.Env, rngs: jax.Array) -> np.ndarray:
+  """``[B]`` decisions for which the driver acts in the episodes of reset keys ``rngs``: uniform
+  in ``1 .. env.task.num_waypoints * env.expert_period`` (each keyframe's state reachable by the
+  policy), a pure function of the keys."""
+  rngs = np.asarray(rngs, np.uint32).reshape(len(rngs), -1)
+  most = env.task.num_waypoints * env.expert_period
+  return np.asarray([np.random.default_rng(k.tolist()).integers(1, most + 1) for k in rngs])
+
+
 def _env_settings(settings: Settings) -> Settings:
-  """``settings`` without what only the rollout uses (the DART noise): the key under which envs
-  and their compiled programs are shared."""
-  return dataclasses.replace(settings, action_noise=0.0, action_noise_relative=0.0)
+  """``settings`` without what only the rollout uses (the DART noise, the driver): the key under
+  which envs and their compiled programs are shared."""
+  return dataclasses.replace(settings, action_noise=0.0, action_noise_relative=0.0, driver="")
 
 
 def make_env(task: str, settings: Settings) -> env_lib.Env:
@@ -199,7 +234,8 @@ def _batched_env(task: str, settings: Settings) -> env_lib.Batched:
   return fns
 
 
-def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
+def rollout(task: str, settings: Settings, rngs: jax.Array,
+            act: Callable[[Any], Any] | None = None) -> dict:
   """One batch of expert episodes, as host arrays.
 
   The env's batched reset, step and expert (:func:`fisjax.sim.batched`) alternate in a Python
@@ -209,6 +245,8 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
 
   Args:
     rngs: [batch] reset keys (:func:`episode_keys`).
+    act: a driver's ``act(state) -> [B, 7]`` (:class:`Driver`): executed instead of the expert's
+      action at each episode's first :func:`lead_decisions` decisions; the expert's is stored.
 
   Returns:
     ``steps`` (``obs/<key>``, ``action``, ``phase``, ``reward``, ``valid``; each [B, T, ...], T
@@ -229,7 +267,8 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
   # gets the same noise.
   noise = (np.random.default_rng(np.asarray(rngs).ravel().tolist())
            if settings.action_noise > 0 or settings.action_noise_relative > 0 else None)
-  for _ in range(env.horizon):
+  lead = lead_decisions(env, rngs) if act is not None else np.zeros(len(rngs), np.int64)
+  for t in range(env.horizon):
     action, phase = expert(state)
     executed = action
     if noise is not None:  # on the host, as eval.py steps (the same env program)
@@ -237,6 +276,8 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
       std = (settings.action_noise + settings.action_noise_relative
              * np.linalg.norm(executed[:, :3], axis=1, keepdims=True))  # [B, 1], m
       executed[:, :3] += std * noise.standard_normal((len(executed), 3))
+    if np.any(t < lead):
+      executed = np.where((t < lead)[:, None], np.asarray(act(state)), np.asarray(executed))
     new = step(state, executed)
     done = np.asarray(state.done) > 0
     steps.append(jax.device_get({"obs": {k: state.obs[k] for k in _OBS_KEYS},
@@ -252,6 +293,8 @@ def rollout(task: str, settings: Settings, rngs: jax.Array) -> dict:
 def episode_keys(task: str, shard: int, settings: Settings) -> jax.Array:
   """The ``[batch]`` reset keys of batch ``shard`` of ``task`` (fixed by the settings)."""
   key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), _DATA_STREAM)
+  if settings.driver:  # a DAgger round's episodes start from states of their own
+    key = jax.random.fold_in(key, zlib.crc32(settings.driver.encode()) & 0x7FFFFFFF)
   key = jax.random.fold_in(jax.random.fold_in(key, tasks_lib.TASKS.index(task)), shard)
   return jax.random.split(key, settings.batch)
 
@@ -358,15 +401,18 @@ def _task_shards(stage: str, task: str) -> list[dict]:
 # ------------------------------------------------------------------------------------------------
 # The dataset.
 
-def _episodes(stage: str, tasks: Sequence[str], episodes: int,
+def _episodes(stage: str, tasks: Sequence[str], episodes: int | None,
               settings: Settings) -> Iterator[dict]:
-  """The first ``episodes`` successful episodes of each task, as the RLDS writer takes them."""
+  """The first ``episodes`` (None: all) successful episodes of each task, as the RLDS writer
+  takes them."""
   for task in tasks:
     env = make_env(task, settings)
     intrinsics = np.asarray(env.cameras[0].intrinsics, np.float32)
     plan = np.asarray(env.task.plan, object)
-    left = episodes
-    for shard in _task_shards(stage, task):
+    shards = _task_shards(stage, task)
+    left = sum(len(s["lengths"]) for s in shards) if episodes is None else episodes
+    wanted = left
+    for shard in shards:
       starts = np.concatenate([[0], np.cumsum(shard["lengths"])])
       for e in range(min(left, len(shard["lengths"]))):
         sl = slice(starts[e], starts[e + 1])
@@ -389,7 +435,7 @@ def _episodes(stage: str, tasks: Sequence[str], episodes: int,
         }
       left -= min(left, len(shard["lengths"]))
     if left:
-      raise AssertionError(f"collect: task {task!r} has {episodes - left} of {episodes} episodes")
+      raise AssertionError(f"collect: task {task!r} has {wanted - left} of {wanted} episodes")
 
 
 def _table(stats: dict[str, dict]) -> str:
@@ -403,18 +449,21 @@ def _table(stats: dict[str, dict]) -> str:
 
 def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = "data", *,
             settings: Settings | None = None, name: str = DATASET, overwrite: bool = False,
-            keep_shards: bool = False, progress: bool = True, log=print) -> dict:
+            keep_shards: bool = False, progress: bool = True, driver: Driver | None = None,
+            log=print) -> dict:
   """Collects ``episodes`` successful expert episodes per task into ``<out>/<name>/1.0.0``.
 
   Args:
     tasks: ``"all"`` (the implemented tasks), comma-separated names, or a sequence of names.
-    episodes: successful episodes kept per task.
+    episodes: successful episodes kept per task; with a ``driver``, rollouts per task (their
+      successful episodes are kept, however many).
     out: the tfds data directory.
     settings: batch, seed, mode, image size, points, domain randomisation (:class:`Settings`).
     name: the dataset's name.
     overwrite: replace an existing dataset; otherwise an existing one is left as it is.
     keep_shards: keep the per-batch shards after the dataset is written.
     progress: show a tqdm progress bar.
+    driver: a policy that leads each episode (DAgger, module docstring); None: the expert alone.
     log: where the table and messages go.
 
   Returns:
@@ -428,7 +477,8 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
   from fisjax.data import rlds, rlds_writer  # noqa: PLC0415
 
   t_start = time.time()
-  settings = settings or Settings()
+  settings = dataclasses.replace(settings or Settings(),
+                                 driver=driver.name if driver is not None else "")
   if int(episodes) != episodes or episodes < 1:
     raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
   tasks = resolve_tasks(tasks)
@@ -452,48 +502,62 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
       shards = _task_shards(stage, task)
       attempts = sum(int(s["attempts"]) for s in shards)
       successes = sum(int(s["successes"]) for s in shards)
+      done = (lambda: attempts >= episodes) if driver else (lambda: successes >= episodes)
       if bar is not None:
         bar.set_description(task)
-        bar.update(min(successes, episodes))
-      while successes < episodes:
-        if attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
+        bar.update(min(attempts if driver else successes, episodes))
+      act = driver.act_for(task, make_env(task, settings)) if driver and not done() else None
+      while not done():
+        if driver is None and attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
           raise RuntimeError(
               f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
               f"({successes / attempts:.1%}); {episodes} successes need more than "
               f"{MAX_ATTEMPTS_PER_EPISODE} attempts each. Fix the task's expert.")
-        out_k = rollout(task, settings, episode_keys(task, len(shards), settings))
+        out_k = rollout(task, settings, episode_keys(task, len(shards), settings), act)
         shard = successful_episodes(out_k)
         write_shard(_shard_path(stage, task, len(shards)), shard)
         shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
+        new = (min(int(shard["attempts"]), episodes - attempts) if driver
+               else min(int(shard["successes"]), episodes - successes))
         attempts += int(shard["attempts"])
-        new = min(int(shard["successes"]), episodes - successes)
         successes += int(shard["successes"])
         if bar is not None:
           bar.update(new)
           bar.set_postfix(success=f"{successes / attempts:.2f}", refresh=False)
       stats[task] = {"attempts": attempts, "successes": successes,
-                     "rate": successes / max(attempts, 1), "kept": episodes,
-                     "seconds": time.time() - t0}
+                     "rate": successes / max(attempts, 1),
+                     "kept": successes if driver else episodes, "seconds": time.time() - t0}
   finally:
     if bar is not None:
       bar.close()
 
   rates = [s["rate"] for s in stats.values()]
-  metadata = {"tasks": list(tasks), "episodes_per_task": int(episodes),
-              "settings": dataclasses.asdict(settings),
+  kept = sum(s["kept"] for s in stats.values())
+  if kept == 0:
+    raise RuntimeError(f"collect: no episode of {sum(s['attempts'] for s in stats.values())} "
+                       f"succeeded ({driver.name if driver else 'the expert'} leading); "
+                       "nothing to write")
+  metadata = {"tasks": list(tasks), "settings": dataclasses.asdict(settings),
               "expert_success": {t: s["rate"] for t, s in stats.items()},
               "made_by": "python -m fisjax.sim.collect"}
-  log(f"collect: writing {episodes * len(tasks)} episodes to {os.path.join(out, name, VERSION)}")
+  if driver:
+    metadata.update(rollouts_per_task=int(episodes), made_by="python -m fisjax.training.dagger",
+                    episodes={t: s["kept"] for t, s in stats.items()})
+  else:
+    metadata.update(episodes_per_task=int(episodes))
+  log(f"collect: writing {kept} episodes to {os.path.join(out, name, VERSION)}")
   path = rlds_writer.write_rlds_dataset(
-      out, name, _episodes(stage, tasks, episodes, settings),
+      out, name, _episodes(stage, tasks, None if driver else episodes, settings),
       rlds_writer.sim_features(image_size=settings.image_size, num_points=settings.num_points),
       version=VERSION, metadata=metadata, overwrite=overwrite,
-      description="Scripted-expert demonstrations of the fisjax MJX suite (fisjax.sim.collect).")
+      description=(f"DAgger round of the fisjax MJX suite: {driver.name} leading, the scripted "
+                   "expert labelling (fisjax.training.dagger)." if driver else
+                   "Scripted-expert demonstrations of the fisjax MJX suite (fisjax.sim.collect)."))
   if not keep_shards:
     shutil.rmtree(stage, ignore_errors=True)
   seconds = time.time() - t_start
   log(_table(stats))
-  log(f"collect: {episodes * len(tasks)} episodes of {len(tasks)} tasks in {seconds:.0f} s")
+  log(f"collect: {kept} episodes of {len(tasks)} tasks in {seconds:.0f} s")
   log(f"expert success: mean={float(np.mean(rates)):.3f} min={float(np.min(rates)):.3f}")
   return {"path": str(path), "stats": stats, "mean_success": float(np.mean(rates)),
           "min_success": float(np.min(rates)), "seconds": seconds}

@@ -47,6 +47,8 @@ class UnavailableError(RuntimeError):
 # The dataset.
 
 SIM_DATASET = "fisjax_sim"
+#: A DAgger round's data (fisjax.training.dagger): made by a trained policy, never built here.
+DAGGER_DATASET = "fisjax_sim_dagger"
 
 
 def _version_dir(ds):
@@ -133,11 +135,16 @@ def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
   config's settings (:func:`sim_dataset_mismatches`). Other datasets are the user's; the loader
   reports them."""
   for ds in config.data.datasets:
-    if ds.name != SIM_DATASET:
+    if ds.name not in (SIM_DATASET, DAGGER_DATASET):
       continue
     if _dataset_present(ds):
       _check_sim_dataset(config, ds)
       continue
+    if ds.name == DAGGER_DATASET:
+      raise UnavailableError(
+          f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r}: a DAgger round's data "
+          "comes from a trained policy; make it with `python -m fisjax.training.dagger "
+          f"--workdir <a run trained on {SIM_DATASET!r}> --data-dir {ds.data_dir}`")
     if not config.data.build_if_missing:
       raise UnavailableError(
           f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r} and "
