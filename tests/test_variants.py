@@ -139,3 +139,12 @@ def test_input_variants_are_the_papers():
   with pytest.raises(ValueError, match=r"unknown input variant; expected one of \['paper', "
                                        r"'variant1', 'variant2', 'variant3'\]"):
     fisjax.load_config("tiny:variant4")
+  # "dagger" adds the DAgger round (normalised with the demonstrations' statistics) to any
+  # variant; two variants at once are refused.
+  c = fisjax.load_config("tiny:variant1,dagger")
+  assert c.model.system1_inputs == ("image", "state")
+  assert [(d.name, d.stats_from) for d in c.data.datasets] == [
+      ("fisjax_sim", ""), ("fisjax_sim_dagger", "fisjax_sim")]
+  assert len(fisjax.load_config("tiny").data.datasets) == 1
+  with pytest.raises(ValueError, match="unknown input variant"):
+    fisjax.load_config("tiny:variant1,variant2")
