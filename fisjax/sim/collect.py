@@ -455,8 +455,9 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
 
   Args:
     tasks: ``"all"`` (the implemented tasks), comma-separated names, or a sequence of names.
-    episodes: successful episodes kept per task; with a ``driver``, rollouts per task (their
-      successful episodes are kept, however many).
+    episodes: successful episodes kept per task; with a ``driver``, rollouts per task (whole
+      batches: rounded up to a multiple of ``settings.batch``; their successful episodes are
+      kept, however many).
     out: the tfds data directory.
     settings: batch, seed, mode, image size, points, domain randomisation (:class:`Settings`).
     name: the dataset's name.

@@ -17,7 +17,7 @@ statistics un-normalises the policy's actions.
 
 The policy acts as :mod:`fisjax.eval.imitation` drives it: its chunk's first action with System 2
 run fresh at every decision (eval.py's runner refreshes System 2 once per ``slow_fast_ratio``
-steps; in keyframe mode an episode has 2-8 decisions). The envs are the run's (its config's sim
+steps; a keyframe-mode episode has only a few decisions). The envs are the run's (its config's sim
 section), so their compiled programs load from the run's compilation cache.
 """
 
@@ -56,7 +56,8 @@ def main(argv=None) -> int:
   parser = cli.policy_parser("python -m fisjax.training.dagger", __doc__.split("\n\n")[1])
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
   parser.add_argument("--rollouts", type=int, default=100,
-                      help="policy-led rollouts per task (their successful ones are kept)")
+                      help="policy-led rollouts per task, in whole batches of the run's "
+                           "eval.episodes (rounded up); their successful ones are kept")
   parser.add_argument("--data-dir", default="data",
                       help=f"tfds data directory; the dataset goes to "
                            f"<data-dir>/{trainer.DAGGER_DATASET}")
