@@ -22,6 +22,9 @@ How data flows:
   takes them all in a random permutation. Windows (System 2 at ``t-j``, System 1 at ``t``,
   the action chunk) are built by NumPy indexing (fisjax/data/windows.py).
 - Each sample of a batch picks its dataset at random with the config's weights.
+- Each dataset is normalised with its own statistics, or with an earlier dataset's when its
+  entry names one in ``stats_from`` (a DAgger round beside its demonstrations: one set of
+  statistics then un-normalises the policy's actions).
 - Randomness is a pure function of ``config.data.shuffle_seed`` and positions: permutations of
   (seed, dataset, process, epoch, block), per-batch draws (dataset choice, ``j``, augmentation,
   point sampling) of (seed, process, batch index). So the data position is a few integers per

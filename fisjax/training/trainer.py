@@ -132,8 +132,9 @@ def _check_sim_dataset(config: ml_collections.ConfigDict, ds) -> None:
 def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
   """Builds the built-in sim dataset first if it is configured, missing and
   ``config.data.build_if_missing``; checks that a sim dataset present was collected with the
-  config's settings (:func:`sim_dataset_mismatches`). Other datasets are the user's; the loader
-  reports them."""
+  config's settings (:func:`sim_dataset_mismatches`), and a DAgger round's the same way (one
+  missing is an error naming the command that makes it). Other datasets are the user's; the
+  loader reports them."""
   for ds in config.data.datasets:
     if ds.name not in (SIM_DATASET, DAGGER_DATASET):
       continue
