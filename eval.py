@@ -70,8 +70,8 @@ def main(argv):
     print(f"eval.py: model overrides on top of the checkpoint's config: {overrides}", flush=True)
     fisjax.apply_overrides(policy.config, overrides)
   config.model = policy.config.model  # the architecture the params were trained with
-  if config.train.compilation_cache_dir:  # reuse the compiled env steps of earlier evaluations
-    trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
+  # Reuse the compiled env steps of the collection and of earlier evaluations.
+  trainer.use_run_compilation_cache(config, workdir)
   tag = _domain_tag(config)
   out = _OUT.value or os.path.join(workdir, "eval" + (f"_{tag}" if tag else ""))
   try:

@@ -27,7 +27,6 @@ failure is covariate shift: its own misses lead into states it has not learned t
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 from typing import Callable, Sequence
 
@@ -250,9 +249,7 @@ def main(argv=None) -> int:
 
   policy, overrides = cli.load_policy(args, "imitation")
   config = policy.config  # the run's sim section made its data: the same envs
-  if config.train.compilation_cache_dir:  # the collection's env programs load, not compile
-    workdir = os.path.abspath(args.workdir)
-    trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
+  trainer.use_run_compilation_cache(config, args.workdir)  # the collection's env programs load
   tasks, skipped = resolve_tasks(args.tasks)
   for t, why in skipped.items():
     print(f"imitation: skipping {t!r}: {why}")

@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import fisjax  # noqa: F401  isort: skip  (sets the MJX XLA flag before JAX starts)
 
-import os
 import sys
-
 
 
 def policy_driver(policy):
@@ -69,9 +67,7 @@ def main(argv=None) -> int:
 
   policy, _ = cli.load_policy(args, "dagger")
   config = policy.config  # the run's sim section made its data: the same envs
-  if config.train.compilation_cache_dir:  # the collection's env programs load, not compile
-    workdir = os.path.abspath(args.workdir)
-    trainer.use_compilation_cache(config.train.compilation_cache_dir.format(workdir=workdir))
+  trainer.use_run_compilation_cache(config, args.workdir)  # the collection's env programs load
   collect.collect(args.tasks, args.rollouts, args.data_dir,
                   settings=collect.settings_from_config(config), name=args.name,
                   overwrite=args.overwrite, driver=policy_driver(policy))

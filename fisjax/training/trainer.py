@@ -216,6 +216,14 @@ def _all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def use_run_compilation_cache(config: ml_collections.ConfigDict, workdir: str) -> None:
+  """:func:`use_compilation_cache` at the run's ``config.train.compilation_cache_dir``
+  (``{workdir}`` replaced by ``workdir``, made absolute); nothing when that is ""."""
+  template = config.train.compilation_cache_dir
+  if template:
+    use_compilation_cache(template.format(workdir=os.path.abspath(workdir)))
+
+
 def use_compilation_cache(path: str) -> None:
   """Points JAX's persistent compilation cache at ``path`` (also mid-process): a restarted run
   then loads its compiled train step instead of compiling it again. The cache runs code it
@@ -271,8 +279,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   tc = config.train
   workdir = os.path.abspath(workdir)
   os.makedirs(workdir, exist_ok=True)
-  if tc.compilation_cache_dir:
-    use_compilation_cache(tc.compilation_cache_dir.format(workdir=workdir))
+  use_run_compilation_cache(config, workdir)
   validate_batch = None
   if init_fn is None or loss_fn is None:
     default_init, default_loss, default_validate = _default_model()
