@@ -144,18 +144,27 @@ def first_action_fn(policy_fn) -> Callable:
   return jax.jit(fn, static_argnums=3)
 
 
-def policy_action(first_action, params, env, prompts: dict) -> Callable:
-  """``act(state) -> [B, 7]`` for :func:`paired_rollout`: ``first_action`` (from
-  :func:`first_action_fn`) on each env's instruction, ``prompts`` being the tokenised
-  ``env.task.instructions``."""
-  cameras = tuple(env.camera_names)
+def policy_act_for(policy) -> Callable:
+  """``act_for(env) -> act``, ``act(state) -> [B, 7]`` for :func:`paired_rollout` (and a DAgger
+  driver): a loaded policy's :func:`first_action_fn`, with the sim dataset's statistics, on each
+  env's own instruction. One compiled first-action function serves every env."""
+  from fisjax.eval.evaluate import sim_stats_dataset  # noqa: PLC0415
 
-  def act(state):
-    which = np.asarray(state.info["instruction"])
-    prompt = {k: jnp.asarray(v[which]) for k, v in prompts.items()}
-    return first_action(params, state.obs, prompt, cameras)
+  policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
+  first_action = first_action_fn(policy_fn)
 
-  return act
+  def act_for(env):
+    prompts = policy_fn.tokenize(list(env.task.instructions))
+    cameras = tuple(env.camera_names)
+
+    def act(state):
+      which = np.asarray(state.info["instruction"])
+      prompt = {k: jnp.asarray(v[which]) for k, v in prompts.items()}
+      return first_action(policy.params, state.obs, prompt, cameras)
+
+    return act
+
+  return act_for
 
 
 def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=print,
@@ -168,11 +177,9 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
   """
   from fisjax import sim  # noqa: PLC0415
   from fisjax.eval import rollout as rollout_lib  # noqa: PLC0415
-  from fisjax.eval.evaluate import sim_stats_dataset  # noqa: PLC0415
   from fisjax.sim import collect  # noqa: PLC0415
 
-  policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
-  first_action = first_action_fn(policy_fn)
+  act_for = policy_act_for(policy)
   settings = collect.settings_from_config(config)
   if not 1 <= episodes <= settings.batch:
     raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
@@ -182,8 +189,7 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
     env = rollout_lib.make_env(task, config)
     fns = sim.batched(env)
     sim.warm_up(fns, episodes)  # the collection's trace order: its cached programs load
-    prompts = policy_fn.tokenize(list(env.task.instructions))
-    act = policy_action(first_action, policy.params, env, prompts)
+    act = act_for(env)
     splits = {"train": collect.episode_keys(task, 0, settings)[:episodes],
               "unseen": rollout_lib.reset_keys(0, 0, task, episodes)}
     for split, keys in splits.items():

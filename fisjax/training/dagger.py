@@ -32,18 +32,11 @@ def policy_driver(policy):
   """The :class:`fisjax.sim.collect.Driver` of a loaded policy (:func:`fisjax.load_policy`):
   its first action with System 2 fresh at each decision, on each env's own instruction."""
   from fisjax.eval import imitation  # noqa: PLC0415
-  from fisjax.eval.evaluate import sim_stats_dataset  # noqa: PLC0415
   from fisjax.sim import collect  # noqa: PLC0415
 
-  policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
-  first_action = imitation.first_action_fn(policy_fn)
-
-  def act_for(task, env):
-    del task
-    prompts = policy_fn.tokenize(list(env.task.instructions))
-    return imitation.policy_action(first_action, policy.params, env, prompts)
-
-  return collect.Driver(name=f"policy step {policy.step} of {policy.path}", act_for=act_for)
+  act_for = imitation.policy_act_for(policy)
+  return collect.Driver(name=f"policy step {policy.step} of {policy.path}",
+                        act_for=lambda task, env: act_for(env))
 
 
 def main(argv=None) -> int:
