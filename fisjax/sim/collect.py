@@ -503,12 +503,13 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
       shards = _task_shards(stage, task)
       attempts = sum(int(s["attempts"]) for s in shards)
       successes = sum(int(s["successes"]) for s in shards)
-      done = (lambda: attempts >= episodes) if driver else (lambda: successes >= episodes)
+      # What ``episodes`` counts: the rollouts with a driver, the successes without.
+      counted = (lambda: attempts) if driver else (lambda: successes)
       if bar is not None:
         bar.set_description(task)
-        bar.update(min(attempts if driver else successes, episodes))
-      act = driver.act_for(task, make_env(task, settings)) if driver and not done() else None
-      while not done():
+        bar.update(min(counted(), episodes))
+      act = driver.act_for(task, make_env(task, settings)) if driver else None
+      while counted() < episodes:
         if driver is None and attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
           raise RuntimeError(
               f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
@@ -518,12 +519,11 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
         shard = successful_episodes(out_k)
         write_shard(_shard_path(stage, task, len(shards)), shard)
         shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
-        new = (min(int(shard["attempts"]), episodes - attempts) if driver
-               else min(int(shard["successes"]), episodes - successes))
+        before = counted()
         attempts += int(shard["attempts"])
         successes += int(shard["successes"])
         if bar is not None:
-          bar.update(new)
+          bar.update(min(counted(), episodes) - before)
           bar.set_postfix(success=f"{successes / attempts:.2f}", refresh=False)
       stats[task] = {"attempts": attempts, "successes": successes,
                      "rate": successes / max(attempts, 1),
