@@ -53,6 +53,10 @@ def get_config(arg: str | None = None):
   model.image_size = 64  # square images, pixels (the paper: 224)
   model.state_dim = 7  # ee xyz (m), ee roll/pitch/yaw (rad, relative to top-down), gripper (0..1)
   model.action_dim = 7  # dx, dy, dz (m), droll, dpitch, dyaw (rad), gripper (1 open, 0 closed)
+  # How the model sees the translation (fisjax/actions.py): "relative" = the paper's offsets
+  # [dx, dy, dz]; "absolute" = the target position state[:3] + offset, turned back into an
+  # offset from the observed state before it leaves the policy (the robot always gets offsets).
+  model.action_translation = "relative"
   model.action_chunk = 1  # H: actions predicted per System 1 call
   model.s1_blocks = 2  # k: System 1 = the last k LLM blocks (shared with System 2)
   model.slow_fast_ratio = 4  # n: System 2 runs once per n System 1 steps

@@ -222,3 +222,34 @@ def test_runner_sends_no_action_for_a_bad_obs(setup):
   with pytest.raises(ValueError, match="several datasets"):
     policy_lib.make_policy_fn(setup["config"], {"a": setup["stats"]["fisjax_sim"],
                                                 "b": setup["stats"]["fisjax_sim"]})
+
+
+def test_absolute_targets_leave_the_policy_as_offsets(setup):
+  """The same params and obs with ``action_translation="absolute"``: the chunk's translation
+  is the relative config's un-normalised output turned into offsets, the first from the
+  observed state, each later one from the target before it; the state is required then."""
+  config = setup["config"].copy_and_resolve_references()
+  config.model.action_translation = "absolute"
+  pf_abs = policy_lib.make_policy_fn(config, setup["stats"])
+  c = config.model
+  obs = pfx.robot_obs(c, 2, policy=pf_abs)
+  key = jax.random.PRNGKey(5)
+  targets, _ = setup["jit"](setup["params"], obs, key)  # the same model output, un-normalised
+  offsets, _ = pfx.fast_jit(pf_abs)(setup["params"], obs, key)
+  targets, offsets = np.asarray(targets, np.float64), np.asarray(offsets, np.float64)
+  assert c.action_chunk == 2
+  state = obs["state"].astype(np.float64)
+  np.testing.assert_allclose(offsets[:, 0, :3], targets[:, 0, :3] - state[:, :3], atol=1e-6)
+  np.testing.assert_allclose(offsets[:, 1, :3], targets[:, 1, :3] - targets[:, 0, :3],
+                             atol=1e-6)
+  np.testing.assert_array_equal(offsets[..., 3:], targets[..., 3:])
+  y = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (2, 7)), jnp.float32)
+  one = np.asarray(pf_abs.postprocess(y, obs["state"]), np.float64)  # one action: from the state
+  np.testing.assert_allclose(one[:, :3], np.asarray(setup["pf"].postprocess(y))[:, :3]
+                             - state[:, :3], atol=1e-6)
+  del obs["state"]
+  config.model.system1_inputs = ("image", "point_cloud")  # read by no system: still required
+  with pytest.raises(ValueError, match=r"obs\['state'\]: missing"):
+    policy_lib.make_policy_fn(config, setup["stats"]).check_obs(obs)
+  with pytest.raises(ValueError, match="robot state is needed"):
+    pf_abs.postprocess(jnp.zeros((2, 7)))

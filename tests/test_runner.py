@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from jax.experimental import io_callback
 
+from fisjax.actions import to_relative
 from fisjax.inference.runner import ControlLoop, Runner, ensemble_weights, ensembled_action
 
 A = 3  # action dims of the stub: (latent's obs step, obs step, chunk entry)
@@ -69,7 +70,7 @@ class StubPolicy:
     seen = jnp.broadcast_to(model_obs["step"][:, None], (b, h))
     return jnp.stack([latent, seen, entry], axis=-1)
 
-  def postprocess(self, actions):
+  def postprocess(self, actions, state=None):
     return actions
 
 
@@ -238,3 +239,41 @@ def test_committed_params_compile_the_control_step_once():
     runner.act(_obs(t, batch=None))
     counts.append(len(lowered) - before)
   assert counts[0] >= 1 and counts[1:] == [0, 0], counts
+
+
+class AbsoluteStub(StubPolicy):
+  """A stub whose chunks are absolute targets: postprocess turns them into offsets from the
+  robot state it is given (:func:`fisjax.actions.to_relative`), and refuses to run without."""
+
+  def postprocess(self, actions, state=None):
+    if state is None:
+      raise AssertionError("the runner did not pass the robot state")
+    return to_relative(actions, state)
+
+
+def _obs_with_state(t: int, batch: int | None = 2):
+  obs = _obs(t, batch)
+  state = np.array([100.0 * t, 1000.0 * t, 7.0], np.float32)
+  obs["state"] = state if batch is None else np.tile(state, (batch, 1))
+  return obs
+
+
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_absolute_targets_become_offsets_from_each_steps_own_state(asynchronous):
+  # H = 3 executed open loop (System 1 at steps 0, 3, 6, ...): every step's action is its
+  # chunk entry minus the state observed at that step, not at the System 1 call.
+  h, n, steps = 3, 2, 8
+  loop = ControlLoop(AbsoluteStub(horizon=h, ratio=n))
+  state = loop.init(None, _obs_with_state(0), jax.random.PRNGKey(0))
+  step = jax.jit(loop.step)
+  with Runner(AbsoluteStub(horizon=h, ratio=n), None, asynchronous=asynchronous) as runner:
+    runner.reset("x")
+    for t in range(steps):
+      state, action, _ = step(None, state, _obs_with_state(t))
+      call = h * (t // h)
+      chunk_entry = np.array([h * n * (t // (h * n)), call, t % h], np.float32)
+      want = chunk_entry - _obs_with_state(t, None)["state"]
+      np.testing.assert_allclose(np.asarray(action), np.tile(want, (2, 1)), rtol=1e-6)
+      got = runner.act(_obs_with_state(t, None))
+      first = 1 if asynchronous else 0  # async: the latent may be another one; not compared
+      np.testing.assert_allclose(got[first:], want[first:], rtol=1e-6)

@@ -44,6 +44,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from fisjax import actions as actions_lib
 from fisjax.data import images as image_ops
 from fisjax.data import mappings as mappings_lib
 from fisjax.data import normalization
@@ -100,6 +101,7 @@ class _Dataset:
     self.source = rlds.RldsSource(self.name, entry["data_dir"], entry.get("version", None) or None,
                                   entry.get("split", "train"))
     self.use_plan = bool(config.model.loss.plan_tokens)
+    self.absolute = actions_lib.translation(config.model) == "absolute"
     self.repeats_per_metre = float(config.data.get("repeats_per_metre", 0.0))
     if not (math.isfinite(self.repeats_per_metre) and self.repeats_per_metre >= 0):
       raise ValueError(f"config.data.repeats_per_metre must be a finite number >= 0 (per m), "
@@ -127,7 +129,8 @@ class _Dataset:
     else:
       self.stats = normalization.load_or_compute_stats(
           dataset=self.name, version_dir=self.source.version_dir,
-          mapping_name=self.mapping_name, fingerprint=self.mapping.fingerprint(),
+          mapping_name=self.mapping_name,
+          fingerprint=self.mapping.fingerprint() + ("|absolute" if self.absolute else ""),
           num_episodes=self.source.num_episodes, read_action_state=self._read_action_state,
           action_mask=action_mask, state_mask=state_mask, log=log)
 
@@ -158,6 +161,8 @@ class _Dataset:
     action = np.asarray(raw[self.roles["action"]], np.float32)
     if m.action_transform is not None:
       action = np.asarray(m.action_transform(action), np.float32)
+    if self.absolute:  # target positions from each step's own state (fisjax.actions)
+      action = actions_lib.to_absolute(action, state)
     for key, array in ((self.roles["state"], state), (self.roles["action"], action)):
       if not np.all(np.isfinite(array)):
         raise ValueError(f"dataset {self.name!r}, episode {index}: {key!r} has non-finite "

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fisjax import actions as actions_lib
 from fisjax.eval import imitation
 
 
@@ -175,14 +176,19 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
       for d, p in enumerate(post):  # each dataset's statistics for its samples
         sel = batch["info"]["dataset"] == d
         valid = np.asarray(batch["action_mask"], bool) & sel[:, None]
+        # Absolute targets (config.model.action_translation) are compared as offsets from the
+        # batch's state, like the robot receives them; None (unused) for the paper's offsets.
+        state = _robot_state(batch, p) if p.absolute else None
         if has_s1:
-          s1_pred.append(np.asarray(p.postprocess(chunk))[valid])
-          s1_demo.append(np.asarray(normalization.unnormalize(
-              batch["actions"], p.stats["action"]))[valid])
+          s1_pred.append(np.asarray(p.postprocess(chunk, state))[valid])
+          demo = normalization.unnormalize(batch["actions"], p.stats["action"])
+          if state is not None:
+            demo = actions_lib.to_relative(np.asarray(demo), state)
+          s1_demo.append(np.asarray(demo)[valid])
           s1_j.append(np.broadcast_to(batch["info"]["j"][:, None], valid.shape)[valid])
         tok = sel & has_tok
-        s2_pred.append(np.asarray(p.postprocess(tok_pred))[tok].reshape(-1, c.action_dim))
-        s2_true.append(np.asarray(p.postprocess(tok_true))[tok].reshape(-1, c.action_dim))
+        s2_pred.append(np.asarray(p.postprocess(tok_pred, state))[tok].reshape(-1, c.action_dim))
+        s2_true.append(np.asarray(p.postprocess(tok_true, state))[tok].reshape(-1, c.action_dim))
       log(f"offline: batch {i + 1}/{batches}")
   rows = []
   if has_s1:
@@ -195,6 +201,17 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
   demo_all = demo if has_s1 else b
   rows.append(_errors("never_moves", "all", _zero_action(demo_all), demo_all))
   return {"errors": rows, "token_accuracy": exact / counted if counted else float("nan")}
+
+
+def _robot_state(batch, policy_fn) -> np.ndarray:
+  """[B, S] robot-unit state of a training batch's samples (from whichever system reads it)."""
+  from fisjax.data import normalization  # noqa: PLC0415
+  for obs in (batch["s1_obs"], batch["s2_obs"]):
+    if "state" in obs:
+      return np.asarray(normalization.unnormalize(np.asarray(obs["state"], np.float64),
+                                                  policy_fn.stats["state"]), np.float32)
+  raise ValueError("eval.offline: absolute action targets need the robot state, which neither "
+                   "system reads in this config (config.model.system1_inputs / system2_inputs)")
 
 
 def _zero_action(demo: np.ndarray) -> np.ndarray:

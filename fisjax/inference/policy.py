@@ -40,7 +40,9 @@ first). :func:`from_sim_obs` turns the simulator's ``State.obs`` into this forma
 
 The output: ``actions [(B,) H, A]`` float32 in the robot's units (BOUNDS_Q99 un-normalised,
 clipped to the data's ``[q01, q99]`` range on the normalised dimensions, gripper binarised at
-0.5: 1 open, 0 closed) and ``aux``, System 2's output (``latent``, ``latent_mask``, and
+0.5: 1 open, 0 closed; with ``config.model.action_translation="absolute"`` the model's target
+positions are turned into offsets from ``obs["state"]``, which is then always required:
+:mod:`fisjax.actions`) and ``aux``, System 2's output (``latent``, ``latent_mask``, and
 ``cognition`` for ``separate_head``; batch axis as the obs), which ``latent=aux`` feeds back to
 skip System 2.
 
@@ -63,6 +65,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from fisjax import actions as actions_lib
 from fisjax import geometry, sampling, tokenizers
 from fisjax.data import normalization, validation
 
@@ -165,6 +168,8 @@ class PolicyFn:
     if mc.variant != "fis":  # no System 1 of its own: only System 2's inputs are read
       inputs = set(mc.system2_inputs)
     self.inputs = inputs
+    # Absolute targets are turned into offsets from the observed state, so it is always read.
+    self.absolute = actions_lib.translation(mc) == "absolute"
     # The clouds' workspace box (config.model.pointcloud.bounds), as in training: [2, 3] or None.
     self.cloud_bounds = validation.cloud_bounds(mc)
     self.__name__ = "policy_fn"  # for jax.jit's and profilers' names
@@ -245,7 +250,7 @@ class PolicyFn:
           raise ValueError(f"obs['images'][{cam!r}]: missing camera, expected "
                            f"[{lead_txt}{s}, {s}, 3] uint8; got cameras {sorted(images)}")
         check("images", images[cam], (s, s, 3), np.uint8, f"obs['images'][{cam!r}]")
-    if "state" in self.inputs:
+    if "state" in self.inputs or self.absolute:
       state = get("state", f"[{lead_txt}{mc.state_dim}] float32")
       check("state", state, (mc.state_dim,), np.float32)
       finite("obs['state']", state)
@@ -359,9 +364,12 @@ class PolicyFn:
       return sampling.autoregressive_actions(params, self.model_config, model_obs, rng), {}
     return sampling.refresh_fn(params, self.model_config, rng, model_obs)
 
-  def postprocess(self, actions: jax.Array) -> jax.Array:
-    """Normalised [..., A] -> robot units: clip to [-1, 1] where normalised, un-normalise,
-    binarise the gripper at 0.5."""
+  def postprocess(self, actions: jax.Array, state: jax.Array | None = None) -> jax.Array:
+    """Normalised [..., A] (or chunks [..., H, A]) -> robot units: clip to [-1, 1] where
+    normalised, un-normalise, binarise the gripper at 0.5; with
+    ``config.model.action_translation="absolute"`` the target positions become offsets from the
+    robot-unit ``state [..., S]`` (:func:`fisjax.actions.to_relative`; required then, else
+    unused)."""
     stats = self.stats["action"]
     mask = jnp.asarray(stats["mask"])
     actions = jnp.where(mask, jnp.clip(actions, -1.0, 1.0), actions)
@@ -369,6 +377,11 @@ class PolicyFn:
     if self.gripper_dim is not None:
       g = self.gripper_dim
       actions = actions.at[..., g].set(jnp.where(actions[..., g] > 0.5, 1.0, 0.0))
+    if self.absolute:
+      if state is None:
+        raise ValueError("postprocess: the robot state is needed to turn the absolute targets "
+                         "(config.model.action_translation='absolute') into offsets")
+      actions = actions_lib.to_relative(actions, jnp.asarray(state, jnp.float32))
     return actions
 
   # --- the whole policy -------------------------------------------------------------------------
@@ -400,7 +413,10 @@ class PolicyFn:
         raise ValueError(f"latent: missing {missing}; pass the aux that policy_fn returned")
       # System 1's key inside refresh_fn: the same rng with a reused latent gives the same chunk.
       chunk = self.system1(params, model_obs, aux, jax.random.split(k_act)[1])
-    actions = self.postprocess(chunk)
+    state = None
+    if self.absolute:
+      state = jnp.asarray(obs["state"]) if batched else jnp.asarray(obs["state"])[None]
+    actions = self.postprocess(chunk, state)
     if not batched:
       actions = actions[0]
       aux = jax.tree.map(lambda x: x[0], aux)

@@ -29,10 +29,11 @@ Two drivers share this logic:
 
 The "policy" the loop drives is anything with :class:`~fisjax.inference.policy.PolicyFn`'s
 pieces: ``model_obs(obs, rng)``, ``system2(params, model_obs, rng) -> aux``,
-``system1(params, model_obs, aux, rng) -> [B, H, A]`` normalised, ``postprocess(actions)``,
-``check_obs(obs)``, ``tokenize(text)`` and a ``model_config`` (tests plug in stubs), and
-optionally ``refresh(params, model_obs, rng) -> (chunk, aux)``, both systems on one observation
-with the encoders run once, which the synchronous loop then uses at refreshing steps.
+``system1(params, model_obs, aux, rng) -> [B, H, A]`` normalised,
+``postprocess(actions, state)`` (``state``: the step's robot state, or None), ``check_obs(obs)``,
+``tokenize(text)`` and a ``model_config`` (tests plug in stubs), and optionally
+``refresh(params, model_obs, rng) -> (chunk, aux)``, both systems on one observation with the
+encoders run once, which the synchronous loop then uses at refreshing steps.
 """
 
 from __future__ import annotations
@@ -204,14 +205,18 @@ class ControlLoop:
                          s1_calls=state.s1_calls + 1, since_s1=jnp.int32(0), chunks=chunks,
                          num_chunks=jnp.minimum(state.num_chunks + 1, self.horizon))
 
-  def emit(self, state: LoopState) -> tuple[LoopState, jax.Array]:
-    """The action of this step ([B, A] robot units) and the carry of the next step."""
+  def emit(self, state: LoopState, robot_state=None) -> tuple[LoopState, jax.Array]:
+    """The action of this step ([B, A] robot units) and the carry of the next step.
+
+    ``robot_state`` [B, S] (robot units, this step's observation) turns absolute targets into
+    offsets (``config.model.action_translation="absolute"``): each step's from the state it is
+    executed in, so a chunk executed open loop is still corrected by where the arm really is."""
     if self.temporal_ensemble:
       action = ensembled_action(state.chunks, state.num_chunks, self.m)
     else:
       action = jax.lax.dynamic_index_in_dim(state.chunks[:, 0], state.since_s1, axis=1,
                                             keepdims=False)
-    action = self.policy.postprocess(action)
+    action = self.policy.postprocess(action, robot_state)
     return state.replace(step=state.step + 1, since_s1=state.since_s1 + 1), action
 
   # --- one control step -------------------------------------------------------------------------
@@ -248,7 +253,7 @@ class ControlLoop:
     ran1 = jnp.asarray(self.needs_system1(state))
     state, ran2 = jax.lax.cond(ran1, run_system1, lambda s: (s, jnp.bool_(False)), state)
     age = state.step - state.latent_step
-    state, action = self.emit(state)
+    state, action = self.emit(state, obs.get("state"))
     return state, action, {"system1": ran1, "system2": ran2, "latent_age": age}
 
 
@@ -395,9 +400,9 @@ class Runner:
     rng, k_obs, k2, k1 = jax.random.split(rng, 4)
     return self.policy.model_obs(obs, k_obs), rng, k2, k1
 
-  def _system1_step(self, params, state, model_obs, aux, latent_step, k1):
+  def _system1_step(self, params, state, model_obs, aux, latent_step, k1, robot_state):
     chunk = self.policy.system1(params, model_obs, aux, k1)
-    return self.loop.emit(self.loop.with_chunk(state, chunk, aux, latent_step))
+    return self.loop.emit(self.loop.with_chunk(state, chunk, aux, latent_step), robot_state)
 
   # --- the API ----------------------------------------------------------------------------------
 
@@ -443,7 +448,7 @@ class Runner:
     run1 = (self.loop.temporal_ensemble or h["num_chunks"] == 0
             or h["since_s1"] >= self.loop.execute)
     if not run1:
-      self._state, action = self._emit_fn(self._state)
+      self._state, action = self._emit_fn(self._state, batched.get("state"))
       h["since_s1"] += 1
       return action
     model_obs, rng, k2, k1 = self._obs_fn(batched, self._state.rng)
@@ -453,7 +458,8 @@ class Runner:
     aux, latent_step, waited = self._worker.newest(h["step"] - self.max_staleness)
     if self._worker._device is not None:
       aux = jax.device_put(aux, jax.local_devices()[0])
-    self._state, action = self._s1_fn(self.params, self._state, model_obs, aux, latent_step, k1)
+    self._state, action = self._s1_fn(self.params, self._state, model_obs, aux, latent_step, k1,
+                                      batched.get("state"))
     h["s1_calls"] += 1
     h["since_s1"] = 1
     h["num_chunks"] = min(h["num_chunks"] + 1, self.loop.horizon)

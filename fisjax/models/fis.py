@@ -70,6 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fisjax import actions as actions_lib
 from fisjax.models import init_rng, layers, llama, vit
 from fisjax.models.pointcloud import PointTokenizer, resolve_fps, validate_point_cloud
 
@@ -515,6 +516,7 @@ def check_config(c) -> None:
   if (c.llm.width // c.llm.heads) % 2:
     raise ValueError("config.model.llm: the head width must be even for rotary embeddings")
   resolve_fps(c.pointcloud.get("fps", "xla"))  # ValueError naming config.model.pointcloud.fps
+  actions_lib.translation(c)  # ValueError naming config.model.action_translation
 
 
 def num_tokens(c, inputs, text_len: int = 0) -> int:
