@@ -248,6 +248,20 @@ def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
     imitation.main(["--workdir", trained_run["workdir"], "--tasks", "closebox"])
 
 
+@pytest.mark.parametrize("tool", ["fisjax.eval.imitation", "fisjax.eval.offline",
+                                  "fisjax.training.dagger"])
+def test_policy_tools_name_a_missing_run_without_a_traceback(tool, tmp_path):
+  """A --workdir with no checkpoints: the tool exits with one line naming the folder (as
+  eval.py does), not a traceback."""
+  import importlib  # noqa: PLC0415
+
+  missing = tmp_path / "no_run"
+  with pytest.raises(SystemExit) as exit_info:
+    importlib.import_module(tool).main(["--workdir", str(missing)])
+  message = str(exit_info.value.code)
+  assert message.startswith(f"{tool.rsplit('.', 1)[1]}: cannot load a policy from {missing}")
+
+
 def test_a_committed_policy_action_reuses_the_env_programs():
   """A restored policy's actions are committed to a device (orbax places its params); the env
   step must still run the programs compiled for the collection's uncommitted actions, not

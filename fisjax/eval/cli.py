@@ -31,13 +31,18 @@ def load_policy(args: argparse.Namespace, prog: str):
   """``(policy, overrides)``: the run's policy with ``args.set`` applied to its config.
 
   Raises:
+    SystemExit: no run to load there (the message as eval.py prints it, no traceback).
     ValueError: a setting outside ``model.*`` (only those act at inference), or a key the run's
       config does not have (``fisjax.apply_overrides`` names it and the valid ones).
   """
   import fisjax  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
 
-  policy = policy_lib.load_policy(os.path.abspath(args.workdir), step=args.step)
+  workdir = os.path.abspath(args.workdir)
+  try:
+    policy = policy_lib.load_policy(workdir, step=args.step)
+  except (FileNotFoundError, KeyError) as e:
+    raise SystemExit(f"{prog}: cannot load a policy from {workdir}: {e}") from None
   overrides = fisjax.parse_overrides(args.set)
   not_model = [k for k in overrides if not k.startswith("model.")]
   if not_model:
