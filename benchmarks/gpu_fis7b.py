@@ -466,17 +466,23 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
   n = mc.slow_fast_ratio
   steps = max(n, ARGS.loop_steps - ARGS.loop_steps % n)
 
-  def loop(fused: bool):
+  # The keys made before the loop, for the variant that leaves out the per-step fold_in.
+  keys = jax.block_until_ready([jax.random.fold_in(key, i) for i in range(steps)])
+
+  def loop(fused: bool, fixed: bool = False):
+    """``fixed``: the keys made beforehand and one observation throughout, to tell what of the
+    loop's cost beyond its calls is the per-step key and the alternating observations."""
     aux_ = None
     out = None
     for i in range(steps):
-      k = jax.random.fold_in(key, i)
+      k = keys[i] if fixed else jax.random.fold_in(key, i)
+      o = obs[0] if fixed else obs[i % 2]
       if i % n == 0 and fused:
-        out, aux_ = both(params, k, obs[i % 2])
+        out, aux_ = both(params, k, o)
       else:
         if i % n == 0:
-          aux_ = s2(params, obs[i % 2])
-        out = s1(params, k, obs[i % 2], aux_)
+          aux_ = s2(params, o)
+        out = s1(params, k, o, aux_)
       jax.block_until_ready(out)
     return out
 
@@ -487,6 +493,8 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
                              max(3, ARGS.iters // 10)))
   r["loop_step_separate"] = per(timed(lambda: loop(False), jax.block_until_ready, 1,
                                       max(3, ARGS.iters // 10)))
+  r["loop_step_fixed"] = per(timed(lambda: loop(True, fixed=True), jax.block_until_ready, 1,
+                                   max(3, ARGS.iters // 10)))
   if [f._cache_size() for f in fns] != sizes:
     raise RuntimeError("control loop recompiled System 1 or System 2")
   r["step_amortised_ms"] = (r["refresh"]["ms"] + (n - 1) * r["system1"]["ms"]) / n
@@ -495,6 +503,7 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
   log(f"  control step, measured loop (1:{n}, fused refresh)   {r['loop_step']['ms']:8.3f} ms "
       f"= {r['hz']:.1f} Hz, {r['actions_per_s']:.0f} actions/s")
   log(f"  control step, measured loop (S2, S1 apart)      {r['loop_step_separate']['ms']:8.3f} ms")
+  log(f"  control step, loop with keys made before, one obs {r['loop_step_fixed']['ms']:8.3f} ms")
   log(f"  control step, (refresh + {n - 1} x S1) / {n} from the medians  "
       f"{r['step_amortised_ms']:8.3f} ms")
   use_attention("xla")
@@ -909,6 +918,8 @@ def summary():
     rows.append((f"{key} refreshing step (S2+S1)", r["refresh"]["ms"], None))
     rows.append((f"{key} control step (loop)", r["loop_step"]["ms"],
                  rc.get("loop_step", {}).get("ms")))
+    if "loop_step_fixed" in r:
+      rows.append((f"{key} loop, keys before, one obs", r["loop_step_fixed"]["ms"], None))
     rows.append((f"{key} control step (S2, S1 apart)", r["loop_step_separate"]["ms"],
                  rc.get("loop_step", {}).get("ms")))
   log(f"{'what':<52s} {'fisjax ms':>10s} {'ref ms':>10s} {'ref/fisjax':>10s}")
