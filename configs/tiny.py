@@ -49,7 +49,9 @@ def get_config(arg: str | None = None):
   # ----------------------------------------------------------------------------------------------
   # The model (fisjax/models). Paper section 3.2.
   model = config.model = ml_collections.ConfigDict()
-  model.cameras = ("front",)  # views, in the order they are stacked on axis 1 of obs["images"]
+  # Views, in the order they are stacked on axis 1 of obs["images"]; the sim suite has "front"
+  # and "wrist" (the collection renders these, "front" first: the point cloud is its depth's).
+  model.cameras = ("front",)
   model.image_size = 64  # square images, pixels (the paper: 224)
   model.state_dim = 7  # ee xyz (m), ee roll/pitch/yaw (rad, relative to top-down), gripper (0..1)
   model.action_dim = 7  # dx, dy, dz (m), droll, dpitch, dyaw (rad), gripper (1 open, 0 closed)

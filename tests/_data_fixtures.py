@@ -58,10 +58,26 @@ def sim_episode(i: int, image: int = IMAGE, points: int = POINTS) -> dict:
   }
 
 
-def write_sim(data_dir, name: str = "fisjax_sim", num_episodes: int = 12, **kw):
+def wrist_image(front: np.ndarray) -> np.ndarray:
+  """The fixture's wrist view of a step: its front image with the blue channel replaced."""
+  out = np.array(front)
+  out[..., 2] = 255 - front[..., 1]
+  return out
+
+
+def write_sim(data_dir, name: str = "fisjax_sim", num_episodes: int = 12, cameras=("front",),
+              **kw):
+  """The fixture dataset; ``cameras=("front", "wrist")`` adds each step's :func:`wrist_image`."""
+  def episodes():
+    for i in range(num_episodes):
+      ep = sim_episode(i)
+      obs = ep["steps"]["observation"]
+      if "wrist" in cameras:
+        obs["image_wrist"] = wrist_image(obs["image"])
+      yield ep
   return rlds_writer.write_rlds_dataset(
-      data_dir, name, (sim_episode(i) for i in range(num_episodes)),
-      rlds_writer.sim_features(image_size=IMAGE, num_points=POINTS), **kw)
+      data_dir, name, episodes(),
+      rlds_writer.sim_features(image_size=IMAGE, num_points=POINTS, cameras=cameras), **kw)
 
 
 def bridge_episode(i: int, image: int = 24) -> dict:

@@ -383,6 +383,16 @@ def test_task_selection_and_bad_arguments(monkeypatch):
     collect_lib.Settings(batch=0)
   with pytest.raises(ValueError, match="mode must be one of"):
     collect_lib.Settings(mode="fast")
+  for bad in (("wrist",), ("front", "top"), ("front", "wrist", "wrist"), ()):
+    with pytest.raises(ValueError, match=r"cameras \(config.model.cameras\) must start with "
+                                         r"'front'"):
+      collect_lib.Settings(cameras=bad)
+  two = collect_lib.Settings(cameras=["front", "wrist"])  # a JSON list: stored as a tuple
+  assert two.cameras == ("front", "wrist") and hash(two)
+  assert collect_lib.obs_keys(two.cameras) == ("image", "image_wrist", "depth", "point_cloud",
+                                               "state", "joint_pos")
+  config = fisjax.load_config("tiny", {"model.cameras": ("front", "wrist")})
+  assert collect_lib.settings_from_config(config).cameras == ("front", "wrist")
   with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
     collect_lib.collect(TASK, 0, "unused", progress=False)
 
@@ -406,26 +416,29 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
 
   changed = {"data.collect_action_noise": 0.01, "data.collect_action_noise_relative": 0.2,
              "sim.image_size": 32, "sim.domain.colours": True,
-             "data.episodes_per_task": 50, "sim.tasks": "close_box,phone_on_base"}
+             "data.episodes_per_task": 50, "sim.tasks": "close_box,phone_on_base",
+             "model.cameras": ("front", "wrist")}
   fisjax.config.apply_overrides(config, changed)
   diff = trainer.sim_dataset_mismatches(config, ds)
   assert diff == {"data.collect_action_noise": (0.0, 0.01),
                   "data.collect_action_noise_relative": (0.0, 0.2), "sim.image_size": (16, 32),
                   "sim.domain.colours": (False, True), "data.episodes_per_task": (EPISODES, 50),
-                  "sim.tasks": ([TASK], ["close_box", "phone_on_base"])}
+                  "sim.tasks": ([TASK], ["close_box", "phone_on_base"]),
+                  "model.cameras": (["front"], ["front", "wrist"])}
   with pytest.raises(trainer.UnavailableError) as e:
     trainer.ensure_dataset(config, log=lambda *_: None)
   msg = str(e.value)
   assert "sim.image_size: dataset 16, config 32" in msg
   for flag in ("data.collect_action_noise=0.0", "data.collect_action_noise_relative=0.0",
                "sim.image_size=16", "sim.domain.colours=False",
-               f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}"):
+               f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}",
+               "model.cameras=('front',)"):
     assert f"--config.{flag}" in msg
   # The flags, parsed by train.py's own parser (ml_collections' config_flags), give the
   # dataset's values.
   from absl import flags as absl_flags  # noqa: PLC0415
   from ml_collections import config_flags  # noqa: PLC0415
-  given = msg.split("matching the config (train.py ")[1].rstrip(").").split()
+  given = msg.split("matching the config (train.py ")[1].removesuffix(").").split()
   config_path = os.path.join(root, "configs", "tiny.py")
   argv = ["train.py", f"--config={config_path}", *given]
   values = absl_flags.FlagValues()  # the override flags are defined from the argv they parse
@@ -435,7 +448,8 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
     node = values.config
     for part in key.split("."):
       node = node[part]
-    assert (node.split(",") if key == "sim.tasks" else node) == have, key
+    assert (node.split(",") if key == "sim.tasks" else list(node) if key == "model.cameras"
+            else node) == have, key
 
 
 def test_dagger_cli_loads_the_run_and_rejects_bad_arguments(trained_run, tmp_path, capsys):

@@ -445,10 +445,35 @@ def test_wrong_dim_after_transform(sim_dir):
 
 
 def test_unmapped_camera_and_missing_point_cloud(sim_dir, mix_dir):
-  _bad(sim_dir, r"dataset 'fisjax_sim': camera 'wrist'.*expected one of the mapped cameras "
-       r"\['front'\], got 'wrist'", cameras=("front", "wrist"))
+  _bad(sim_dir, r"dataset 'fisjax_sim': camera 'top'.*expected one of the mapped cameras "
+       r"\['front', 'wrist'\], got 'top'", cameras=("front", "top"))
+  # Mapped, but this dataset was collected with the front view only.
+  _bad(sim_dir, r"feature 'steps/observation/image_wrist' \(the images/wrist of mapping "
+       r"'fisjax_sim'\) is missing", cameras=("front", "wrist"))
   _bad(mix_dir, r"dataset 'bridge': the model takes a point cloud.*got none of them",
        entry=dict(name="bridge", mapping="bridge", image_size=(24, 24)))
+
+
+def test_two_views_from_a_collection_with_the_wrist_camera(tmp_path):
+  """A sim dataset collected with ``cameras=("front", "wrist")``: the loader stacks the views
+  in ``config.model.cameras`` order, each equal to its stored image at the window's step."""
+  n = 4
+  fx.write_sim(tmp_path, num_episodes=n, cameras=("front", "wrist"))
+  config = fx.tiny_config(tmp_path)
+  config.model.cameras = ("front", "wrist")
+  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  source = tfds.builder_from_directory(str(tmp_path / "fisjax_sim" / "1.0.0")).as_data_source(
+      "train")
+  original = [int(source[k]["steps"][0]["action"][1]) for k in range(len(source))]
+  with make_train_loader(config, return_info=True, log=lambda _: None) as loader:
+    batch = next(loader)
+  images = batch["s1_obs"]["images"]
+  assert images.shape == (config.data.batch_size, 2, fx.IMAGE, fx.IMAGE, 3)
+  for k in range(config.data.batch_size):
+    front = fx.sim_episode(original[batch["info"]["episode"][k]])["steps"]["observation"][
+        "image"][int(batch["info"]["t"][k])]
+    np.testing.assert_array_equal(images[k, 0], front)
+    np.testing.assert_array_equal(images[k, 1], fx.wrist_image(front))
 
 
 def test_unknown_mapping_suggests(sim_dir):

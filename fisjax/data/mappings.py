@@ -112,7 +112,9 @@ _SIM_CAMERA = "front"
 MAPPINGS: dict[str, FeatureMapping] = {
     # The built-in MJX suite (docs/design.md, "The sim dataset").
     "fisjax_sim": FeatureMapping(
-        images={_SIM_CAMERA: "steps/observation/image"},
+        # The first camera is "image"; the wrist view is there when collected with it
+        # (config.model.cameras = ("front", "wrist")).
+        images={_SIM_CAMERA: "steps/observation/image", "wrist": "steps/observation/image_wrist"},
         state="steps/observation/state",
         action="steps/action",
         language="steps/language_instruction",

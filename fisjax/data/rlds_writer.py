@@ -45,21 +45,27 @@ _DEFAULTS = ("is_first", "is_last", "is_terminal", "discount", "reward")
 
 
 def sim_features(image_size: int = 64, num_points: int = 256, state_dim: int = 7,
-                 action_dim: int = 7, joint_dim: int = 9) -> tfds.features.FeaturesDict:
+                 action_dim: int = 7, joint_dim: int = 9,
+                 cameras=("front",)) -> tfds.features.FeaturesDict:
   """The features of the sim suite's dataset (docs/design.md, "The sim dataset").
 
   Args:
     image_size: camera images are ``[image_size, image_size, 3]`` uint8 (depth the same size).
     num_points: points in each step's world-frame point cloud.
     state_dim, action_dim, joint_dim: sizes of ``state``, ``action`` and ``joint_pos``.
+    cameras: the views stored, the first as ``image`` (its depth and cloud too), each further
+      one as ``image_<name>``.
   """
   f = tfds.features
   hw = (image_size, image_size)
+  extra = {f"image_{c}": f.Image(shape=(*hw, 3), dtype=np.uint8, encoding_format="png",
+                                 doc=f"{c} camera, RGB") for c in tuple(cameras)[1:]}
   return f.FeaturesDict({
       "steps": f.Dataset({
           "observation": f.FeaturesDict({
               "image": f.Image(shape=(*hw, 3), dtype=np.uint8, encoding_format="png",
-                               doc="front camera, RGB"),
+                               doc=f"{tuple(cameras)[0]} camera, RGB"),
+              **extra,
               "depth": f.Tensor(shape=hw, dtype=np.float32, doc="z-depth, metres, 0 = none"),
               "point_cloud": f.Tensor(shape=(num_points, 3), dtype=np.float32,
                                       doc="world frame, metres"),

@@ -64,6 +64,7 @@ import numpy as np
 
 from fisjax import geometry
 from fisjax.sim import env as env_lib
+from fisjax.sim import panda
 from fisjax.sim import tasks as tasks_lib
 
 DATASET = "fisjax_sim"
@@ -73,7 +74,13 @@ VERSION = "1.0.0"
 _DATA_STREAM = 0x5EEDDA7A & 0x7FFFFFFF
 #: A task whose expert needs more than this many attempts per wanted episode is an error.
 MAX_ATTEMPTS_PER_EPISODE = 4
-_OBS_KEYS = ("image", "depth", "point_cloud", "state", "joint_pos")
+
+
+def obs_keys(cameras: Sequence[str]) -> tuple[str, ...]:
+  """The sim observation keys a collection stores: the first camera's ``image`` (and the cloud
+  from its depth), one ``image_<name>`` per further camera (the env's naming), the robot's."""
+  return ("image", *[f"image_{c}" for c in cameras[1:]], "depth", "point_cloud", "state",
+          "joint_pos")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +102,9 @@ class Settings:
       translation is ``d`` gets ``action_noise + action_noise_relative * |d|`` (m, per axis).
     driver: the name of the :class:`Driver` whose policy leads the episodes (DAgger), set by
       :func:`collect`; "" for the expert's own demonstrations.
+    cameras: the views rendered and stored (``config.model.cameras``), ``"front"`` first: its
+      image is ``image`` and its depth makes the point cloud; the others (``"wrist"``) are
+      stored as ``image_<name>``.
   """
   batch: int = 16
   seed: int = 0
@@ -108,8 +118,15 @@ class Settings:
   action_noise: float = 0.0
   action_noise_relative: float = 0.0
   driver: str = ""
+  cameras: tuple[str, ...] = ("front",)
 
   def __post_init__(self):
+    cameras = tuple(str(c) for c in self.cameras)
+    object.__setattr__(self, "cameras", cameras)  # a list from a config or JSON: hashable
+    if (not cameras or cameras[0] != "front" or len(set(cameras)) != len(cameras)
+        or any(c not in panda.CAMERAS for c in cameras)):
+      raise ValueError(f"cameras (config.model.cameras) must start with 'front' and name each "
+                       f"of {panda.CAMERAS} at most once, got {cameras!r}")
     for name, unit in (("action_noise", " (m)"), ("action_noise_relative", "")):
       value = getattr(self, name)
       if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
@@ -133,7 +150,7 @@ CONFIG_KEYS = {
     "point_bounds": "model.pointcloud.bounds", "colours": "sim.domain.colours",
     "lighting": "sim.domain.lighting", "distractors": "sim.domain.distractors",
     "action_noise": "data.collect_action_noise",
-    "action_noise_relative": "data.collect_action_noise_relative"}
+    "action_noise_relative": "data.collect_action_noise_relative", "cameras": "model.cameras"}
 
 
 def settings_from_config(config, **overrides) -> Settings:
@@ -218,7 +235,7 @@ def make_env(task: str, settings: Settings) -> env_lib.Env:
 def _make_env(task: str, settings: Settings) -> env_lib.Env:
   return env_lib.Env(task, mode=settings.mode, image_size=settings.image_size,
                      num_points=settings.num_points, point_bounds=settings.point_bounds,
-                     cameras=("front",),
+                     cameras=settings.cameras,
                      colours=settings.colours, lighting=settings.lighting,
                      distractors=settings.distractors)
 
@@ -280,7 +297,7 @@ def rollout(task: str, settings: Settings, rngs: jax.Array,
       executed = np.where((t < lead)[:, None], np.asarray(act(state)), np.asarray(executed))
     new = step(state, executed)
     done = np.asarray(state.done) > 0
-    steps.append(jax.device_get({"obs": {k: state.obs[k] for k in _OBS_KEYS},
+    steps.append(jax.device_get({"obs": {k: state.obs[k] for k in obs_keys(settings.cameras)},
                                  "action": action, "phase": phase, "reward": new.reward}))
     steps[-1]["valid"] = ~done
     state = new
@@ -407,6 +424,7 @@ def _episodes(stage: str, tasks: Sequence[str], episodes: int | None,
   takes them."""
   for task in tasks:
     env = make_env(task, settings)
+    keys = obs_keys(settings.cameras)
     intrinsics = np.asarray(env.cameras[0].intrinsics, np.float32)
     plan = np.asarray(env.task.plan, object)
     shards = _task_shards(stage, task)
@@ -420,7 +438,7 @@ def _episodes(stage: str, tasks: Sequence[str], episodes: int | None,
         last = np.arange(n) == n - 1
         yield {
             "steps": {
-                "observation": {k: shard[f"steps/obs/{k}"][sl] for k in _OBS_KEYS},
+                "observation": {k: shard[f"steps/obs/{k}"][sl] for k in keys},
                 "action": shard["steps/action"][sl],
                 "language_instruction": env.task.instructions[int(shard["instruction"][e])],
                 "plan": list(plan[shard["steps/phase"][sl]]),
@@ -549,7 +567,8 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
   log(f"collect: writing {kept} episodes to {os.path.join(out, name, VERSION)}")
   path = rlds_writer.write_rlds_dataset(
       out, name, _episodes(stage, tasks, None if driver else episodes, settings),
-      rlds_writer.sim_features(image_size=settings.image_size, num_points=settings.num_points),
+      rlds_writer.sim_features(image_size=settings.image_size, num_points=settings.num_points,
+                               cameras=settings.cameras),
       version=VERSION, metadata=metadata, overwrite=overwrite,
       description=(f"DAgger round of the fisjax MJX suite: {driver.name} leading, the scripted "
                    "expert labelling (fisjax.training.dagger)." if driver else
