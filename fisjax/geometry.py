@@ -7,6 +7,9 @@ Conventions (used everywhere in fisjax):
 - ``extrinsics``: [4, 4] camera-to-world transform, ``p_world = R @ p_cam + t``.
 - ``depth``: [H, W] z-depth in metres (distance along the optical axis, not along the ray);
   ``0`` or non-finite marks a pixel with no surface.
+- Several cameras in one sim observation (and the sim dataset): the first camera's image and
+  depth are ``image`` and ``depth``, each further one's ``image_<name>``, ``depth_<name>``
+  (:func:`sim_obs_key`).
 
 Every function works on NumPy arrays with NumPy and on JAX arrays under ``jit``/``vmap``.
 """
@@ -20,6 +23,12 @@ import numpy as np
 
 def _xp(*arrays):
   return np if all(isinstance(a, np.ndarray) for a in arrays) else jnp
+
+
+def sim_obs_key(kind: str, index: int, camera: str) -> str:
+  """The key of camera ``camera``'s ``kind`` (``"image"``, ``"depth"``), the ``index``-th of an
+  observation's cameras: ``kind`` for the first, ``"<kind>_<camera>"`` for the others."""
+  return kind if index == 0 else f"{kind}_{camera}"
 
 
 def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:

@@ -40,6 +40,8 @@ from etils import epath
 from PIL import Image
 from tensorflow_datasets.core import utils as tfds_utils
 
+from fisjax import geometry
+
 _NAME_RE = re.compile(r"^[A-Za-z0-9_]+$")
 _DEFAULTS = ("is_first", "is_last", "is_terminal", "discount", "reward")
 
@@ -58,14 +60,13 @@ def sim_features(image_size: int = 64, num_points: int = 256, state_dim: int = 7
   """
   f = tfds.features
   hw = (image_size, image_size)
-  extra = {f"image_{c}": f.Image(shape=(*hw, 3), dtype=np.uint8, encoding_format="png",
-                                 doc=f"{c} camera, RGB") for c in tuple(cameras)[1:]}
+  images = {geometry.sim_obs_key("image", i, c): f.Image(shape=(*hw, 3), dtype=np.uint8,
+                                                  encoding_format="png", doc=f"{c} camera, RGB")
+            for i, c in enumerate(cameras)}
   return f.FeaturesDict({
       "steps": f.Dataset({
           "observation": f.FeaturesDict({
-              "image": f.Image(shape=(*hw, 3), dtype=np.uint8, encoding_format="png",
-                               doc=f"{tuple(cameras)[0]} camera, RGB"),
-              **extra,
+              **images,
               "depth": f.Tensor(shape=hw, dtype=np.float32, doc="z-depth, metres, 0 = none"),
               "point_cloud": f.Tensor(shape=(num_points, 3), dtype=np.float32,
                                       doc="world frame, metres"),

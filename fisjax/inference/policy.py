@@ -448,7 +448,7 @@ def from_sim_obs(sim_obs: Mapping[str, Any], prompt: Mapping[str, Any],
   """
   images = {}
   for i, name in enumerate(camera_names):
-    key = "image" if i == 0 else f"image_{name}"
+    key = geometry.sim_obs_key("image", i, name)
     if key not in sim_obs:
       raise ValueError(f"sim obs: no {key!r} for camera {name!r}; got keys {sorted(sim_obs)} "
                        "(make the env with the policy's cameras)")

@@ -79,8 +79,8 @@ MAX_ATTEMPTS_PER_EPISODE = 4
 def obs_keys(cameras: Sequence[str]) -> tuple[str, ...]:
   """The sim observation keys a collection stores: the first camera's ``image`` (and the cloud
   from its depth), one ``image_<name>`` per further camera (the env's naming), the robot's."""
-  return ("image", *[f"image_{c}" for c in cameras[1:]], "depth", "point_cloud", "state",
-          "joint_pos")
+  return (*[geometry.sim_obs_key("image", i, c) for i, c in enumerate(cameras)], "depth",
+          "point_cloud", "state", "joint_pos")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,6 +285,7 @@ def rollout(task: str, settings: Settings, rngs: jax.Array,
   noise = (np.random.default_rng(np.asarray(rngs).ravel().tolist())
            if settings.action_noise > 0 or settings.action_noise_relative > 0 else None)
   lead = lead_decisions(env, rngs) if act is not None else np.zeros(len(rngs), np.int64)
+  keys = obs_keys(settings.cameras)
   for t in range(env.horizon):
     action, phase = expert(state)
     executed = action
@@ -297,7 +298,7 @@ def rollout(task: str, settings: Settings, rngs: jax.Array,
       executed = np.where((t < lead)[:, None], np.asarray(act(state)), np.asarray(executed))
     new = step(state, executed)
     done = np.asarray(state.done) > 0
-    steps.append(jax.device_get({"obs": {k: state.obs[k] for k in obs_keys(settings.cameras)},
+    steps.append(jax.device_get({"obs": {k: state.obs[k] for k in keys},
                                  "action": action, "phase": phase, "reward": new.reward}))
     steps[-1]["valid"] = ~done
     state = new

@@ -288,8 +288,8 @@ class Env:
     for i, (name, cam) in enumerate(zip(self.camera_names, self.cameras)):
       rgb, depth = cam.render(model, data, geom_rgba=info.get("geom_rgba"),
                               light_dir=info.get("light_dir"))
-      suffix = "" if i == 0 else f"_{name}"
-      obs["image" + suffix], obs["depth" + suffix] = rgb, depth
+      obs[geometry.sim_obs_key("image", i, name)] = rgb
+      obs[geometry.sim_obs_key("depth", i, name)] = depth
       depth0 = depth if i == 0 else depth0
     if self.cameras:
       obs["point_cloud"] = self.cameras[0].point_cloud(data, depth0, rng, self.num_points,
