@@ -432,7 +432,7 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   for flag in ("data.collect_action_noise=0.0", "data.collect_action_noise_relative=0.0",
                "sim.image_size=16", "sim.domain.colours=False",
                f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}",
-               "model.cameras=('front',)"):
+               "model.cameras=['front']"):
     assert f"--config.{flag}" in msg
   # The flags, parsed by train.py's own parser (ml_collections' config_flags), give the
   # dataset's values.

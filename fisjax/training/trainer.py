@@ -109,8 +109,6 @@ def _train_flag(key: str, value) -> str:
     text = ",".join(value)  # resolve_tasks splits the string at commas
   elif isinstance(value, str):
     text = value
-  elif isinstance(value, list):  # a tuple field, stored as a JSON list (model.cameras)
-    text = repr(tuple(value)).replace(" ", "")
   else:
     text = repr(value).replace(" ", "")  # one shell word
   return f"--config.{key}={text}"
