@@ -56,6 +56,22 @@ def test_resume_is_exact(tmp_path):
   np.testing.assert_array_equal(ckpt["norm_stats"]["toy"]["action"]["q99"], np.ones(4))
   assert ckpt["config"]["train"]["steps"] == 4
 
+  # The policy-only export: same params, stats and config, no optimizer state, smaller on disk.
+  exported = checkpoint.export_for_inference(tmp_path / "resumed", tmp_path / "policy")
+  again = checkpoint.load_for_inference(tmp_path / "policy")
+  assert again["step"] == 4 and again["config"] == ckpt["config"]
+  assert _max_abs_diff(again["params"], ckpt["params"]) == 0.0
+  np.testing.assert_array_equal(again["norm_stats"]["toy"]["action"]["q99"], np.ones(4))
+  def size(path):
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+  assert size(exported) < 0.6 * size(tmp_path / "resumed" / "checkpoints" / "4")
+  assert checkpoint.main(["--workdir", str(tmp_path / "resumed"), "--out",
+                          str(tmp_path / "policy_ema"), "--ema"]) == 0
+  assert _max_abs_diff(checkpoint.load_for_inference(tmp_path / "policy_ema")["params"],
+                       ema) == 0.0
+  with pytest.raises(SystemExit, match="already holds checkpoints"):
+    checkpoint.main(["--workdir", str(tmp_path / "resumed"), "--out", str(tmp_path / "policy")])
+
   # Negative control: without the data position the resumed run sees other batches.
   _train(config, tmp_path / "forgetful", until_step=2)
   forgetful = _train(config, tmp_path / "forgetful",

@@ -250,3 +250,62 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
     manager.close()
   return {"step": step, "params": out["state"][key],
           "norm_stats": from_jsonable(out["norm_stats"]), "config": out["config"]}
+
+
+def export_for_inference(workdir: str | os.PathLike, out_workdir: str | os.PathLike,
+                         step: int | None = None, ema: bool = False) -> str:
+  """Writes a policy-only copy of one step of a run: the params (or EMA params, stored as
+  ``params``), normalisation stats and config, without the optimizer state (a third of the size
+  under AdamW). :func:`fisjax.load_policy` and ``eval.py`` read ``out_workdir`` as they read the
+  run; training cannot resume from it.
+
+  Args:
+    workdir: the run's directory (holding ``checkpoints/``).
+    out_workdir: where ``checkpoints/<step>/`` is written; it must not hold checkpoints yet.
+    step: defaults to the latest complete step.
+    ema: export the EMA params (the run needs ``train.ema_decay > 0``).
+
+  Returns:
+    The written step directory.
+  """
+  out = os.path.abspath(os.fspath(out_workdir))
+  if os.path.abspath(os.fspath(workdir)) == out:
+    raise ValueError(f"export_for_inference: out_workdir {out} is the run's own workdir")
+  if os.path.isdir(os.path.join(out, "checkpoints")) and os.listdir(os.path.join(out, "checkpoints")):
+    raise FileExistsError(f"export_for_inference: {out}/checkpoints already holds checkpoints")
+  restored = load_for_inference(workdir, step=step, ema=ema)
+  checkpointer = Checkpointer(out, keep=1, async_save=False)
+  try:
+    checkpointer.save(restored["step"], {"params": restored["params"]}, data_position=None,
+                      norm_stats=restored["norm_stats"], config_json=restored["config"])
+    checkpointer.wait()
+  finally:
+    checkpointer.close()
+  return checkpointer.step_dir(restored["step"])
+
+
+def main(argv=None) -> int:
+  """``python -m fisjax.training.checkpoint --workdir RUN --out DIR [--step N] [--ema]``: the
+  policy-only copy of :func:`export_for_inference`, for shipping a trained policy."""
+  import argparse  # noqa: PLC0415
+
+  parser = argparse.ArgumentParser(
+      prog="python -m fisjax.training.checkpoint",
+      description="Writes a policy-only copy of a run's checkpoint (params, stats, config; no "
+                  "optimizer state) that load_policy and eval.py read.")
+  parser.add_argument("--workdir", required=True, help="the training run's workdir")
+  parser.add_argument("--out", required=True, help="the new workdir to write")
+  parser.add_argument("--step", type=int, default=None, help="step to export (default: latest)")
+  parser.add_argument("--ema", action="store_true", help="export the EMA params")
+  args = parser.parse_args(argv)
+  try:
+    path = export_for_inference(args.workdir, args.out, step=args.step, ema=args.ema)
+  except (FileNotFoundError, FileExistsError, KeyError, ValueError) as e:
+    raise SystemExit(f"python -m fisjax.training.checkpoint: {e}") from None
+  size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+  print(f"exported {path} ({size / 2**20:.1f} MiB)")
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
