@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shlex
 import warnings
 
 import jax
@@ -432,13 +433,13 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   for flag in ("data.collect_action_noise=0.0", "data.collect_action_noise_relative=0.0",
                "sim.image_size=16", "sim.domain.colours=False",
                f"data.episodes_per_task={EPISODES}", f"sim.tasks={TASK}",
-               "model.cameras=['front']"):
+               "model.cameras=\"['front']\""):  # quoted: bash would glob or reject brackets
     assert f"--config.{flag}" in msg
-  # The flags, parsed by train.py's own parser (ml_collections' config_flags), give the
-  # dataset's values.
+  # The flags, split as a shell splits them and parsed by train.py's own parser (ml_collections'
+  # config_flags), give the dataset's values.
   from absl import flags as absl_flags  # noqa: PLC0415
   from ml_collections import config_flags  # noqa: PLC0415
-  given = msg.split("matching the config (train.py ")[1].removesuffix(").").split()
+  given = shlex.split(msg.split("matching the config (train.py ")[1].removesuffix(")."))
   config_path = os.path.join(root, "configs", "tiny.py")
   argv = ["train.py", f"--config={config_path}", *given]
   values = absl_flags.FlagValues()  # the override flags are defined from the argv they parse

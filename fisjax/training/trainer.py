@@ -14,6 +14,8 @@ import dataclasses
 import json
 import math
 import os
+import re
+import shlex
 import sys
 import time
 import warnings
@@ -104,13 +106,15 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
 
 def _train_flag(key: str, value) -> str:
   """The train.py flag (``--config.<key>=...``, ml_collections' config_flags) that gives ``key``
-  the value ``value``."""
+  the value ``value``, as one word that a POSIX shell passes on unchanged."""
   if key == "sim.tasks":
     text = ",".join(value)  # resolve_tasks splits the string at commas
   elif isinstance(value, str):
     text = value
   else:
-    text = repr(value).replace(" ", "")  # one shell word
+    text = repr(value).replace(" ", "")
+  if shlex.quote(text) != text:  # brackets, parentheses, quotes: double-quoted for the shell
+    text = '"' + re.sub(r'(["\\$`])', r"\\\1", text) + '"'
   return f"--config.{key}={text}"
 
 
