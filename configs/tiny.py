@@ -171,7 +171,9 @@ def get_config(arg: str | None = None):
   data.datasets = (
       ml_collections.ConfigDict(dict(
           name="fisjax_sim",  # the built-in MJX suite's demonstrations
-          data_dir="data",  # tfds data directory holding <name>/<version>/
+          # tfds data directory holding <name>/<version>/; from the command line:
+          # --config.data.datasets[0].data_dir=/path (the tuple is indexed)
+          data_dir="data",
           weight=1.0,
           mapping="fisjax_sim",  # feature-name mapping (fisjax/data/mappings.py)
           version="",  # tfds version folder to read; "" = the highest present

@@ -29,6 +29,22 @@ def test_unknown_override_names_the_key():
     fisjax.load_config("tiny", {"model.s1_blokcs": 3})
 
 
+def test_train_flags_reach_one_dataset_of_the_tuple():
+  # config.data.datasets is a tuple of ConfigDicts: train.py's parser (ml_collections'
+  # config_flags) indexes it, as configs/tiny.py's data_dir comment tells users.
+  from absl import flags as absl_flags  # noqa: PLC0415
+  from ml_collections import config_flags  # noqa: PLC0415
+
+  path = os.path.join(ROOT, "configs", "tiny.py")
+  argv = ["train.py", f"--config={path}", "--config.data.datasets[0].data_dir=/elsewhere",
+          "--config.data.datasets[0].weight=0.5"]
+  values = absl_flags.FlagValues()
+  config_flags.DEFINE_config_file("config", path, flag_values=values, sys_argv=argv)
+  values(argv)
+  dataset = values.config.data.datasets[0]
+  assert (dataset.data_dir, dataset.weight, dataset.name) == ("/elsewhere", 0.5, "fisjax_sim")
+
+
 def test_missing_config_file():
   with pytest.raises(FileNotFoundError, match="nope.py"):
     fisjax.load_config("configs/nope.py")
