@@ -15,6 +15,9 @@ temporary directory that :meth:`Checkpointer.latest_step` never reports (and tha
 manager removes, ``cleanup_tmp_directories``). A step directory that is complete but damaged
 afterwards (a deleted or truncated file) fails to restore; :meth:`Checkpointer.restore_latest`
 then warns naming it, moves it to ``<workdir>/checkpoints_corrupted/`` and uses the previous step.
+
+``python -m fisjax.training.checkpoint --workdir RUN --out DIR`` (:func:`export_for_inference`)
+writes the policy-only copy of a step, for shipping: ``state/`` then holds ``{"params"}`` alone.
 """
 
 from __future__ import annotations
@@ -271,8 +274,9 @@ def export_for_inference(workdir: str | os.PathLike, out_workdir: str | os.PathL
   out = os.path.abspath(os.fspath(out_workdir))
   if os.path.abspath(os.fspath(workdir)) == out:
     raise ValueError(f"export_for_inference: out_workdir {out} is the run's own workdir")
-  if os.path.isdir(os.path.join(out, "checkpoints")) and os.listdir(os.path.join(out, "checkpoints")):
-    raise FileExistsError(f"export_for_inference: {out}/checkpoints already holds checkpoints")
+  existing = os.path.join(out, "checkpoints")
+  if os.path.isdir(existing) and os.listdir(existing):
+    raise FileExistsError(f"export_for_inference: {existing} already holds checkpoints")
   restored = load_for_inference(workdir, step=step, ema=ema)
   checkpointer = Checkpointer(out, keep=1, async_save=False)
   try:
