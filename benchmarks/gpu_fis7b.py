@@ -124,7 +124,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fisjax import diffusion, sampling  # noqa: E402
+from fisjax import diffusion, models, sampling  # noqa: E402
 from fisjax.models import fis, init_rng, layers, pointcloud  # noqa: E402
 from fisjax.models.fis import FiSVLA  # noqa: E402
 
@@ -190,7 +190,7 @@ def random_bf16_params(config, seed: int = 0):
   Shapes come from ``jax.eval_shape`` of the model's init; values: norm scales 1 + N(0, 0.02^2),
   everything else N(0, 0.02^2) (no zeros: they can time faster than real data).
   """
-  abstract = jax.eval_shape(lambda k: fis.init_params(config, k), jax.random.PRNGKey(0))
+  abstract = jax.eval_shape(lambda k: models.init_params(config, k), jax.random.PRNGKey(0))
   flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
   names = [jax.tree_util.keystr(path) for path, _ in flat]
   shapes = [leaf.shape for _, leaf in flat]
@@ -808,7 +808,7 @@ def fisjax_training() -> dict:
     config.train.mesh.data, config.train.mesh.fsdp = 1, 1
     mesh = sharding.make_mesh(config.train.mesh, jax.devices()[:1])
     try:
-      training = train_step.make_training(config, fis.init_params, losses.fis_loss, mesh)
+      training = train_step.make_training(config, models.init_params, losses.fis_loss, mesh)
       state = training.init(jax.random.PRNGKey(0))
       batch = sharding.make_global_batch(synthetic_batch(config, b), mesh)
       t0 = time.perf_counter()

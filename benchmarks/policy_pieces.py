@@ -76,7 +76,7 @@ def median_ms(fn, *args, iters: int) -> float:
 
 
 def time_variant(config, variant: str, batch: int, iters: int) -> dict:
-  from fisjax import sampling  # noqa: PLC0415
+  from fisjax import models, sampling  # noqa: PLC0415
   from fisjax.models import fis  # noqa: PLC0415
 
   config = copy.deepcopy(config)
@@ -87,7 +87,7 @@ def time_variant(config, variant: str, batch: int, iters: int) -> dict:
   key = jax.random.PRNGKey(1)
   rows = {}
   if variant == "autoregressive":
-    decode = jax.jit(lambda p, o, k: sampling.autoregressive_actions(p, m, o, k))
+    decode = jax.jit(lambda p, o, k: models.get(m).decode_actions(p, o, k))
     rows["refresh"] = median_ms(decode, params, obs, key, iters=iters)
     rows["control step at 1:n"] = rows["refresh"]
     return rows

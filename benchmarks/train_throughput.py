@@ -84,14 +84,13 @@ def synthetic_batch(config, batch_size: int, seed: int = 0) -> dict:
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  from fisjax import losses  # noqa: PLC0415
-  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax import losses, models  # noqa: PLC0415
   from fisjax.training import sharding, train_step  # noqa: PLC0415
 
   config = _CONFIG.value
   mesh = sharding.make_mesh(config.train.mesh)
   batch_size = int(config.data.batch_size)
-  training = train_step.make_training(config, fis.init_params, losses.fis_loss, mesh)
+  training = train_step.make_training(config, models.init_params, losses.fis_loss, mesh)
   state = training.init(jax.random.PRNGKey(0))
   batch = sharding.make_global_batch(
       synthetic_batch(config, batch_size // jax.process_count(), jax.process_index()), mesh)

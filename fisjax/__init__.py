@@ -24,7 +24,7 @@ __version__ = "0.1.0"
 
 # Heavier entry points are imported on first use, so `import fisjax` stays cheap.
 _LAZY = {
-    "init_params": "fisjax.models.fis",
+    "init_params": "fisjax.models",
     "make_policy_fn": "fisjax.inference.policy",
     "load_policy": "fisjax.inference.policy",
 }

@@ -121,7 +121,7 @@ def overfit_history(draws: int, steps: int, lr: float = 3e-3,
   the run early when it returns True. Used by tests/test_overfit.py and benchmarks/overfit.py.
   """
   from fisjax import losses  # noqa: PLC0415
-  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax import models  # noqa: PLC0415
   from fisjax.training import optimizer as optimizer_lib  # noqa: PLC0415
   from fisjax.training import sharding, train_step  # noqa: PLC0415
 
@@ -135,7 +135,7 @@ def overfit_history(draws: int, steps: int, lr: float = 3e-3,
   optimizer = optimizer_lib.make_optimizer(config.train)
   # losses.fis_loss draws new timesteps and noise from each step's rng.
   step = fast_jit(train_step.make_train_step(config, losses.fis_loss, optimizer, mesh))
-  state = fast_jit(lambda r: train_step.init_train_state(config, fis.init_params, optimizer, r))(
+  state = fast_jit(lambda r: train_step.init_train_state(config, models.init_params, optimizer, r))(
       jax.random.PRNGKey(0))
   batch = random_batch(config.model, 4, seed=0)
   history = []

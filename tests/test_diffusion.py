@@ -280,7 +280,7 @@ def test_policy_sampler_takes_clip_x0_from_the_config(clip):
   c = fisjax.load_config("tiny", {"model.diffusion.clip_x0": clip,
                                   "model.diffusion.prediction": "epsilon"}).model
   zero_eps = lambda x_t, t: jnp.zeros_like(x_t)  # noqa: E731
-  out = np.asarray(sampling._sample(c, zero_eps, jax.random.key(0), 64))  # pylint: disable=protected-access
+  out = np.asarray(sampling.sample_chunk(c, zero_eps, jax.random.key(0), 64))
   assert out.shape == (64, c.action_chunk, c.action_dim)
   if clip:
     assert np.abs(out).max() <= clip + 1e-6
@@ -288,4 +288,4 @@ def test_policy_sampler_takes_clip_x0_from_the_config(clip):
     assert np.abs(out).max() > 1.0
     bad = fisjax.load_config("tiny", {"model.diffusion.clip_x0": -1.0}).model
     with pytest.raises(ValueError, match=r"model.diffusion.clip_x0: expected a bound >= 0.*-1"):
-      sampling._sample(bad, zero_eps, jax.random.key(0), 2)  # pylint: disable=protected-access
+      sampling.sample_chunk(bad, zero_eps, jax.random.key(0), 2)

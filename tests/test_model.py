@@ -11,7 +11,7 @@ import pytest
 
 import fisjax
 from fisjax import losses
-from fisjax.models import fis
+from fisjax import models
 from fisjax.models.fis import FiSVLA
 from fisjax.utils import param_breakdown
 from _model_testing import micro_config, random_batch, random_obs, random_params, fast_jit
@@ -284,8 +284,8 @@ def _bad(obs, **changes):
 
 def test_validate_obs_accepts_the_contract(micro):
   c, obs = micro["c"], micro["obs"]
-  fis.validate_obs(obs, c, "s2", require_targets=True)
-  fis.validate_obs({k: obs[k] for k in ("images", "point_cloud", "state")}, c, "s1")
+  models.validate_obs(obs, c, "s2", require_targets=True)
+  models.validate_obs({k: obs[k] for k in ("images", "point_cloud", "state")}, c, "s1")
 
 
 @pytest.mark.parametrize("system,change,pattern", [
@@ -310,7 +310,7 @@ def test_validate_obs_accepts_the_contract(micro):
 ])
 def test_validate_obs_names_the_input_and_both_shapes(micro, system, change, pattern):
   with pytest.raises(ValueError, match=pattern):
-    fis.validate_obs(_bad(micro["obs"], **change), micro["c"], system)
+    models.validate_obs(_bad(micro["obs"], **change), micro["c"], system)
 
 
 def test_text_longer_than_the_context_is_an_error():
@@ -318,7 +318,7 @@ def test_text_longer_than_the_context_is_an_error():
   obs = random_obs(c, 1)
   with pytest.raises(ValueError, match=r"obs\['tokens'\]: expected shape \[B, L\] int32 with "
                                        r"L <= 10 \(llm.max_seq_len=14.*got \[1, 12\] int32"):
-    fis.validate_obs(obs, c, "s2")
+    models.validate_obs(obs, c, "s2")
 
 
 def test_loss_validates_the_batch_in_eager_mode(micro):

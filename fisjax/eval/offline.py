@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fisjax import actions as actions_lib
+from fisjax import models
 from fisjax.eval import imitation
 
 
@@ -95,21 +96,17 @@ def make_predict_fn(model_config, jit=jax.jit):
   next_id [B, L])``: System 1's sampled chunk (normalised), and System 2's teacher-forced greedy
   next token at every position, restricted to the action ids and unrestricted (position ``i``
   predicts token ``i + 1``)."""
-  from fisjax import sampling  # noqa: PLC0415
-  from fisjax.models.fis import FiSVLA  # noqa: PLC0415
-
   c = model_config
+  model = models.get(c)
   vocab, bins = c.llm.vocab_size, c.action_tokens.n_bins
 
   def predict(params, s2_obs, s1_obs, rng):
     k2, k1 = jax.random.split(rng)
-    s2 = FiSVLA(c).apply({"params": params}, s2_obs, method=FiSVLA.system2,
-                         rngs={"points": k2})
-    aux = {"latent": s2.latent, "latent_mask": s2.latent_mask, "cognition": s2.cognition}
-    if c.variant == "autoregressive":  # no System 1: its rows are left out
+    s2 = model.teacher_forced(params, s2_obs, k2)
+    if model.action_spec.has_system1:
+      chunk = model.system1(params, s1_obs, model.aux_of(s2), k1)
+    else:  # no System 1: its rows are left out
       chunk = jnp.zeros(s2.latent.shape[:1] + (c.action_chunk, c.action_dim), jnp.float32)
-    else:
-      chunk = sampling.system1_fn(params, c, k1, s1_obs, aux)
     logits = s2.logits.astype(jnp.float32)
     next_action = vocab - bins + jnp.argmax(logits[..., vocab - bins:], axis=-1)
     return chunk, next_action.astype(jnp.int32), jnp.argmax(logits, axis=-1).astype(jnp.int32)
@@ -156,7 +153,7 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
   _, action_tok = tokenizers.make_tokenizers(c)
   predict = make_predict_fn(c, jit)
   n_tok = c.action_chunk * c.action_dim
-  has_s1 = c.variant != "autoregressive"
+  has_s1 = models.get(c).action_spec.has_system1
   s1_pred, s1_demo, s1_j, s2_pred, s2_true = [], [], [], [], []
   exact, counted = 0, 0
   with pipeline.make_train_loader(config, return_info=True, log=lambda _: None) as loader:

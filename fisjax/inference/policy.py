@@ -66,7 +66,7 @@ import ml_collections
 import numpy as np
 
 from fisjax import actions as actions_lib
-from fisjax import geometry, sampling, tokenizers
+from fisjax import geometry, models, tokenizers
 from fisjax.data import normalization, validation
 
 STAT_KEYS = ("q01", "q99", "mask")
@@ -164,10 +164,8 @@ class PolicyFn:
                          f"config's model.{part}_dim is {dim}")
     self.gripper_dim = None if gripper_dim is None else int(gripper_dim) % mc.action_dim
     self.text_tokenizer, self.action_tokenizer = tokenizers.make_tokenizers(mc)
-    inputs = set(mc.system1_inputs) | set(mc.system2_inputs)
-    if mc.variant != "fis":  # no System 1 of its own: only System 2's inputs are read
-      inputs = set(mc.system2_inputs)
-    self.inputs = inputs
+    self.model = models.get(mc)
+    self.inputs = set(self.model.action_spec.inputs)
     # Absolute targets are turned into offsets from the observed state, so it is always read.
     self.absolute = actions_lib.translation(mc) == "absolute"
     # The clouds' workspace box (config.model.pointcloud.bounds), as in training: [2, 3] or None.
@@ -343,26 +341,18 @@ class PolicyFn:
     return jax.vmap(lambda k, p, v: geometry.sample_points(k, p, v, n))(keys, points, valid)
 
   def system2(self, params, model_obs: dict, rng: jax.Array) -> dict:
-    """The slow pass: ``aux`` (``latent`` [B, T2, D], ``latent_mask``; ``cognition`` for
-    ``separate_head``: :func:`fisjax.sampling.system2_fn`); ``{}``
-    for the autoregressive baseline, which has no latent."""
-    if self.model_config.variant == "autoregressive":
-      return {}
-    return sampling.system2_fn(params, self.model_config, model_obs, rng)
+    """The slow pass: ``aux`` (the keys of ``model.action_spec.aux_keys``: ``latent`` [B, T2,
+    D], ``latent_mask`` for FiS; ``{}`` for a variant that caches nothing)."""
+    return self.model.system2(params, model_obs, rng)
 
   def system1(self, params, model_obs: dict, aux: dict, rng: jax.Array) -> jax.Array:
-    """The fast pass on a (possibly stale) ``aux``: [B, H, A] NORMALISED actions. The
-    autoregressive baseline decodes System 2's action tokens instead."""
-    if self.model_config.variant == "autoregressive":
-      return sampling.autoregressive_actions(params, self.model_config, model_obs, rng)
-    return sampling.system1_fn(params, self.model_config, rng, model_obs, aux)
+    """The fast pass on a (possibly stale) ``aux``: [B, H, A] NORMALISED actions."""
+    return self.model.system1(params, model_obs, aux, rng)
 
   def refresh(self, params, model_obs: dict, rng: jax.Array):
-    """Both systems on the same observation, the encoders run once for both
-    (:func:`fisjax.sampling.refresh_fn`): ``(chunk [B, H, A] NORMALISED, aux)``."""
-    if self.model_config.variant == "autoregressive":
-      return sampling.autoregressive_actions(params, self.model_config, model_obs, rng), {}
-    return sampling.refresh_fn(params, self.model_config, rng, model_obs)
+    """Both systems on the same observation, the encoders run once for both where the variant
+    can: ``(chunk [B, H, A] NORMALISED, aux)``."""
+    return self.model.refresh(params, model_obs, rng)
 
   def postprocess(self, actions: jax.Array, state: jax.Array | None = None) -> jax.Array:
     """Normalised [..., A] (or chunks [..., H, A]) -> robot units: clip to [-1, 1] where
@@ -408,8 +398,8 @@ class PolicyFn:
       chunk, aux = self.refresh(params, model_obs, k_act)
     else:
       aux = dict(latent) if batched else jax.tree.map(lambda x: jnp.asarray(x)[None], dict(latent))
-      missing = [k for k in sampling.aux_keys(self.model_config) if k not in aux]
-      if missing and self.model_config.variant != "autoregressive":
+      missing = [k for k in self.model.action_spec.aux_keys if k not in aux]
+      if missing:
         raise ValueError(f"latent: missing {missing}; pass the aux that policy_fn returned")
       # System 1's key inside refresh_fn: the same rng with a reused latent gives the same chunk.
       chunk = self.system1(params, model_obs, aux, jax.random.split(k_act)[1])

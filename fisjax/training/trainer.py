@@ -187,11 +187,10 @@ def make_loader(config: ml_collections.ConfigDict, log=print):
 
 def _default_model():
   try:
-    from fisjax import losses  # noqa: PLC0415
-    from fisjax.models import fis  # noqa: PLC0415
-    return fis.init_params, losses.fis_loss, losses.validate_batch
+    from fisjax import losses, models  # noqa: PLC0415
+    return models.init_params, losses.fis_loss, losses.validate_batch
   except (ImportError, AttributeError) as e:
-    raise UnavailableError("the FiS model (fisjax.models.fis.init_params, fisjax.losses.fis_loss) "
+    raise UnavailableError("the FiS model (fisjax.models.init_params, fisjax.losses.fis_loss) "
                            f"is not available yet (issue 2): {type(e).__name__}: {e}") from e
 
 

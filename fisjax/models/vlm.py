@@ -1,0 +1,381 @@
+"""The backbone every model variant shares: vision towers, projector, point tokens, LLaMA, System 2.
+
+::
+
+    [vision | (points) | (state) | text] -> llm blocks 0 .. L-1 -> LM head     (System 2)
+                                  latent = hidden states entering block L-k  (what System 1 reads)
+
+Sequence details (what the official code does, and where we differ):
+
+- Vision tokens: DINOv2 and SigLIP patch features of each view concatenated on channels (DINO
+  first, as Prismatic) and mapped by Prismatic's "fused-gelu-mlp" ``projector``
+  (Linear(C, 4C), GELU, Linear(4C, D), GELU, Linear(D, D)); views are concatenated in token
+  order. The official code puts ``<s>`` before the vision tokens; our text tokens carry their
+  own BOS (``fisjax.tokenizers.build_prompt``), so S2 is ``[vision | text]``.
+- Point tokens: ``point_tokenizer/tokenizer`` (3 stages of FPS, kNN, MLP, max-pool) gives DINO-
+  width tokens, plus ``point_tokenizer/pos_embed`` (an MLP of the centres' xyz, Point-MAE style:
+  the tokens carry no order of their own). They then run through BOTH towers' blocks, up to the
+  same feature layer, as the official code does (``vision_backbone(pc_tokens, pc_forward=True)``
+  with one input per tower), and through the same ``projector``. The SigLIP tower's input is a
+  single linear map ``point_tokenizer/siglip_in`` (DINO width -> SigLIP width). The official code
+  uses two full fused-GELU MLP projectors here (``projector_3d_dino`` / ``_siglip``) and a learned
+  per-index token position; we keep the path (tokens -> both towers -> pretrained projector, so
+  the point features land in the embedding space the projector was aligned to) with the fewest
+  new parameters: 1.2M at 7B sizes, against ~18M for the two MLPs.
+
+Parameter paths: ``vision/{dino,siglip}/...`` (fisjax/models/vit.py), ``projector/fc{1,2,3}``,
+``point_tokenizer/{tokenizer,pos_embed,siglip_in}``, ``llm/...`` (fisjax/models/llama.py),
+``state_encoder/fc{1,2}`` (the state token, read by either system). A variant adds its own
+System 1 parameters (fisjax/models/fis.py, fisjax/models/baselines/).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, UInt8
+
+from fisjax import actions as actions_lib
+from fisjax.models import layers, llama, vit
+from fisjax.models.pointcloud import PointTokenizer, resolve_fps, validate_point_cloud
+
+S1_INPUTS = ("image", "point_cloud", "state")
+S2_INPUTS = ("image", "language", "point_cloud", "state")
+
+
+class S2Output(NamedTuple):
+  """What System 2 gives.
+
+  Attributes:
+    latent: [B, T2, D] compute dtype, hidden states entering block L-k at every S2 position.
+    latent_mask: [B, T2] bool, False on padding and on target tokens (System 1 never sees the
+      answer), True elsewhere.
+    logits: [B, L, V] float32, next-token logits at the TEXT positions (``logits[:, i]``
+      predicts ``tokens[:, i + 1]``).
+    cognition: [B, D] compute dtype, the final normed hidden state at the last latent-valid
+      position (the last prompt token): the condition of the ``separate_head`` variant.
+  """
+  latent: Float[Array, "b t2 d"]
+  latent_mask: Bool[Array, "b t2"]
+  logits: Float[Array, "b l v"]
+  cognition: Float[Array, "b d"]
+
+
+Obs = dict[str, jax.Array]  # the model's observation (docs/design.md, "Model observations")
+
+
+def _zeros_bool(b, n):
+  return jnp.zeros((b, n), bool)
+
+
+def _ones_bool(b, n):
+  return jnp.ones((b, n), bool)
+
+
+class PointEncoder(nn.Module):
+  """Point cloud -> tokens for the DINO and the SigLIP tower (see the module docstring).
+
+  Params: ``tokenizer/...`` (fisjax/models/pointcloud.py), ``pos_embed/fc{1,2}``, ``siglip_in``.
+  """
+  model_config: Any
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, points: jax.Array, rng: jax.Array | None):
+    c = self.model_config
+    wd, ws = c.vision.dino.width, c.vision.siglip.width
+    # .get: configs saved in checkpoints before the field existed have no pointcloud.fps.
+    tokens, centres = PointTokenizer(
+        num_groups=tuple(c.pointcloud.num_groups), group_size=tuple(c.pointcloud.group_size),
+        width=wd, random_centres=c.pointcloud.random_centres, dtype=self.dtype,
+        fps=c.pointcloud.get("fps", "xla"), name="tokenizer")(points, rng)
+    x = tokens.astype(self.dtype) + layers.MLP((128, wd), act="gelu", dtype=self.dtype,
+                                               name="pos_embed")(centres)
+    return x, layers.dense(ws, self.dtype, "siglip_in")(x)
+
+
+class VLM(nn.Module):
+  """The shared backbone; ``config`` is ``config.model``. Variants subclass it (their ``setup``
+  calls ``super().setup()`` first) and add System 1.
+
+  Methods (apply with ``method=VLM.<name>``; pass ``rngs={"points": key}`` when
+  ``pointcloud.random_centres``):
+    system2(obs) -> S2Output
+    system2_latent(obs) -> (latent, latent_mask): System 2 up to block L-k, for inference
+    encode_images / encode_points / encode_images_and_points / encode_state
+    init_all(obs, timesteps, noisy_actions): touches every parameter (for init)
+  """
+  config: Any
+
+  def setup(self):
+    c = self.config
+    check_config(c)
+    self.dtype = layers.compute_dtype(c.dtype)
+    d = c.llm.width
+    self.vision = vit.DinoSigLIP(c, self.dtype)
+    vis = c.vision.dino.width + c.vision.siglip.width
+    self.projector = layers.MLP((4 * vis, d, d), act="gelu", dtype=self.dtype)
+    self.point_tokenizer = PointEncoder(c, self.dtype)
+    self.llm = llama.Llama(c.llm, self.dtype)
+    self.state_encoder = layers.MLP((d, d), act="gelu", dtype=self.dtype)
+
+  # --- encoders -----------------------------------------------------------------------------
+
+  def encode_images(self, images: UInt8[Array, "b v s s 3"]) -> Float[Array, "b n d"]:
+    """[B, V, S, S, 3] uint8 -> [B, V * patches, D] vision tokens."""
+    return self.projector(self.vision(images))
+
+  def encode_points(self, points: Float[Array, "b n 3"]) -> Float[Array, "b g d"]:
+    """[B, N, 3] float32 (metres, world frame) -> [B, G, D] point tokens."""
+    rng = self.make_rng("points") if self.config.pointcloud.random_centres else None
+    dino_in, siglip_in = self.point_tokenizer(points, rng)
+    return self.projector(self.vision.encode_tokens(dino_in, siglip_in))
+
+  def encode_images_and_points(self, images: UInt8[Array, "b v s s 3"],
+                               points: Float[Array, "b n 3"]):
+    """:meth:`encode_images` and :meth:`encode_points` with the point tokens packed beside the
+    image patches in one pass of each tower and of the projector (``vit.ViT.encode_packed``;
+    equal up to float rounding): -> ([B, V * patches, D], [B, G, D])."""
+    rng = self.make_rng("points") if self.config.pointcloud.random_centres else None
+    dino_in, siglip_in = self.point_tokenizer(points, rng)
+    feats, point_feats = self.vision.encode_packed(images, dino_in, siglip_in)
+    n = feats.shape[1]
+    out = self.projector(jnp.concatenate([feats, point_feats.astype(feats.dtype)], axis=1))
+    return out[:, :n], out[:, n:]
+
+  def encode_state(self, state: Float[Array, "b s"]) -> Float[Array, "b 1 d"]:
+    """[B, S] float32 -> [B, 1, D] state token."""
+    return self.state_encoder(state)[:, None]
+
+  def _encode(self, obs, inputs) -> dict:
+    """``{input name: tokens [B, n, D]}`` of the non-text observations in ``inputs``."""
+    out = {}
+    if ("image" in inputs and "point_cloud" in inputs
+        and self.config.vision.get("pack_points", True)):
+      out["image"], out["point_cloud"] = self.encode_images_and_points(obs["images"],
+                                                                       obs["point_cloud"])
+    else:
+      if "image" in inputs:
+        out["image"] = self.encode_images(obs["images"])
+      if "point_cloud" in inputs:
+        out["point_cloud"] = self.encode_points(obs["point_cloud"])
+    if "state" in inputs:
+      out["state"] = self.encode_state(obs["state"])
+    return out
+
+  def _observation_tokens(self, obs, inputs, encoded: dict | None = None) -> jax.Array:
+    """Tokens of the non-text observations a system reads, in the order image, points, state;
+    from ``encoded`` (:meth:`_encode` of a superset of ``inputs``) when given."""
+    enc = self._encode(obs, inputs) if encoded is None else encoded
+    parts = [enc[name] for name in ("image", "point_cloud", "state") if name in inputs]
+    if not parts:
+      return jnp.zeros((_batch_size(obs), 0, self.config.llm.width), self.dtype)
+    return jnp.concatenate([p.astype(self.dtype) for p in parts], axis=1)
+
+  # --- System 2 -----------------------------------------------------------------------------
+
+  def _s2_sequence(self, obs, encoded=None):
+    """(x [B, T2, D], valid [B, T2], positions [B, T2], number of non-text tokens)."""
+    pre = self._observation_tokens(obs, self.config.system2_inputs, encoded)
+    text = self.llm.embed_tokens(obs["tokens"]).astype(self.dtype)
+    b, n_pre = pre.shape[:2]
+    x = jnp.concatenate([pre, text], axis=1)
+    valid = jnp.concatenate([_ones_bool(b, n_pre), obs["token_mask"]], axis=1)
+    positions = jnp.broadcast_to(jnp.arange(x.shape[1], dtype=jnp.int32), valid.shape)
+    return x, valid, positions, n_pre
+
+  def system2(self, obs: Obs) -> S2Output:
+    """The whole VLM over ``[vision | (points) | (state) | text]``.
+
+    Args:
+      obs: ``images`` [B, V, S, S, 3] uint8 (if "image" in system2_inputs), ``point_cloud``,
+        ``state`` (if listed), ``tokens`` [B, L] int32, ``token_mask`` [B, L] bool, and in
+        training ``target_mask`` [B, L] bool.
+
+    Returns:
+      :class:`S2Output`.
+    """
+    c = self.config
+    depth, k = c.llm.depth, c.s1_blocks
+    latent, latent_mask, (positions, mask, n_pre) = self._s2_latent(obs)
+    h, _ = self.llm.run_blocks(latent, positions, mask, depth - k, depth)
+    logits = self.llm.logits(h[:, n_pre:])
+    last = jnp.maximum(jnp.sum(latent_mask, axis=1) - 1, 0)
+    normed = self.llm.normed(jnp.take_along_axis(h, last[:, None, None], axis=1)[:, 0])
+    return S2Output(latent=latent, latent_mask=latent_mask, logits=logits, cognition=normed)
+
+  def system2_latent(self, obs: Obs) -> tuple[Float[Array, "b t2 d"], Bool[Array, "b t2"]]:
+    """Only what System 1 reads from System 2: ``(latent [B, T2, D], latent_mask [B, T2])``.
+
+    Runs blocks ``0 .. L-k-1``; the last k blocks, the LM head and the cognition feature of
+    :meth:`system2` are not computed (at inference System 1 is those k blocks).
+    """
+    latent, latent_mask, _ = self._s2_latent(obs)
+    return latent, latent_mask
+
+  def _s2_latent(self, obs, encoded=None):
+    """(latent, latent_mask, (positions, mask, number of non-text tokens)) of System 2."""
+    c = self.config
+    x, valid, positions, n_pre = self._s2_sequence(obs, encoded)
+    mask = layers.causal_mask(valid)
+    latent, _ = self.llm.run_blocks(x, positions, mask, 0, c.llm.depth - c.s1_blocks)
+    target = obs.get("target_mask")
+    if target is None:
+      target = jnp.zeros_like(obs["token_mask"])
+    latent_mask = valid & ~jnp.concatenate([_zeros_bool(x.shape[0], n_pre), target], axis=1)
+    return latent, latent_mask, (positions, mask, n_pre)
+
+  def init_all(self, obs, timesteps, noisy_actions):
+    """Runs every part the backbone uses, so ``init`` creates all parameters."""
+    del timesteps, noisy_actions
+    return self.system2(obs).logits
+
+
+# --- configuration, validation, init ---------------------------------------------------------
+
+
+def check_config(c) -> None:
+  """Checks ``config.model`` for combinations the model cannot run; ValueError naming the field."""
+  for name, allowed in (("system1_inputs", S1_INPUTS), ("system2_inputs", S2_INPUTS)):
+    bad = [x for x in c[name] if x not in allowed]
+    if bad:
+      raise ValueError(f"config.model.{name}: unknown inputs {bad}; allowed {allowed}")
+  if "language" not in c.system2_inputs:
+    raise ValueError("config.model.system2_inputs must include 'language' (System 2 is a "
+                     f"language model over the prompt), got {tuple(c.system2_inputs)}")
+  if not 1 <= c.s1_blocks < c.llm.depth:
+    raise ValueError(f"config.model.s1_blocks: expected 1 <= k < llm.depth={c.llm.depth}, "
+                     f"got {c.s1_blocks}")
+  if c.llm.width % c.llm.heads or c.llm.heads % c.llm.kv_heads:
+    raise ValueError(f"config.model.llm: width {c.llm.width}, heads {c.llm.heads} and kv_heads "
+                     f"{c.llm.kv_heads} must divide evenly")
+  if (c.llm.width // c.llm.heads) % 2:
+    raise ValueError("config.model.llm: the head width must be even for rotary embeddings")
+  resolve_fps(c.pointcloud.get("fps", "xla"))  # ValueError naming config.model.pointcloud.fps
+  actions_lib.translation(c)  # ValueError naming config.model.action_translation
+
+
+def num_tokens(c, inputs, text_len: int = 0) -> int:
+  """Tokens a system's observations give (plus ``text_len`` text tokens)."""
+  n = text_len
+  if "image" in inputs:
+    n += len(c.cameras) * (c.image_size // c.vision.patch_size) ** 2
+  if "point_cloud" in inputs:
+    n += c.pointcloud.num_groups[-1]
+  if "state" in inputs:
+    n += 1
+  return n
+
+
+def _batch_size(obs) -> int:
+  for key in ("tokens", "images", "point_cloud", "state"):
+    if key in obs:
+      return obs[key].shape[0]
+  raise ValueError(f"obs: no observation keys found, got keys {sorted(obs)}")
+
+
+def _shape_str(x) -> str:
+  return f"{list(np.shape(x))} {getattr(x, 'dtype', type(x).__name__)}"
+
+
+def _check(obs, key: str, expected_shape, dtype_ok, dtype_name: str, batch):
+  """Raises ValueError unless obs[key] has ``expected_shape`` (None = any) and an ok dtype."""
+  expected = "[" + ", ".join("B" if i == 0 else str(s) if s is not None else "L"
+                             for i, s in enumerate(expected_shape)) + f"] {dtype_name}"
+  if key not in obs:
+    raise ValueError(f"obs[{key!r}]: missing; expected shape {expected}, got keys "
+                     f"{sorted(obs)}")
+  x = obs[key]
+  shape = tuple(np.shape(x))
+  dtype = getattr(x, "dtype", None)
+  ok = (len(shape) == len(expected_shape) and dtype is not None and dtype_ok(dtype)
+        and all(s is None or s == d for s, d in zip(expected_shape[1:], shape[1:]))
+        and (batch is None or shape[0] == batch))
+  if not ok:
+    what = f"batch {batch}, " if batch is not None and shape and shape[0] != batch else ""
+    raise ValueError(f"obs[{key!r}]: expected shape {expected} ({what}B the batch size), got "
+                     f"{_shape_str(x)}")
+
+
+def validate_obs(obs, model_config, system: str = "s1", require_targets: bool = False) -> None:
+  """Checks an observation dict against the contract (docs/design.md) before it enters the model.
+
+  Shapes and dtypes are checked always (they are static, so this also works on tracers);
+  values (non-finite points) only on concrete arrays. Call it outside ``jit``.
+
+  Args:
+    obs: the observation dict.
+    model_config: ``config.model``.
+    system: ``"s2"`` (System 2: images, tokens, ... as ``system2_inputs``) or ``"s1"``
+      (System 1's ``system1_inputs``; only for a variant with a System 1).
+    require_targets: also require ``target_mask`` (training batches for ``L_slow``).
+
+  Raises:
+    ValueError: naming the key, the expected and the received shape and dtype.
+  """
+  c = model_config
+  if system not in ("s1", "s2"):
+    raise ValueError(f"validate_obs: system must be 's1' or 's2', got {system!r}")
+  if not hasattr(obs, "keys"):
+    raise ValueError(f"obs: expected a dict of arrays, got {type(obs).__name__}")
+  inputs = c.system2_inputs if system == "s2" else c.system1_inputs
+  is_uint8 = lambda d: d == jnp.uint8
+  is_f32 = lambda d: d == jnp.float32
+  is_int32 = lambda d: d == jnp.int32
+  is_bool = lambda d: d == jnp.bool_
+  batch = None
+  if "image" in inputs:
+    s = c.image_size
+    _check(obs, "images", (None, len(c.cameras), s, s, 3), is_uint8, "uint8", batch)
+    batch = np.shape(obs["images"])[0]
+  if "point_cloud" in inputs:
+    _check(obs, "point_cloud", (None, c.pointcloud.num_points, 3), is_f32, "float32", batch)
+    batch = np.shape(obs["point_cloud"])[0]
+    validate_point_cloud(obs["point_cloud"], c.pointcloud.num_points, name="obs['point_cloud']")
+  if "state" in inputs:
+    _check(obs, "state", (None, c.state_dim), is_f32, "float32", batch)
+    batch = np.shape(obs["state"])[0]
+  if system == "s2":
+    _check(obs, "tokens", (None, None), is_int32, "int32", batch)
+    batch, length = np.shape(obs["tokens"])
+    if length > c.text.max_len:
+      raise ValueError(f"obs['tokens']: expected shape [B, L] int32 with L <= text.max_len="
+                       f"{c.text.max_len}, got {_shape_str(obs['tokens'])}")
+    total = num_tokens(c, inputs, length)
+    if total > c.llm.max_seq_len:
+      raise ValueError(f"obs['tokens']: expected shape [B, L] int32 with L <= "
+                       f"{c.llm.max_seq_len - num_tokens(c, inputs)} (llm.max_seq_len="
+                       f"{c.llm.max_seq_len} minus the observation tokens), got "
+                       f"{_shape_str(obs['tokens'])}")
+    _check(obs, "token_mask", (None, length), is_bool, "bool", batch)
+    if require_targets or "target_mask" in obs:
+      _check(obs, "target_mask", (None, length), is_bool, "bool", batch)
+  else:
+    total = (num_tokens(c, c.system2_inputs, c.text.max_len) + num_tokens(c, inputs)
+             + 1 + c.action_chunk)
+    if total > c.llm.max_seq_len:
+      raise ValueError(f"System 1 sequence: expected at most llm.max_seq_len="
+                       f"{c.llm.max_seq_len} tokens, the config gives {total}")
+
+
+def dummy_obs(model_config, batch: int = 1) -> dict:
+  """Zero observations of the contract's shapes for every key either system might read."""
+  c = model_config
+  s = c.image_size
+  length = c.text.max_len
+  # A valid cloud: distinct points (FPS and kNN need no duplicates to be well defined).
+  pts = np.stack(np.meshgrid(*[np.linspace(0, 1, 16)] * 3), -1).reshape(-1, 3)
+  pts = np.resize(pts, (c.pointcloud.num_points, 3)).astype(np.float32)
+  return {
+      "images": jnp.zeros((batch, len(c.cameras), s, s, 3), jnp.uint8),
+      "point_cloud": jnp.broadcast_to(jnp.asarray(pts), (batch, c.pointcloud.num_points, 3)),
+      "state": jnp.zeros((batch, c.state_dim), jnp.float32),
+      "tokens": jnp.zeros((batch, length), jnp.int32),
+      "token_mask": jnp.ones((batch, length), bool),
+      "target_mask": jnp.zeros((batch, length), bool),
+  }
+
