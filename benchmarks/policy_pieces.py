@@ -20,7 +20,7 @@ envs (random params of the config's shapes: speed does not depend on the values)
 
 All rows in one process, medians of ``--iters`` calls after 3 warm-up calls, each followed by
 ``block_until_ready``: compare them as ratios. Written to explain why the CogACT-like head ran
-3.5x faster than FiS in the evaluation on 2 CPU cores (docs/results.md, 2026-12-18). The
+3.5x faster than FiS in the evaluation on 2 CPU cores (docs/experiments/baselines.md). The
 variants run one after the other: on a machine whose speed drifts, compare pieces within a
 column more than across columns.
 """

@@ -11,7 +11,7 @@
   runner, so robots and the sim still receive offsets. Rotation and gripper are unchanged.
 
 Why an option: with offsets, a policy that misses the approach repeats the demonstration's next
-move from wherever it ended up (docs/results.md, "the policy does not correct its own misses");
+move from wherever it ended up (docs/experiments/long_moves.md);
 a target position tied to the objects does not depend on where the arm is, which is how the
 scripted expert (and the tolerance table's perturbed expert) recovers.
 

@@ -11,7 +11,7 @@
 #
 # Run through the device tool from the repo root, with the main job's dataset copied to
 # .gpudata/data/fisjax_sim and the wheels of fisjax's dependencies missing there in .whl:
-#   carry [".whl", ".gpudata"], command "bash docs/results/gpu_scaling_experiment.sh"
+#   carry [".whl", ".gpudata"], command "bash docs/experiments/gpu_scaling_experiment.sh"
 # Each run's steps come from a short calibration run of the three side by side (steps/s), so
 # that all finish (cosine schedule decayed to 0) inside the call's 10 minutes.
 set -u

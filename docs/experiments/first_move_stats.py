@@ -1,6 +1,6 @@
 """The sim dataset's first moves (the approach) and what the normalisation's clip takes off them.
 
-    python docs/results/first_move_stats.py data/fisjax_sim/1.0.0
+    python docs/experiments/first_move_stats.py data/fisjax_sim/1.0.0
 
 Prints the mean length and per-axis spread of every episode's first translation (mm), and the
 share of first moves that the clip to the actions' 1st-99th percentiles (fisjax/data/
