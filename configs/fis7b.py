@@ -22,11 +22,11 @@ def get_config(arg: str | None = None):
   """The 7B config; ``arg`` as in ``configs/tiny.py`` (``configs/fis7b.py:variant1``)."""
   config = _tiny(arg)
   model = config.model
-  model.image_size = 224
-  model.dtype = "bfloat16"
-  model.s1_blocks = 2
-  model.slow_fast_ratio = 4
-  model.vision.patch_size = 14
+  model.image_size = 224  # pixels, the paper's
+  model.dtype = "bfloat16"  # compute dtype; params stay float32
+  model.s1_blocks = 2  # System 1 = the last 2 of the 32 LLaMA blocks
+  model.slow_fast_ratio = 4  # System 2 once per 4 System 1 steps (the paper's 1:4)
+  model.vision.patch_size = 14  # pixels per patch side (224 px: 16 x 16 patches)
   # SigLIP So400m/14 (timm vit_so400m_patch14_siglip_224): 1152 wide, 27 blocks, MLP 4304.
   # Exact GELU as timm runs it (the Prismatic / FiS-VLA checkpoints); HF's SiglipVisionModel
   # uses "gelu_tanh".
@@ -41,12 +41,12 @@ def get_config(arg: str | None = None):
                                                        mlp_dim=3072))
   model.diffusion.repeated_diffusion_steps = 4  # the official code's (tiny.py uses 16)
   model.diffusion.prediction = "epsilon"  # the paper's and the official code's (tiny.py: x0)
-  model.pointcloud.num_points = 1024
-  model.pointcloud.num_groups = (256, 128, 64)
-  model.pointcloud.group_size = (32, 32, 32)
-  # The one-kernel Pallas FPS on the GPU (2.5 ms less per System 1 call on an H200), XLA elsewhere.
+  model.pointcloud.num_points = 1024  # points per cloud
+  model.pointcloud.num_groups = (256, 128, 64)  # FPS centres per tokenizer stage
+  model.pointcloud.group_size = (32, 32, 32)  # kNN neighbours per centre, per stage
+  # The one-kernel Pallas FPS on the GPU, XLA elsewhere (docs/benchmarks.md, "GPU").
   model.pointcloud.fps = "auto"
-  # LLaMA-2-7B.
+  # LLaMA-2-7B: vocabulary, width, blocks, heads, KV heads, MLP width, longest sequence (tokens).
   model.llm.vocab_size = 32000
   model.llm.width = 4096
   model.llm.depth = 32
@@ -54,15 +54,15 @@ def get_config(arg: str | None = None):
   model.llm.kv_heads = 32
   model.llm.mlp_dim = 11008
   model.llm.max_seq_len = 2048
-  model.text.tokenizer = "sentencepiece"
+  model.text.tokenizer = "sentencepiece"  # LLaMA's; model.text.sentencepiece_model names the file
   # OpenVLA's prompt; the trailing space encodes as LLaMA's bare "▁" piece (id 29871), which
   # OpenVLA's training put before the action tokens (fisjax/tokenizers.py, SentencePieceTokenizer).
   model.text.prompt = "In: What action should the robot take to {instruction}?\nOut: "
-  model.text.max_len = 128
-  config.sim.image_size = 224
-  config.sim.num_points = 1024
-  config.data.batch_size = 256
-  config.train.learning_rate = 2e-5
-  config.train.warmup_steps = 100
+  model.text.max_len = 128  # text tokens: prompt + plan + action tokens + eos, padded
+  config.sim.image_size = 224  # the sim renders at the model's size
+  config.sim.num_points = 1024  # and gives clouds of the model's size
+  config.data.batch_size = 256  # global batch, samples per step
+  config.train.learning_rate = 2e-5  # peak, as OpenVLA / FiS-VLA fine-tune
+  config.train.warmup_steps = 100  # linear warmup, steps
   config.train.steps = 2000  # set for the data at hand; tiny's 800 suits its own run only
   return config

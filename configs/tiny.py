@@ -44,7 +44,7 @@ def get_config(arg: str | None = None):
                      f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger' (e.g. "
                      "'variant1,dagger')")
   config = ml_collections.ConfigDict()
-  config.seed = 0
+  config.seed = 0  # params init and the training PRNG; also the sim collection's seed
 
   # ----------------------------------------------------------------------------------------------
   # The model (fisjax/models). Paper section 3.2.
@@ -72,9 +72,11 @@ def get_config(arg: str | None = None):
   model.dtype = "float32"  # compute dtype ("bfloat16" for mixed precision); params stay float32
 
   model.vision = ml_collections.ConfigDict()
-  model.vision.patch_size = 8
-  # act: MLP activation, "gelu" (exact) or "gelu_tanh". SigLIP: HF uses gelu_tanh, timm (and so
-  # Prismatic / OpenVLA / FiS-VLA checkpoints) exact gelu; DINOv2: exact gelu everywhere.
+  model.vision.patch_size = 8  # pixels per ViT patch side (64 px: 8 x 8 = 64 patches)
+  # SigLIP and DINOv2 towers: width, blocks, heads, MLP width; act: MLP activation, "gelu"
+  # (exact) or "gelu_tanh". SigLIP: HF uses gelu_tanh, timm (and so Prismatic / OpenVLA /
+  # FiS-VLA checkpoints) exact gelu; DINOv2: exact gelu everywhere. Larger towers at 800 steps:
+  # docs/experiments/model_size.md.
   model.vision.siglip = ml_collections.ConfigDict(
       dict(width=96, depth=3, heads=4, mlp_dim=384, act="gelu_tanh"))
   model.vision.dino = ml_collections.ConfigDict(
@@ -85,10 +87,7 @@ def get_config(arg: str | None = None):
   # Only the blocks up to it are built.
   model.vision.feature_layer = -2
   # Starting value of both towers' position tables: "normal" (random, as timm / HF before
-  # pretraining) or "sincos2d" (MAE's 2D sine-cosine table). sincos2d made the tiny policy learn
-  # left-right far sooner (by step 800 its dy followed 75% of the demonstrations' variation
-  # instead of 10%, `python -m fisjax.eval.offline`) but succeeded less in closed loop (0.163
-  # vs 0.245, one run each; docs/results.md, 2026-12-18 morning), so it stays an option.
+  # pretraining) or "sincos2d" (MAE's 2D sine-cosine table; docs/experiments/position_tables.md).
   model.vision.pos_embed_init = "normal"
   model.vision.norm_eps = 1e-6  # LayerNorm epsilon of both towers (SigLIP and DINOv2: 1e-6)
   # When a system reads both the image and the point cloud, the point tokens run through the
@@ -105,9 +104,7 @@ def get_config(arg: str | None = None):
   # only points inside it (in the data pipeline, from depth; in the policy; in the sim's own
   # clouds, for collection and eval). None keeps every seen surface (a typed None, so that
   # `--config.model.pointcloud.bounds="((0.2, -0.45, 0.005), (0.9, 0.45, 0.6))"` can set it).
-  # That box puts all 256 points on the objects and the robot instead of ~10% (the rest is the
-  # table top) and lowers L_fast, but did not raise success at 800 steps (docs/results.md,
-  # "Cropping the point cloud ..."), so it is off here.
+  # Off here: docs/experiments/point_cloud_crop.md.
   model.pointcloud.bounds = ml_collections.config_dict.placeholder(tuple)
   # Farthest point sampling: "xla" = a lax loop (M - 1 iterations of small kernels), "pallas" =
   # one Pallas kernel per cloud (fisjax/models/fps_pallas.py; for the GPU, where the loop is
@@ -117,14 +114,14 @@ def get_config(arg: str | None = None):
 
   model.llm = ml_collections.ConfigDict()
   model.llm.vocab_size = 515  # byte tokenizer (3 specials + 256 bytes) + 256 action bins
-  model.llm.width = 192
-  model.llm.depth = 4
-  model.llm.heads = 4
-  model.llm.kv_heads = 4
-  model.llm.mlp_dim = 512
-  model.llm.rope_theta = 10000.0
-  model.llm.norm_eps = 1e-5
-  model.llm.max_seq_len = 512
+  model.llm.width = 192  # hidden size
+  model.llm.depth = 4  # transformer blocks (System 1 = the last s1_blocks of them)
+  model.llm.heads = 4  # attention heads
+  model.llm.kv_heads = 4  # key/value heads (< heads: grouped-query attention)
+  model.llm.mlp_dim = 512  # SwiGLU hidden size
+  model.llm.rope_theta = 10000.0  # RoPE base
+  model.llm.norm_eps = 1e-5  # RMSNorm epsilon
+  model.llm.max_seq_len = 512  # longest LLM sequence, tokens (prompt + observation tokens)
 
   model.text = ml_collections.ConfigDict()
   model.text.tokenizer = "byte"  # "byte" or "sentencepiece"
@@ -132,27 +129,25 @@ def get_config(arg: str | None = None):
   model.text.prompt = "{instruction}\n"  # fis7b uses OpenVLA's "In: What action should ...?"
   model.text.max_len = 96  # prompt + plan + action tokens + eos, padded
 
+  # System 2's action tokens: uniform bins over [low, high] of the normalised action.
   model.action_tokens = ml_collections.ConfigDict(dict(n_bins=256, low=-1.0, high=1.0))
 
   model.diffusion = ml_collections.ConfigDict()
-  model.diffusion.num_timesteps = 100  # T
-  model.diffusion.schedule = "squaredcos_cap_v2"  # or "linear"
+  model.diffusion.num_timesteps = 100  # T, training timesteps
+  model.diffusion.schedule = "squaredcos_cap_v2"  # beta schedule: cosine, or "linear"
   # Fresh (timestep, noise) draws per sample and step; they share System 1's prefix, so each
-  # costs two tokens. The official code (and fis7b.py) uses 4; here 16: at 800 steps System 1's
-  # actions on its own training data are 67 mm from the demonstrations instead of 91 mm
-  # (`python -m fisjax.eval.offline`), for a 7% slower step (docs/results.md, 2026-12-18).
+  # costs two tokens. The official code (and fis7b.py) uses 4; 16 here:
+  # docs/experiments/diffusion_head.md.
   model.diffusion.repeated_diffusion_steps = 16
   # What System 1's action head outputs and L_fast regresses: "epsilon" (the noise: the paper,
   # IDDPM, fis7b.py), "sample" (the clean action x0) or "v" (sqrt(abar) eps - sqrt(1 - abar) x0).
-  # Here x0: at 800 steps it beat eps in both training seeds, 0.245 vs 0.122 and 0.127 vs 0.080
-  # (docs/results.md, 2026-12-18 morning): eps-prediction's first DDIM step multiplies the
-  # model's error by 2.4, and its gripper commands disagreed with the expert 5% of the time.
+  # x0 here: docs/experiments/diffusion_head.md.
   model.diffusion.prediction = "sample"
   model.diffusion.sampler = "ddim"  # or "ddpm"
   # IDDPM respacing string: "ddim4" = {0, 25, 50, 75}; "trailing4" = {24, 49, 74, 99} starts at
-  # the pure-noise end, but gave the same success (0.227 vs 0.245, docs/results.md).
+  # the pure-noise end (docs/experiments/diffusion_head.md).
   model.diffusion.sample_timesteps = "ddim4"
-  model.diffusion.ddim_eta = 0.0
+  model.diffusion.ddim_eta = 0.0  # DDIM's eta: 0 = deterministic sampling
   # Clip each step's x0 estimate to [-c, c] (normalised units) before the update: IDDPM's
   # clip_denoised. 0 = never, as the official code samples (it clips only the final action).
   model.diffusion.clip_x0 = 0.0
@@ -162,7 +157,7 @@ def get_config(arg: str | None = None):
 
   model.loss = ml_collections.ConfigDict()
   model.loss.use_slow = True  # L = L_fast + slow_weight * L_slow; False drops L_slow
-  model.loss.slow_weight = 1.0
+  model.loss.slow_weight = 1.0  # weight of L_slow (docs/experiments/loss_weights.md)
   model.loss.plan_tokens = True  # L_slow also on the language sub-task plan, where data has it
 
   # ----------------------------------------------------------------------------------------------
@@ -189,15 +184,16 @@ def get_config(arg: str | None = None):
   if dagger:
     data.datasets += (ml_collections.ConfigDict(DAGGER_DATASET),)
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
+  # Demonstrations collected per task (50 against 100: docs/experiments/steps_and_schedule.md).
   data.episodes_per_task = 100
   # DART-style collection: std (m, per axis) of the noise on the executed translation at every
-  # decision; the stored actions stay the expert's corrections (fisjax/sim/collect.py). 0: none.
+  # decision; the stored actions stay the expert's corrections. 0: none
+  # (docs/experiments/dart_noise.md).
   data.collect_action_noise = 0.0
   # ... plus this much std per metre of the expert's move (the approach, the carry get most).
   data.collect_action_noise_relative = 0.0
-  # Global batch; each of P processes gets batch_size / P samples. 16 x 800 steps: ~10 min on
-  # 2 CPU cores (622 s in the main job, compile included; docs/results.md). Batch 32 gave the
-  # same samples/s (measured before the 2-D Dense of fisjax/models/layers.py).
+  # Global batch (samples per step); each of P processes gets batch_size / P samples. Its
+  # time on 2 cores: docs/benchmarks.md, "Model".
   data.batch_size = 16
   data.shuffle_seed = 0  # seeds shuffling, System 2 offsets j, mixture draws, augmentation
   # Episodes decoded into memory at once per dataset and host: a smaller shard stays in memory
@@ -205,19 +201,20 @@ def get_config(arg: str | None = None):
   data.cache_episodes = 2000
   data.prefetch = 2  # batches prepared ahead by a background thread (0: none)
   # Windows whose first action moves the end effector far appear more often in an epoch:
-  # 1 + round(R |dxyz|) times, R per metre (0: each once). The long moves (the approach from the
-  # home pose, the carry) are where a trained policy is furthest off (docs/results.md).
+  # 1 + round(R |dxyz|) times, R per metre (0: each once; docs/experiments/long_moves.md).
   data.repeats_per_metre = 0.0
   data.augment = False  # random shift + colour jitter of the training images
   data.augment_shift = 4  # pixels, max shift each way (edge-padded)
   data.augment_brightness = 0.2  # factors uniform in [1 - x, 1 + x]
-  data.augment_contrast = 0.2
-  data.augment_saturation = 0.2
+  data.augment_contrast = 0.2  # factors uniform in [1 - x, 1 + x]
+  data.augment_saturation = 0.2  # factors uniform in [1 - x, 1 + x]
 
   # ----------------------------------------------------------------------------------------------
   # Training (fisjax/training).
   train = config.train = ml_collections.ConfigDict()
-  train.steps = 800  # optimizer updates (each of data.batch_size samples, the global batch)
+  # Optimizer updates (each of data.batch_size samples, the global batch); more steps:
+  # docs/experiments/steps_and_schedule.md.
+  train.steps = 800
   # Peak of the schedule: linear warmup, then cosine decay. 1e-3 for the tiny model's short
   # run (fis7b: 2e-5, as OpenVLA / FiS-VLA fine-tune).
   train.learning_rate = 1e-3
@@ -246,18 +243,19 @@ def get_config(arg: str | None = None):
   # ----------------------------------------------------------------------------------------------
   # Simulation suite (fisjax/sim) and evaluation (fisjax/eval).
   sim = config.sim = ml_collections.ConfigDict()
-  sim.tasks = "all"
+  sim.tasks = "all"  # tasks to collect: "all" or comma-separated names (fisjax.sim.TASKS)
   sim.mode = "keyframe"  # "keyframe" (the paper's RLBench protocol) or "dense"
-  sim.image_size = 64
-  sim.num_points = 256
+  sim.image_size = 64  # rendered camera images, pixels (square; must equal model.image_size)
+  sim.num_points = 256  # points in the sim's own point clouds
+  # Domain randomisation: random colours, lighting, and this many distractor objects.
   sim.domain = ml_collections.ConfigDict(dict(colours=False, lighting=False, distractors=0))
 
   evaluation = config.eval = ml_collections.ConfigDict()
   # Episodes per seed, run as one vmapped batch. Also the dataset collection's batch: eval.py
   # then loads the env programs that train.py's collection compiled (the compilation cache).
   evaluation.episodes = 20
-  evaluation.seeds = 3
-  evaluation.tasks = "all"
-  evaluation.gifs_per_task = 2
-  evaluation.temporal_ensemble = False
+  evaluation.seeds = 3  # evaluation seeds (initial states); success is averaged over them
+  evaluation.tasks = "all"  # tasks to evaluate: "all" or comma-separated names
+  evaluation.gifs_per_task = 2  # episodes per task saved as GIFs
+  evaluation.temporal_ensemble = False  # System 1 every step, its overlapping chunks averaged
   return config
