@@ -69,6 +69,9 @@ def get_config(arg: str | None = None):
   # "fis" (the paper), "autoregressive" (OpenVLA-like: actions decoded from System 2 tokens), or
   # "separate_head" (CogACT-like: a diffusion head on System 2's final hidden state).
   model.variant = "fis"
+  # System 2's order: "vision_first" [vision | BOS prompt] or "openvla" [BOS | vision | prompt].
+  model.system2_layout = "vision_first"
+  model.latent_norm = False  # True: the latent System 1 reads is final-RMSNormed (official code)
   model.dtype = "float32"  # compute dtype ("bfloat16" for mixed precision); params stay float32
 
   model.vision = ml_collections.ConfigDict()

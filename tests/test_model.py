@@ -270,6 +270,38 @@ def test_system1_never_sees_the_answer(micro):
   np.testing.assert_allclose(np.asarray(ea), np.asarray(eb), rtol=1e-6, atol=1e-6)
 
 
+def test_openvla_layout_puts_bos_first_and_keeps_the_cache_exact():
+  """``system2_layout="openvla"``: the sequence is ``[BOS | vision | prompt]`` (checked against a
+  hand-built latent mask: BOS, the image tokens, then the prompt, targets masked out), and
+  System 1's prefix-cached denoising equals its one-pass run on that latent."""
+  config = micro_config(**{"model.system2_layout": "openvla"})
+  c = config.model
+  params = random_params(config)
+  model = FiSVLA(c)
+  obs = random_obs(c, 2, seed=6, lengths=[7, 5], targets=[2, 1])
+  s2 = fast_jit(lambda p, o: model.apply({"params": p}, o, method=FiSVLA.system2))(params, obs)
+  n_img = len(c.cameras) * (c.image_size // c.vision.patch_size) ** 2
+  tm, tg = np.asarray(obs["token_mask"]), np.asarray(obs["target_mask"])
+  want = np.concatenate([tm[:, :1] & ~tg[:, :1], np.ones((2, n_img), bool),
+                         tm[:, 1:] & ~tg[:, 1:]], axis=1)
+  np.testing.assert_array_equal(np.asarray(s2.latent_mask), want)
+  # The vision-first layout gives other hidden states for the same params and tokens.
+  other = fast_jit(lambda p, o: FiSVLA(micro_config().model).apply(
+      {"params": p}, o, method=FiSVLA.system2))(params, obs)
+  assert np.abs(np.asarray(other.logits) - np.asarray(s2.logits)).max() > 1e-3
+  t, x = _draws(c, 2, 2, seed=8)
+  prefix = lambda p, o: model.apply({"params": p}, s2.latent, s2.latent_mask, o, 2 * (1 + 2),
+                                    method=FiSVLA.system1_prefix)
+  cached = fast_jit(lambda p, o: model.apply({"params": p}, prefix(p, o), t, x,
+                                             method=FiSVLA.system1_denoise))(params, obs)
+  for i in range(2):
+    ref = fast_jit(lambda p, o, i=i: model.apply(
+        {"params": p}, s2.latent, s2.latent_mask, o, t[:, i], x[:, i],
+        method=FiSVLA.system1))(params, obs)
+    rel = np.abs(np.asarray(cached)[:, i] - np.asarray(ref)).max() / np.abs(np.asarray(ref)).max()
+    assert rel <= 1e-5, (i, rel)
+
+
 # --- 6. input validation ----------------------------------------------------------------------
 
 def _bad(obs, **changes):

@@ -186,6 +186,7 @@ def test_mismatches_are_named_before_any_read(openvla, tmp_path):
     weights.load_pretrained(tiny_config(**{"model.llm.rope_theta": 500.0}), path)
   # A checkpoint without the projector's last layer (e.g. a non-fused, 2-layer projector).
   dino, siglip, projector, lm = modules
+  projector = torch.nn.ModuleDict(dict(projector.items()))  # the fixture's stays whole
   del projector["fc3"]
   write_openvla(tmp_path / "no_fc3", [dino, siglip, projector, lm])
   with pytest.raises(weights.CheckpointMismatch) as e:
@@ -247,3 +248,131 @@ def test_prismatic_native_key_names_give_the_same_params(openvla, tmp_path):
   native, report = weights.load_pretrained(config, tmp_path / "prismatic.safetensors", rng=rng)
   assert report.layout == ["prismatic"] and not report.unexpected
   jax.tree.map(np.testing.assert_array_equal, native, params)
+
+
+def test_system2_logits_match_prismatic_forward(openvla):
+  """``system2_layout="openvla"``: System 2 on ``[BOS | vision | prompt]`` gives the logits of
+  Prismatic's forward (projected patches inserted after BOS, the whole sequence through the HF
+  LLaMA), so pretrained blocks see the sequence they were trained on."""
+  config, (dino, siglip, projector, lm), path, _, rng, _, _ = openvla
+  config = tiny_config(**{"model.system2_layout": "openvla",
+                          "model.system2_inputs": ("image", "language")})
+  mc = config.model
+  params, _ = weights.load_pretrained(config, path, rng=rng)
+  gen = np.random.default_rng(2)
+  imgs = gen.integers(0, 256, (2, mc.image_size, mc.image_size, 3), dtype=np.uint8)
+  tokens = gen.integers(3, mc.llm.vocab_size, (2, mc.text.max_len)).astype(np.int32)
+  tokens[:, 0] = 1  # BOS
+
+  def pixels(mean, std):
+    x = (imgs.astype(np.float32) / np.float32(255) - np.float32(mean)) / np.float32(std)
+    return torch.as_tensor(x.transpose(0, 3, 1, 2).copy())
+
+  with torch.no_grad():
+    fd = dino.get_intermediate_layers(pixels(vit.IMAGENET_MEAN, vit.IMAGENET_STD),
+                                      n={len(dino.blocks) - 2})[0]
+    fs = siglip.get_intermediate_layers(pixels(vit.SIGLIP_MEAN, vit.SIGLIP_STD),
+                                        n={len(siglip.blocks) - 2})[0]
+    gelu = torch.nn.GELU()
+    patches = projector.fc3(gelu(projector.fc2(gelu(projector.fc1(torch.cat([fd, fs], 2))))))
+    text = lm.get_input_embeddings()(torch.as_tensor(tokens, dtype=torch.long))
+    embeds = torch.cat([text[:, :1], patches, text[:, 1:]], dim=1)  # Prismatic: after BOS
+    logits = lm(inputs_embeds=embeds).logits.numpy()[..., :mc.llm.vocab_size]
+  n_patches = patches.shape[1]
+  ref = logits[:, n_patches:]  # the positions that predict tokens[:, 1:] and the next token
+  obs = {"images": imgs[:, None], "tokens": tokens,
+         "token_mask": np.ones(tokens.shape, bool)}
+  got = jax.jit(lambda p, o: FiSVLA(mc).apply({"params": p}, o, method=FiSVLA.system2))(
+      params, obs)
+  err = max_rel_err(got.logits, ref)
+  print(f"openvla System 2 logits ([BOS | vision | prompt]): max rel err {err:.2e}")
+  assert got.logits.shape == ref.shape and err <= 1e-4
+  # The default layout puts the vision tokens before BOS: not the sequence OpenVLA saw.
+  other = FiSVLA(tiny_config(**{"model.system2_inputs": ("image", "language")}).model)
+  far = jax.jit(lambda p, o: other.apply({"params": p}, o, method=FiSVLA.system2))(params, obs)
+  assert max_rel_err(far.logits, ref) > 1e-2
+
+
+@pytest.mark.parametrize("latent_norm", [False, True])
+def test_latent_is_the_hidden_state_entering_block_l_minus_k(openvla, latent_norm):
+  """The latent System 1 reads: HF LLaMA's hidden state entering block L-k on the same
+  ``[BOS | vision | prompt]`` embeddings, passed through the final RMSNorm when
+  ``model.latent_norm`` (the official code's modified LLaMA norms after any block range)."""
+  config, (dino, siglip, projector, lm), path, _, rng, _, _ = openvla
+  config = tiny_config(**{"model.system2_layout": "openvla", "model.latent_norm": latent_norm,
+                          "model.system2_inputs": ("image", "language")})
+  mc = config.model
+  params, _ = weights.load_pretrained(config, path, rng=rng)
+  obs = {"images": np.zeros((1, 1, mc.image_size, mc.image_size, 3), np.uint8),
+         "tokens": np.arange(1, mc.text.max_len + 1, dtype=np.int32)[None],
+         "token_mask": np.ones((1, mc.text.max_len), bool)}
+  got = jax.jit(lambda p, o: FiSVLA(mc).apply({"params": p}, o, method=FiSVLA.system2))(
+      params, obs)
+  # The reference feeds fisjax's own input embeddings (vision is checked above) through HF.
+  embeds = jax.jit(lambda p, o: FiSVLA(mc).apply(
+      {"params": p}, o, method=lambda m, o: m._s2_sequence(o)[0]))(params, obs)
+  with torch.no_grad():
+    out = lm(inputs_embeds=torch.as_tensor(np.asarray(embeds)), output_hidden_states=True)
+    h = out.hidden_states[mc.llm.depth - mc.s1_blocks]
+    ref = (lm.model.norm(h) if latent_norm else h).numpy()
+  err = max_rel_err(got.latent, ref)
+  print(f"latent (latent_norm={latent_norm}): max rel err {err:.2e}")
+  assert err <= 1e-4
+
+
+def test_autoregressive_baseline_decodes_and_unnormalises_as_openvla(openvla, tmp_path):
+  """``variant=autoregressive`` on the OpenVLA checkpoint: the same 7 action token ids as a
+  greedy decode of the reference (HF LLaMA on ``[BOS | patches | prompt | decoded]``, argmax
+  over the action ids), un-normalised as OpenVLA's ``predict_action`` (bin centres, then
+  ``0.5 (y + 1) (q99 - q01) + q01`` where the mask is set) with the statistics read from a
+  ``dataset_statistics.json``."""
+  config, (dino, siglip, projector, lm), path, _, rng, _, _ = openvla
+  config = tiny_config(**{"model.system2_layout": "openvla", "model.variant": "autoregressive",
+                          "model.system2_inputs": ("image", "language"),
+                          "model.loss.plan_tokens": False})  # OpenVLA writes no plan first
+  mc = config.model
+  params, _ = weights.load_pretrained(config, path, rng=rng)
+  gen = np.random.default_rng(5)
+  stats = {"q01": gen.uniform(-1, 0, 7).tolist(), "q99": gen.uniform(0.5, 2, 7).tolist(),
+           "mean": [0.0] * 7, "std": [1.0] * 7, "min": [-3.0] * 7, "max": [3.0] * 7,
+           "mask": [True] * 6 + [False]}
+  (tmp_path / "dataset_statistics.json").write_text(json.dumps(
+      {"my_robot": {"action": stats, "num_transitions": 10, "num_trajectories": 1}}))
+  norm_stats = weights.read_dataset_statistics(tmp_path)
+  policy_fn = fisjax.make_policy_fn(config, norm_stats, gripper_dim=None)
+  img = gen.integers(0, 256, (mc.image_size, mc.image_size, 3), dtype=np.uint8)
+  prompt = policy_fn.tokenize("close the box")
+  actions, _ = jax.jit(policy_fn)(params, {"images": {"front": img}, **prompt})
+
+  n_valid = int(prompt["token_mask"].sum())
+  vocab, bins = mc.llm.vocab_size, mc.action_tokens.n_bins
+  with torch.no_grad():
+    x = (img[None].astype(np.float32) / np.float32(255))
+    fd = dino.get_intermediate_layers(torch.as_tensor(
+        ((x - np.float32(vit.IMAGENET_MEAN)) / np.float32(vit.IMAGENET_STD)).transpose(0, 3, 1, 2)
+        .copy()), n={len(dino.blocks) - 2})[0]
+    fs = siglip.get_intermediate_layers(torch.as_tensor(
+        ((x - np.float32(vit.SIGLIP_MEAN)) / np.float32(vit.SIGLIP_STD)).transpose(0, 3, 1, 2)
+        .copy()), n={len(siglip.blocks) - 2})[0]
+    gelu = torch.nn.GELU()
+    patches = projector.fc3(gelu(projector.fc2(gelu(projector.fc1(torch.cat([fd, fs], 2))))))
+    ids = list(prompt["tokens"][:n_valid])
+    decoded = []
+    for _ in range(7):  # greedy, restricted to the action ids
+      text = lm.get_input_embeddings()(torch.as_tensor([ids], dtype=torch.long))
+      logits = lm(inputs_embeds=torch.cat([text[:, :1], patches, text[:, 1:]], 1)).logits
+      nxt = vocab - bins + int(torch.argmax(logits[0, -1, vocab - bins:vocab]))
+      ids.append(nxt)
+      decoded.append(nxt)
+  # OpenVLA's ActionTokenizer.decode_token_ids_to_actions and predict_action's un-normalisation.
+  centres = (np.linspace(-1, 1, bins)[:-1] + np.linspace(-1, 1, bins)[1:]) / 2
+  y = centres[np.clip(vocab - np.asarray(decoded) - 1, 0, bins - 2)]
+  q01, q99, mask = (np.asarray(stats[k]) for k in ("q01", "q99", "mask"))
+  want = np.where(mask, 0.5 * (y + 1) * (q99 - q01) + q01, y)
+  np.testing.assert_allclose(np.asarray(actions)[0], want, rtol=1e-5, atol=1e-5)
+  # The file's errors name the file and the field.
+  (tmp_path / "dataset_statistics.json").write_text(json.dumps(
+      {"my_robot": {"action": {**stats, "q99": ["a"] * 7}}}))
+  with pytest.raises(ValueError, match=r"dataset_statistics.json: my_robot.action.q99: "
+                                       r"expected a list of finite numbers"):
+    weights.read_dataset_statistics(tmp_path)

@@ -110,7 +110,7 @@ class Variant:
     return ("latent", "latent_mask")
 
   def apply(self, params, *args, method, rng: jax.Array | None = None):
-    """``self.module.apply`` with ``rng`` as the point-centre key (``pointcloud.random_centres``)."""
+    """``module.apply``; ``rng`` is the point-centre key (``pointcloud.random_centres``)."""
     rngs = {"points": rng} if rng is not None else {}
     return self.module.apply({"params": params}, *args, method=method, rngs=rngs)
 

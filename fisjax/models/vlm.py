@@ -10,8 +10,15 @@ Sequence details (what the official code does, and where we differ):
 - Vision tokens: DINOv2 and SigLIP patch features of each view concatenated on channels (DINO
   first, as Prismatic) and mapped by Prismatic's "fused-gelu-mlp" ``projector``
   (Linear(C, 4C), GELU, Linear(4C, D), GELU, Linear(D, D)); views are concatenated in token
-  order. The official code puts ``<s>`` before the vision tokens; our text tokens carry their
-  own BOS (``fisjax.tokenizers.build_prompt``), so S2 is ``[vision | text]``.
+  order. Prismatic / OpenVLA / the official FiS code put ``<s>`` before the vision tokens:
+  ``config.model.system2_layout="openvla"`` builds ``[BOS | vision | prompt]`` (``fis7b.py``'s
+  default, so pretrained blocks see what they were trained on); ``"vision_first"`` (the tiny
+  config's, trained from scratch) ``[vision | BOS prompt]``. Our text tokens carry their own
+  BOS (``fisjax.tokenizers.build_prompt``), moved in front of the vision tokens by the layout.
+- The latent: the official code's modified LLaMA applies the final RMSNorm after any block
+  range, so the hidden states entering block L-k that System 1 reads (and System 2's last k
+  blocks continue from) are normed: ``config.model.latent_norm=True`` (``fis7b.py``). With
+  ``False`` (the tiny config's) they are the raw residual stream, as an unmodified LLaMA has.
 - Point tokens: ``point_tokenizer/tokenizer`` (3 stages of FPS, kNN, MLP, max-pool) gives DINO-
   width tokens, plus ``point_tokenizer/pos_embed`` (an MLP of the centres' xyz, Point-MAE style:
   the tokens carry no order of their own). They then run through BOTH towers' blocks, up to the
@@ -45,13 +52,15 @@ from fisjax.models.pointcloud import PointTokenizer, resolve_fps, validate_point
 
 S1_INPUTS = ("image", "point_cloud", "state")
 S2_INPUTS = ("image", "language", "point_cloud", "state")
+SYSTEM2_LAYOUTS = ("vision_first", "openvla")
 
 
 class S2Output(NamedTuple):
   """What System 2 gives.
 
   Attributes:
-    latent: [B, T2, D] compute dtype, hidden states entering block L-k at every S2 position.
+    latent: [B, T2, D] compute dtype, hidden states entering block L-k at every S2 position
+      (passed through the LLM's final RMSNorm when ``config.model.latent_norm``).
     latent_mask: [B, T2] bool, False on padding and on target tokens (System 1 never sees the
       answer), True elsewhere.
     logits: [B, L, V] float32, next-token logits at the TEXT positions (``logits[:, i]``
@@ -66,6 +75,22 @@ class S2Output(NamedTuple):
 
 
 Obs = dict[str, jax.Array]  # the model's observation (docs/design.md, "Model observations")
+
+
+def system2_layout(c) -> str:
+  """``config.model.system2_layout``, validated; runs saved before the field: "vision_first"."""
+  layout = c.get("system2_layout", "vision_first")
+  if layout not in SYSTEM2_LAYOUTS:
+    raise ValueError(f"config.model.system2_layout: expected one of {SYSTEM2_LAYOUTS}, got "
+                     f"{layout!r}")
+  return layout
+
+
+def _insert_after_bos(c, text: jax.Array, obs: jax.Array) -> jax.Array:
+  """``[text[:, :1] | obs | text[:, 1:]]`` ("openvla") or ``[obs | text]`` along axis 1."""
+  if system2_layout(c) == "openvla":
+    return jnp.concatenate([text[:, :1], obs.astype(text.dtype), text[:, 1:]], axis=1)
+  return jnp.concatenate([obs.astype(text.dtype), text], axis=1)
 
 
 def _zeros_bool(b, n):
@@ -179,12 +204,18 @@ class VLM(nn.Module):
   # --- System 2 -----------------------------------------------------------------------------
 
   def _s2_sequence(self, obs, encoded=None):
-    """(x [B, T2, D], valid [B, T2], positions [B, T2], number of non-text tokens)."""
+    """(x [B, T2, D], valid [B, T2], positions [B, T2], number of non-text tokens).
+
+    ``system2_layout="openvla"``: ``[BOS | vision | (points) | (state) | text after BOS]``, as
+    Prismatic / OpenVLA build it; ``"vision_first"``: ``[vision | ... | BOS text]``. Either way
+    ``h[:, n_pre:]`` are the hidden states that predict ``tokens[:, 1:]`` and the next token.
+    """
     pre = self._observation_tokens(obs, self.config.system2_inputs, encoded)
     text = self.llm.embed_tokens(obs["tokens"]).astype(self.dtype)
     b, n_pre = pre.shape[:2]
-    x = jnp.concatenate([pre, text], axis=1)
-    valid = jnp.concatenate([_ones_bool(b, n_pre), obs["token_mask"]], axis=1)
+    obs_valid = _ones_bool(b, n_pre)
+    x = _insert_after_bos(self.config, text, pre)
+    valid = _insert_after_bos(self.config, obs["token_mask"], obs_valid)
     positions = jnp.broadcast_to(jnp.arange(x.shape[1], dtype=jnp.int32), valid.shape)
     return x, valid, positions, n_pre
 
@@ -223,10 +254,12 @@ class VLM(nn.Module):
     x, valid, positions, n_pre = self._s2_sequence(obs, encoded)
     mask = layers.causal_mask(valid)
     latent, _ = self.llm.run_blocks(x, positions, mask, 0, c.llm.depth - c.s1_blocks)
+    if c.get("latent_norm", False):  # the official code's LLaMA norms after any block range
+      latent = self.llm.normed(latent).astype(self.dtype)
     target = obs.get("target_mask")
     if target is None:
       target = jnp.zeros_like(obs["token_mask"])
-    latent_mask = valid & ~jnp.concatenate([_zeros_bool(x.shape[0], n_pre), target], axis=1)
+    latent_mask = valid & ~_insert_after_bos(c, target, _zeros_bool(x.shape[0], n_pre))
     return latent, latent_mask, (positions, mask, n_pre)
 
   def init_all(self, obs, timesteps, noisy_actions):
@@ -256,6 +289,7 @@ def check_config(c) -> None:
   if (c.llm.width // c.llm.heads) % 2:
     raise ValueError("config.model.llm: the head width must be even for rotary embeddings")
   resolve_fps(c.pointcloud.get("fps", "xla"))  # ValueError naming config.model.pointcloud.fps
+  system2_layout(c)  # ValueError naming config.model.system2_layout
   actions_lib.translation(c)  # ValueError naming config.model.action_translation
 
 

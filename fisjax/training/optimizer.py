@@ -1,7 +1,10 @@
 """AdamW with linear warmup + cosine decay, global-norm clipping and a weight-decay mask.
 
-The paper trains with AdamW, mixed precision, gradient clipping and a warmup + cosine schedule
-(DESIGN.md section 3). Gradient accumulation is not an optax wrapper here: the train step
+The paper trains with AdamW, mixed precision and gradient clipping; the authors' code
+(``conf/vla.py``, ``train.sh``) uses a constant learning rate of 2e-5, no weight decay and
+clipping at 1.0. Warmup + cosine is fisjax's default for training from scratch; a constant rate
+is ``train.warmup_steps=0`` with ``train.end_learning_rate`` equal to ``train.learning_rate``.
+Gradient accumulation is not an optax wrapper here: the train step
 (``train_step.py``) averages the gradients of ``config.train.grad_accum_steps`` micro-batches
 before one call of this optimizer, so that one train step is one optimizer update and the
 schedule counts updates.

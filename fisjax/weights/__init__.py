@@ -17,8 +17,9 @@ from fisjax.weights.hf_llama import llama_from_hf, llm_config_from_hf
 from fisjax.weights.load import (CheckpointMismatch, LoadReport, convert_checkpoint,
                                  load_pretrained)
 from fisjax.weights.mappings import LAYOUTS
+from fisjax.weights.openvla_stats import read_dataset_statistics
 from fisjax.weights.readers import Checkpoint, open_checkpoint
 
 __all__ = ["load_pretrained", "LoadReport", "CheckpointMismatch", "convert_checkpoint",
            "llama_from_hf", "llm_config_from_hf", "open_checkpoint", "Checkpoint", "LAYOUTS",
-           "save_params", "restore_params"]
+           "save_params", "restore_params", "read_dataset_statistics"]

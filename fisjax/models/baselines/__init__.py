@@ -1,1 +1,1 @@
-"""The paper's baselines as model variants: OpenVLA-like and CogACT-like (fisjax/models/interface.py)."""
+"""The paper's baselines as model variants: OpenVLA-like and CogACT-like (models/interface.py)."""
