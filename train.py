@@ -35,11 +35,12 @@ def main(argv):
   del argv
   if not flags.FLAGS["verbosity"].present:  # orbax and JAX log much at INFO, under the progress bar
     logging.set_verbosity(logging.WARNING)
-  from fisjax.training import distributed, trainer  # noqa: PLC0415
+  from fisjax.training import distributed, guard, trainer  # noqa: PLC0415
   distributed.maybe_initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
   try:
     trainer.train(_CONFIG.value, _WORKDIR.value)
-  except (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError) as e:
+  except (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError,
+          guard.WorkdirError) as e:
     if flags.FLAGS["verbosity"].present:  # asked for detail: the traceback too
       raise
     # Errors the user acts on: said plainly, without a traceback through the trainer.

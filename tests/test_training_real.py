@@ -3,7 +3,6 @@ resume (by `python train.py` on the same workdir) to 4 steps gives the params of
 steps; the run's logs and checkpoint contents are there."""
 
 import glob
-import json
 import os
 import subprocess
 import sys
@@ -14,7 +13,7 @@ import pytest
 
 import _data_fixtures as fx
 import training_toy as toy
-from fisjax.training import checkpoint, trainer
+from fisjax.training import checkpoint, logger, trainer
 
 # One config file for the in-process runs and for `train.py`: configs/tiny.py, shrunk so that
 # its train step compiles in about a minute on 2 shared cores (once: the persistent compilation
@@ -82,8 +81,12 @@ def test_real_model_resume_through_train_py_is_exact(config_file, tmp_path):
   assert stats_file and "fisjax_sim" in resumed["norm_stats"]
   assert resumed["config"]["model"]["llm"]["depth"] == 2
 
-  records = [json.loads(line) for line in open(tmp_path / "resumed" / "metrics.jsonl")]
-  straight_records = [json.loads(line) for line in open(tmp_path / "straight" / "metrics.jsonl")]
+  records = logger.read_metrics(str(tmp_path / "resumed"))
+  straight_records = logger.read_metrics(str(tmp_path / "straight"))
+  # The file is appended to, with a marker where the second run resumed.
+  raw = logger.read_metrics(str(tmp_path / "resumed"), raw=True)
+  assert [r.get("event") for r in raw] == [None, None, "resume", None, None]
+  assert raw[2]["step"] == 2
   assert [r["step"] for r in records] == [1, 2, 3, 4]
   np.testing.assert_allclose([r["loss"] for r in records], [r["loss"] for r in straight_records],
                              rtol=1e-6)

@@ -2,7 +2,6 @@
 the run's logs (metrics.jsonl, TensorBoard events, learning curve)."""
 
 import glob
-import json
 import os
 
 import jax
@@ -11,7 +10,7 @@ import pytest
 
 import fisjax  # noqa: F401  (XLA flags)
 import training_toy as toy
-from fisjax.training import checkpoint, trainer
+from fisjax.training import checkpoint, logger, trainer
 
 
 def _max_abs_diff(a, b):
@@ -79,9 +78,13 @@ def test_resume_is_exact(tmp_path):
   assert _max_abs_diff(straight["state"]["params"], forgetful["state"]["params"]) > 1e-4
 
   # Logs: one metrics record per step even across the restart, a plot, TensorBoard events.
-  records = [json.loads(line) for line in open(tmp_path / "resumed" / "metrics.jsonl")]
+  records = logger.read_metrics(str(tmp_path / "resumed"))
+  straight_records = logger.read_metrics(str(tmp_path / "straight"))
+  # The file is appended to, with a marker where the second run resumed.
+  raw = logger.read_metrics(str(tmp_path / "resumed"), raw=True)
+  assert [r.get("event") for r in raw] == [None, None, "resume", None, None]
+  assert raw[2]["step"] == 2
   assert [r["step"] for r in records] == [1, 2, 3, 4]
-  straight_records = [json.loads(line) for line in open(tmp_path / "straight" / "metrics.jsonl")]
   np.testing.assert_allclose([r["loss"] for r in records], [r["loss"] for r in straight_records],
                              rtol=1e-6)
   assert {"loss", "l_fast", "l_slow", "grad_norm", "lr", "steps_per_sec"} <= set(records[-1])

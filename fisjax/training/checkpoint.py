@@ -14,7 +14,11 @@ object stores orbax marks completion with ``commit_success.txt``), so a kill dur
 temporary directory that :meth:`Checkpointer.latest_step` never reports (and that the next
 manager removes, ``cleanup_tmp_directories``). A step directory that is complete but damaged
 afterwards (a deleted or truncated file) fails to restore; :meth:`Checkpointer.restore_latest`
-then warns naming it, moves it to ``<workdir>/checkpoints_corrupted/`` and uses the previous step.
+then warns naming it, moves it (files kept, never deleted) to ``<workdir>/checkpoints_corrupted/``
+and uses the previous step; :func:`load_for_inference` skips it with a warning and changes
+nothing. A step that reads but is of another config or shape, or a policy-only export, is no
+damage: resuming from it raises :class:`NotResumableError` (or the trainer's
+:class:`fisjax.training.guard.WorkdirError`) and nothing is moved.
 
 ``python -m fisjax.training.checkpoint --workdir RUN --out DIR`` (:func:`export_for_inference`)
 writes the policy-only copy of a step, for shipping: ``state/`` then holds ``{"params"}`` alone.
@@ -27,14 +31,44 @@ import os
 import shutil
 import time
 import warnings
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from fisjax.training import guard
+
 _JSON_ITEMS = ("data", "norm_stats", "config")
+
+
+class NotResumableError(guard.WorkdirError):
+  """A checkpoint that is readable but cannot be resumed from by this run: a policy-only export,
+  or a state of other arrays than the model this config builds. Not damage: nothing is moved."""
+
+
+def state_mismatch(tree: Mapping[str, Any], abstract_state: Mapping[str, Any]) -> str | None:
+  """Why the saved state (``tree``, :meth:`Checkpointer.state_metadata`) cannot be restored as
+  ``abstract_state`` (the train state this config builds), or None when it can: other top-level
+  entries, another number of arrays, or an array of another shape (paths as in the new state)."""
+  if set(tree) == {"params"} and set(abstract_state) != {"params"}:
+    return ("it is a policy-only export (python -m fisjax.training.checkpoint --out: params, "
+            "stats and config, no optimizer state), which eval.py and load_policy read but "
+            "training cannot resume; train in a new --workdir, or resume the original run")
+  if set(tree) != set(abstract_state):
+    return (f"its state holds {sorted(tree)}, this config's {sorted(abstract_state)} (e.g. "
+            "train.ema_decay turned on or off)")
+  for key in sorted(abstract_state):
+    want = jax.tree_util.tree_flatten_with_path(abstract_state[key])[0]
+    have = jax.tree.leaves(tree[key])
+    if len(want) != len(have):
+      return f"its state[{key!r}] holds {len(have)} arrays, this config's {len(want)}"
+    for (path, w), h in zip(want, have):
+      if tuple(w.shape) != tuple(getattr(h, "shape", ())):
+        return (f"its state[{key!r}]{jax.tree_util.keystr(path)} has shape "
+                f"{tuple(getattr(h, 'shape', ()))}, this config's {tuple(w.shape)}")
+  return None
 
 
 def _handlers(state_handler) -> dict:
@@ -176,18 +210,58 @@ class Checkpointer:
     return {"step": int(step), "state": out["state"], "data_position": position,
             "norm_stats": from_jsonable(out["norm_stats"]), "config": out["config"]}
 
-  def restore_latest(self, abstract_state: Any) -> dict | None:
+  def read_config(self, step: int) -> dict:
+    """The config JSON that step ``step`` was saved with (raises when it cannot be read)."""
+    out = self._manager.restore(int(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+    if not isinstance(out["config"], dict):
+      raise ValueError(f"its config is {type(out['config']).__name__}, expected a JSON object")
+    return out["config"]
+
+  def state_metadata(self, step: int) -> Any:
+    """The saved state's tree of array metadata (shapes, dtypes), read without the arrays;
+    raises when it cannot be read (e.g. a deleted ``state/_METADATA``)."""
+    meta = self._manager.item_metadata(int(step))
+    tree = None if meta is None else meta["state"]
+    tree = getattr(tree, "tree", tree)
+    if not isinstance(tree, Mapping):
+      raise ValueError(f"the state's metadata ({self.step_dir(step)}/state/_METADATA) is "
+                       "missing or unreadable")
+    return tree
+
+  def restore_latest(self, abstract_state: Any,
+                     check_config: Callable[[int, dict], Any] | None = None) -> dict | None:
     """Restores the newest step that loads; ``None`` when there is none.
 
-    A step that fails to load (deleted or truncated files) is reported with a warning naming its
-    directory and the error, moved to ``<workdir>/checkpoints_corrupted/`` (so that this run can
-    save that step again), and the previous step is tried.
+    For each step, newest first: its config and state metadata are read; if they cannot be, the
+    step is damaged. Then ``check_config(step, saved_config)`` may refuse the resume (it raises;
+    the trainer's refuses a changed config, :mod:`fisjax.training.guard`), a policy-only export
+    or a state whose arrays differ from ``abstract_state`` raise :class:`NotResumableError`
+    (neither is damage), and the state is restored; a failure there is damage too. A damaged
+    step is reported with a warning naming its directory and the error, moved (never deleted) to
+    ``<workdir>/checkpoints_corrupted/`` so that this run can save that step again, and the
+    previous step is tried.
+
+    Raises:
+      NotResumableError: the newest readable step is a policy-only export, or its state's
+        arrays do not match ``abstract_state``. Nothing is moved.
     """
     for step in reversed(self.all_steps()):
-      error = None
+      error, saved, tree = None, None, None
+      try:
+        saved, tree = self.read_config(step), self.state_metadata(step)
+      except Exception as e:  # noqa: BLE001  (orbax/tensorstore raise many kinds)
+        error = e
+      if not _all_processes_ok(error is None):
+        self._set_aside(step, error)
+        continue
+      if check_config is not None:
+        check_config(step, saved)
+      mismatch = state_mismatch(tree, abstract_state)
+      if mismatch:
+        raise NotResumableError(f"cannot resume from {self.step_dir(step)}: {mismatch}")
       try:
         restored = self.restore(step, abstract_state)
-      except Exception as e:  # noqa: BLE001  (orbax/tensorstore raise many kinds)
+      except Exception as e:  # noqa: BLE001
         error = e
       if _all_processes_ok(error is None):
         return restored
@@ -209,20 +283,54 @@ class Checkpointer:
     self._manager.reload()
 
 
+class UnreadableCheckpointError(RuntimeError):
+  """An explicitly requested checkpoint step exists but cannot be read (damaged files)."""
+
+
+def _read_for_inference(manager, directory: str, step: int, ema: bool) -> dict:
+  """One step's params (or EMA params), stats and config onto the first local device."""
+  meta = manager.item_metadata(step)
+  tree = None if meta is None else getattr(meta["state"], "tree", meta["state"])
+  if not isinstance(tree, Mapping):
+    raise ValueError("the state's metadata (state/_METADATA) is missing or unreadable")
+  key = "ema_params" if ema else "params"
+  if key not in tree:
+    raise KeyError(f"checkpoint {directory}/{step} has no {key!r} (it has {sorted(tree)}); "
+                   "EMA params need config.train.ema_decay > 0")
+  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  target = {key: jax.tree.map(
+      lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), tree[key])}
+  out = manager.restore(step, args=ocp.args.Composite(
+      state=ocp.args.PyTreeRestore(
+          target, restore_args=jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device),
+                                            target),
+          partial_restore=True),
+      norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore()))
+  return {"step": step, "params": out["state"][key],
+          "norm_stats": from_jsonable(out["norm_stats"]), "config": out["config"]}
+
+
 def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
                        ema: bool = False) -> dict:
   """Params, normalisation stats and config of a run, for evaluation and serving.
 
   Only the params (or EMA params) are read, not the optimizer state, onto this process's first
-  local device whatever mesh wrote them.
+  local device whatever mesh wrote them. Nothing on disk is changed.
 
   Args:
     workdir: the run's directory (holding ``checkpoints/``).
-    step: defaults to the latest complete step.
+    step: defaults to the latest complete step that reads: a damaged latest step (truncated or
+      deleted files) is skipped with a warning naming it and the error, and the previous one
+      used, as training resumes.
     ema: return ``ema_params`` instead of ``params`` (error if the run had no EMA).
 
   Returns:
     ``{"step", "params", "norm_stats", "config"}`` with ``config`` the saved JSON dict.
+
+  Raises:
+    FileNotFoundError: no checkpoints, or no step ``step``.
+    UnreadableCheckpointError: step ``step`` (given) cannot be read; or, without ``step``, none.
+    KeyError: ``ema`` of a run without EMA params.
   """
   directory = os.path.join(os.path.abspath(os.fspath(workdir)), "checkpoints")
   if not os.path.isdir(directory):
@@ -234,25 +342,36 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
     steps = sorted(manager.all_steps())
     if not steps:
       raise FileNotFoundError(f"no complete checkpoint under {directory}")
-    step = steps[-1] if step is None else int(step)
-    tree = manager.item_metadata(step)["state"].tree
-    key = "ema_params" if ema else "params"
-    if key not in tree:
-      raise KeyError(f"checkpoint {directory}/{step} has no {key!r} (it has {sorted(tree)}); "
-                     "EMA params need config.train.ema_decay > 0")
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    target = {key: jax.tree.map(
-        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), tree[key])}
-    out = manager.restore(step, args=ocp.args.Composite(
-        state=ocp.args.PyTreeRestore(
-            target, restore_args=jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device),
-                                              target),
-            partial_restore=True),
-        norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore()))
+    if step is not None:
+      if int(step) not in steps:
+        raise FileNotFoundError(f"no checkpoint step {step} under {directory}; its steps: {steps}")
+      try:
+        return _read_for_inference(manager, directory, int(step), ema)
+      except KeyError:
+        raise
+      except Exception as e:  # noqa: BLE001  (orbax/tensorstore raise many kinds)
+        raise UnreadableCheckpointError(
+            f"checkpoint step {step} ({directory}/{step}) cannot be read: {type(e).__name__}: "
+            f"{str(e)[:300]}; the run's other steps: {[s for s in steps if s != int(step)]}"
+            ) from e
+    errors = []
+    for candidate in reversed(steps):
+      try:
+        restored = _read_for_inference(manager, directory, candidate, ema)
+      except KeyError:
+        raise
+      except Exception as e:  # noqa: BLE001
+        errors.append(f"{candidate}: {type(e).__name__}: {str(e)[:200]}")
+        continue
+      for skipped in errors:
+        bad, why = skipped.split(": ", 1)
+        warnings.warn(f"skipping checkpoint {directory}/{bad}: it cannot be read ({why}); "
+                      f"using step {candidate}", stacklevel=2)
+      return restored
+    raise UnreadableCheckpointError(f"no checkpoint under {directory} can be read: "
+                                    + "; ".join(errors))
   finally:
     manager.close()
-  return {"step": step, "params": out["state"][key],
-          "norm_stats": from_jsonable(out["norm_stats"]), "config": out["config"]}
 
 
 def export_for_inference(workdir: str | os.PathLike, out_workdir: str | os.PathLike,

@@ -7,10 +7,17 @@ One JSONL record per logging interval::
      "steps_per_sec": 2.1, "wall_time": 35.2}
 
 Loss-like values are means over the steps of the interval; ``lr`` is the last step's.
+
+The file is only ever appended to. A run that starts where records exist (a resume, or a restart
+after a crash) first writes a marker ``{"event": "resume", "step": S, "time": ...}``: the
+records of steps after ``S`` before it were written by a run that died before its next
+checkpoint, and are redone after it. :func:`read_metrics` returns the run's history as it
+stands (one record per step, markers left out); ``raw=True`` every line as written.
 """
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 from typing import Mapping
@@ -19,13 +26,28 @@ METRICS_FILE = "metrics.jsonl"
 CURVE_FILE = "learning_curve.png"
 
 
-def read_metrics(workdir: str) -> list[dict]:
-  """The records of ``<workdir>/metrics.jsonl``, in file order (empty when there is none)."""
+def read_metrics(workdir: str, raw: bool = False) -> list[dict]:
+  """The records of ``<workdir>/metrics.jsonl`` (empty when there is none).
+
+  Args:
+    raw: every record as written, resume markers included. Otherwise the history as it stands:
+      at each resume marker of step ``S`` the earlier records after ``S`` are dropped (the
+      resumed run redid those steps), and the markers are left out.
+  """
   path = os.path.join(workdir, METRICS_FILE)
   if not os.path.exists(path):
     return []
   with open(path) as f:
-    return [json.loads(line) for line in f if line.strip()]
+    records = [json.loads(line) for line in f if line.strip()]
+  if raw:
+    return records
+  out = []
+  for r in records:
+    if r.get("event") == "resume":
+      out = [x for x in out if x.get("step", 0) <= r.get("step", 0)]
+    elif "event" not in r:
+      out.append(r)
+  return out
 
 
 class MetricsLogger:
@@ -38,13 +60,15 @@ class MetricsLogger:
       tensorboard: also write TensorBoard event files (through tensorboardX: ``tf.summary``
         needs the separate ``tensorboard`` package, which TensorFlow 2.21 no longer pulls in,
         and a 10 s TensorFlow import; tensorboardX imports in under a second).
-      resume_step: records after this step (written by a run that died before its next
-        checkpoint, and about to be redone) are dropped, so the file has one record per step.
+      resume_step: the step this run starts from. Where the file holds records already, a
+        resume marker of this step is appended (the module docstring); nothing is removed.
     """
     self.path = os.path.join(workdir, METRICS_FILE)
-    kept = [r for r in read_metrics(workdir) if r.get("step", 0) <= resume_step]
-    with open(self.path, "w") as f:
-      f.writelines(json.dumps(r) + "\n" for r in kept)
+    if os.path.exists(self.path) and os.path.getsize(self.path) > 0:
+      marker = {"event": "resume", "step": int(resume_step),
+                "time": datetime.datetime.now().isoformat(timespec="seconds"), "pid": os.getpid()}
+      with open(self.path, "a") as f:
+        f.write(json.dumps(marker) + "\n")
     self._tb = None
     if tensorboard:
       import tensorboardX  # noqa: PLC0415  (only logging needs it)

@@ -27,6 +27,7 @@ import ml_collections
 import numpy as np
 
 from fisjax.training import checkpoint as checkpoint_lib
+from fisjax.training import guard
 from fisjax.training import logger as logger_lib
 from fisjax.training import sharding as sharding_lib
 from fisjax.training import train_step as train_step_lib
@@ -213,6 +214,13 @@ def _config_changes(saved: dict, current: dict) -> list[str]:
           if a.get(k) != b.get(k)]
 
 
+def _resume_check(ckpt: checkpoint_lib.Checkpointer, config_json: dict):
+  """``check_config(step, saved_config)`` for ``restore_latest``: refuses a changed config."""
+  def check(step: int, saved: dict) -> None:
+    guard.check_resume_config(ckpt.step_dir(step), saved, config_json)
+  return check
+
+
 @jax.jit
 def _all_finite(tree) -> jax.Array:
   leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
@@ -252,6 +260,7 @@ def _print0(*args, **kwargs):
 
 # ------------------------------------------------------------------------------------------------
 
+@guard.one_writer  # a usable workdir, locked for this process (guard.WorkdirError otherwise)
 def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss_fn=None,
           loader: Iterator | None = None, until_step: int | None = None,
           progress: bool = True) -> dict:
@@ -276,6 +285,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
 
   Raises:
     ConfigError: the config is invalid (found before any data is read).
+    fisjax.training.guard.WorkdirError: the workdir is a file, not writable or in use by another
+      trainer, or its checkpoint was written with another config (the keys are listed; only
+      ``guard.RESUME_SAFE_KEYS`` may change) or is a policy-only export. Nothing is changed.
     NonFiniteError: the loss or gradients of some step were NaN/Inf. The message names the step
       and the metrics; no checkpoint of that state (or any later one) is written.
   """
@@ -310,7 +322,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
 
   config_json = json.loads(config.to_json_best_effort())
   ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
-  restored = ckpt.restore_latest(training.abstract_state)
+  restored = ckpt.restore_latest(training.abstract_state,
+                                 check_config=_resume_check(ckpt, config_json))
   if restored is not None:
     state = restored["state"]
     if restored["data_position"] is not None:
