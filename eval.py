@@ -8,9 +8,18 @@ The model (architecture, normalisation statistics) comes from the workdir's chec
 ``sim`` and ``eval`` sections from ``--config`` and its overrides. A ``--config.model.*``
 override given on the command line is applied on top of the checkpoint's model config (for
 inference-time settings such as ``slow_fast_ratio`` or ``diffusion.sample_timesteps``).
-Writes ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` into ``--out`` (default
-``<workdir>/eval``, or ``<workdir>/eval_<domain>`` with domain variations); the last line
-printed is ``mean success: <m> +- <s>``.
+Each evaluation writes ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` into a
+folder of its own under ``--out`` (default ``<workdir>/eval``), named by step, tasks, episodes x
+seeds, seed and domain variations (``step800_all_20x3_seed0``; a time stamp is appended when the
+name is taken): no evaluation overwrites another. ``eval/index.md`` and ``index.json`` list
+them, ``eval/latest`` (a symlink) and ``eval/latest.txt`` name the newest. The last line printed
+is ``mean success: <m> +- <s>``.
+
+JAX's persistent compilation cache: ``~/.cache/fisjax/xla`` (``$XDG_CACHE_HOME/fisjax/xla``;
+``--compilation_cache=DIR`` another of your own, ``--compilation_cache=`` none). A compilation
+cache holds executables that JAX runs, so the workdir's own cache (``train.compilation_cache_dir``,
+e.g. ``<workdir>/xla_cache``) is used only with ``--workdir_compilation_cache``: evaluating a
+workdir someone else gave you then runs no code from it.
 """
 
 from __future__ import annotations
@@ -26,7 +35,8 @@ from ml_collections import config_flags
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.",
                                           lock_config=False)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "The training run to evaluate.")
-_OUT = flags.DEFINE_string("out", None, "Output folder (default: <workdir>/eval[_<domain>]).")
+_OUT = flags.DEFINE_string("out", None, "Folder of the evaluations (default: <workdir>/eval); "
+                           "each goes into a new subfolder of it.")
 _EPISODES = flags.DEFINE_integer("episodes", None, "Episodes per seed (the vmapped batch); "
                                  "default config.eval.episodes.")
 _SEEDS = flags.DEFINE_integer("seeds", None, "Seeds; default config.eval.seeds.")
@@ -39,6 +49,13 @@ _COMPILE_WORKERS = flags.DEFINE_integer(
     "compile_workers", 0, "Threads preparing upcoming tasks' envs during rollouts (0: each "
     "in turn, the fastest on 2 cores when the env programs come from the compilation cache).")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
+_CACHE = flags.DEFINE_string(
+    "compilation_cache", None, "JAX's persistent compilation cache directory (default "
+    "$XDG_CACHE_HOME/fisjax/xla or ~/.cache/fisjax/xla; '' disables it). Only a directory that "
+    "only you write to: the cache holds executables.")
+_WORKDIR_CACHE = flags.DEFINE_bool(
+    "workdir_compilation_cache", False, "Use the run's own cache (train.compilation_cache_dir, "
+    "e.g. <workdir>/xla_cache) instead: only for a workdir you made yourself.")
 
 
 def _domain_tag(config) -> str:
@@ -54,14 +71,15 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   from fisjax import eval as eval_lib  # noqa: PLC0415
+  from fisjax.eval import cli as eval_cli  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
+  from fisjax.training import checkpoint, trainer  # noqa: PLC0415
 
   config = _CONFIG.value
   workdir = os.path.abspath(_WORKDIR.value)
   try:
     policy = policy_lib.load_policy(workdir, step=_STEP.value, ema=_EMA.value)
-  except (FileNotFoundError, KeyError) as e:
+  except (FileNotFoundError, KeyError, checkpoint.UnreadableCheckpointError) as e:
     print(f"eval.py: cannot load a policy from {workdir}: {e}", file=sys.stderr, flush=True)
     return 1
   overrides = {k: v for k, v in config_flags.get_override_values(flags.FLAGS["config"]).items()
@@ -70,18 +88,36 @@ def main(argv):
     print(f"eval.py: model overrides on top of the checkpoint's config: {overrides}", flush=True)
     fisjax.apply_overrides(policy.config, overrides)
   config.model = policy.config.model  # the architecture the params were trained with
-  # Reuse the compiled env steps of the collection and of earlier evaluations.
-  trainer.use_run_compilation_cache(config, workdir)
+  # Reuse the compiled env steps of the collection and of earlier evaluations: the per-user
+  # cache, never a received workdir's unless asked (a cache holds executables).
+  cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
+  if cache:
+    trainer.use_compilation_cache(cache)
   tag = _domain_tag(config)
-  out = _OUT.value or os.path.join(workdir, "eval" + (f"_{tag}" if tag else ""))
+  root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
+  ev = config.eval
+  requested = ev.tasks if _TASKS.value is None else _TASKS.value
+  try:
+    task_list, _ = eval_lib.evaluate_lib.resolve_tasks(requested)
+    tasks = "all" if isinstance(requested, str) and requested.strip() == "all" else task_list
+    name = eval_lib.report.evaluation_name(
+        policy.step, tasks, ev.episodes if _EPISODES.value is None else _EPISODES.value,
+        ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag)
+  except ValueError as e:
+    print(f"eval.py: {e}", file=sys.stderr, flush=True)
+    return 1
+  out = eval_lib.report.new_evaluation_dir(root, name)
   try:
     summary = eval_lib.evaluate(
         policy, config, out_dir=out, episodes=_EPISODES.value, seeds=_SEEDS.value,
         tasks=_TASKS.value, seed=_SEED.value, compile_workers=_COMPILE_WORKERS.value,
         progress=_PROGRESS.value, meta={"command": " ".join(sys.argv), "domain": tag or "none"})
   except ValueError as e:
+    if not os.listdir(out):
+      os.rmdir(out)  # the folder made above for this evaluation, still empty
     print(f"eval.py: {e}", file=sys.stderr, flush=True)
     return 1
+  eval_lib.report.record_evaluation(root, out, summary)
   print(eval_lib.report.markdown_table(summary, eval_lib.evaluate_lib._method_name(policy)))
   print(f"eval: {summary['wall_s']:.0f} s wall; results in {out}")
   print(eval_lib.report.final_line(summary), flush=True)

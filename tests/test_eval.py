@@ -367,3 +367,62 @@ def test_tolerance_expert_rates_on_close_box():
                                                   tolerance.Perturbation(sigma=0.3)],
                                episodes=4, seed=3)
   assert rates[0] == 1.0 and rates[1] < 1.0, rates
+
+
+def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
+  """eval.py's layout (fisjax/eval/report.py): a 2-episode check after a 600-episode evaluation
+  of the same step gets a folder of its own; the index lists both, ``latest`` names the newer."""
+  import json  # noqa: PLC0415
+  import os  # noqa: PLC0415
+
+  from fisjax.eval import cli  # noqa: PLC0415
+
+  root = str(tmp_path / "eval")
+
+  def evaluation(episodes, seeds, success):
+    r = rollout.TaskResult(task="close_box", success=np.full((seeds, episodes), success),
+                           length=np.full((seeds, episodes), 3))
+    summary = report.summarize([r], batch=episodes, meta={
+        "step": 800, "episodes_per_seed": episodes, "seeds": seeds, "seed": 0,
+        "domain": "none", "date": "2026-12-21T10:00:00", "command": "eval.py"})
+    name = report.evaluation_name(800, ["close_box"], episodes, seeds, 0)
+    out = report.new_evaluation_dir(root, name)
+    report.write_report(summary, [r], out)
+    report.record_evaluation(root, out, summary)
+    return out
+
+  big = evaluation(200, 3, True)
+  assert os.path.basename(big) == "step800_close_box_200x3_seed0"
+  big_json = open(os.path.join(big, "results.json")).read()
+  small = evaluation(2, 1, False)
+  assert os.path.basename(small) == "step800_close_box_2x1_seed0"
+  again = evaluation(2, 1, False)  # the same name again: a time-stamped folder beside it
+  assert os.path.basename(again).startswith("step800_close_box_2x1_seed0_2")
+  assert open(os.path.join(big, "results.json")).read() == big_json  # untouched
+  assert json.loads(big_json)["mean_success"] == 1.0
+
+  index = report.read_index(root)
+  assert [e["dir"] for e in index] == [os.path.basename(p) for p in (big, small, again)]
+  assert [e["mean_success"] for e in index] == [1.0, 0.0, 0.0]
+  assert [e["episodes_per_seed"] for e in index] == [200, 2, 2]
+  assert os.path.realpath(os.path.join(root, "latest")) == os.path.realpath(again)
+  assert report.latest_evaluation(root) == again
+  assert os.path.basename(again) in open(os.path.join(root, "index.md")).read()
+  with pytest.raises(FileExistsError, match="holds an evaluation already"):
+    report.write_report(json.loads(big_json), [], big)
+  assert open(os.path.join(big, "results.json")).read() == big_json
+
+  # Folder names: "all", long task lists (shortened with a hash), domain variations.
+  assert report.evaluation_name(5, "all", 20, 3, 1, "colours") == "step5_all_20x3_seed1_colours"
+  many = [f"task_number_{i}" for i in range(10)]
+  name = report.evaluation_name(5, many, 20, 3)
+  assert name.startswith("step5_task_number_0+task_number_1+8more-") and len(name) < 80
+  assert name != report.evaluation_name(5, many[:9] + ["other"], 20, 3)
+
+  # The compilation cache: per user unless the workdir's own is asked for explicitly.
+  import ml_collections  # noqa: PLC0415
+  config = ml_collections.ConfigDict({"train": {"compilation_cache_dir": "{workdir}/xla_cache"}})
+  monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+  assert cli.compilation_cache_dir(config, "/runs/a") == str(tmp_path / "cache" / "fisjax" / "xla")
+  assert cli.compilation_cache_dir(config, "/runs/a", use_workdir=True) == "/runs/a/xla_cache"
+  assert cli.compilation_cache_dir(config, "/runs/a", cache="") is None

@@ -31,17 +31,19 @@ def load_policy(args: argparse.Namespace, prog: str):
   """``(policy, overrides)``: the run's policy with ``args.set`` applied to its config.
 
   Raises:
-    SystemExit: no run to load there (the message as eval.py prints it, no traceback).
+    SystemExit: no run to load there, or its checkpoint cannot be read (the message as eval.py
+      prints it, no traceback).
     ValueError: a setting outside ``model.*`` (only those act at inference), or a key the run's
       config does not have (``fisjax.apply_overrides`` names it and the valid ones).
   """
   import fisjax  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.training import checkpoint  # noqa: PLC0415
 
   workdir = os.path.abspath(args.workdir)
   try:
     policy = policy_lib.load_policy(workdir, step=args.step)
-  except (FileNotFoundError, KeyError) as e:
+  except (FileNotFoundError, KeyError, checkpoint.UnreadableCheckpointError) as e:
     raise SystemExit(f"{prog}: cannot load a policy from {workdir}: {e}") from None
   overrides = fisjax.parse_overrides(args.set)
   not_model = [k for k in overrides if not k.startswith("model.")]
@@ -60,3 +62,28 @@ def describe(policy, overrides: dict[str, Any]) -> str:
 
 def out_path(args: argparse.Namespace, out_name: str) -> str:
   return args.out or os.path.join(os.path.abspath(args.workdir), out_name)
+
+
+def user_cache_dir() -> str:
+  """The per-user compilation cache: ``$XDG_CACHE_HOME/fisjax/xla`` or ``~/.cache/fisjax/xla``."""
+  base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  return os.path.join(base, "fisjax", "xla")
+
+
+def compilation_cache_dir(config, workdir: str, cache: str | None = None,
+                          use_workdir: bool = False) -> str | None:
+  """The persistent compilation cache an evaluation uses (None: none).
+
+  A cache holds executables that JAX loads and runs, so it must be a directory only you write
+  to: by default :func:`user_cache_dir` (programs are keyed by their own content, so one cache
+  serves every run: ``fisjax.training.trainer.use_compilation_cache``), never the evaluated
+  workdir's. ``use_workdir``: the run's own ``train.compilation_cache_dir`` (``{workdir}``
+  replaced), for a workdir you made yourself (it holds the env programs its dataset collection
+  compiled). ``cache``: another directory; ``""`` none.
+  """
+  if use_workdir:
+    template = config.train.compilation_cache_dir
+    return template.format(workdir=os.path.abspath(workdir)) if template else None
+  if cache is None:
+    return user_cache_dir()
+  return os.path.abspath(os.path.expanduser(cache)) if cache else None

@@ -10,12 +10,22 @@ episode in the batch gets one action per step, so it is each simulated robot's c
 frequency at that batch size); ``actions_per_second`` is ``control_hz x batch``, the actions the
 policy produces per second over the batch; ``loop_hz`` counts policy and env step together.
 Compilation is excluded from all three and reported as ``compile_s``.
+
+Where evaluations go (``eval.py``): each in a folder of its own under ``<workdir>/eval/``, named
+by :func:`evaluation_name` (step, tasks, episodes x seeds, base seed, domain variations) and
+made by :func:`new_evaluation_dir` (a time stamp appended when that name is taken), so that no
+evaluation ever overwrites another. :func:`record_evaluation` then lists it in
+``eval/index.json`` and ``eval/index.md`` and points ``eval/latest`` (a relative symlink) and
+``eval/latest.txt`` (the folder's name, for file systems without symlinks) at it.
 """
 
 from __future__ import annotations
 
+import datetime
+import hashlib
 import json
 import os
+import re
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -157,8 +167,16 @@ def save_gifs(results: Iterable[TaskResult], folder: str, fps: float = 4.0,
 
 def write_report(summary: Mapping[str, Any], results: Sequence[TaskResult], out_dir: str,
                  method: str = "fisjax") -> dict[str, str]:
-  """Writes ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` into ``out_dir``."""
+  """Writes ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` into ``out_dir``.
+
+  Raises:
+    FileExistsError: ``out_dir`` holds an evaluation already (its ``results.json``): never
+      overwritten; :func:`new_evaluation_dir` gives a fresh folder.
+  """
   os.makedirs(out_dir, exist_ok=True)
+  if os.path.exists(os.path.join(out_dir, "results.json")):
+    raise FileExistsError(f"{out_dir} holds an evaluation already (results.json); it is not "
+                          "overwritten: write into a new folder")
   paths = {"json": os.path.join(out_dir, "results.json"),
            "markdown": os.path.join(out_dir, "results.md"),
            "chart": os.path.join(out_dir, "success.png")}
@@ -176,3 +194,105 @@ def write_report(summary: Mapping[str, Any], results: Sequence[TaskResult], out_
 def final_line(summary: Mapping[str, Any]) -> str:
   """The last line eval.py prints."""
   return f"mean success: {summary['mean_success']:.3f} +- {summary['std_over_seeds']:.3f}"
+
+
+# ------------------------------------------------------------------------------------------------
+# One folder per evaluation, an index of them, the latest linked.
+
+INDEX_JSON, INDEX_MD, LATEST, LATEST_TXT = "index.json", "index.md", "latest", "latest.txt"
+
+
+def evaluation_name(step: int, tasks: Sequence[str] | str, episodes: int, seeds: int,
+                    seed: int = 0, domain: str = "") -> str:
+  """``step800_all_20x3_seed0`` (``_<domain>`` appended with domain variations): an
+  evaluation's folder name. ``tasks`` is ``"all"`` or the task names (joined by ``+``; a long
+  list is shortened to its first two names and a hash of all)."""
+  if isinstance(tasks, str):
+    tasks = [t.strip() for t in tasks.split(",") if t.strip()]
+  label = "+".join(tasks)
+  if len(label) > 48:
+    digest = hashlib.sha1(label.encode()).hexdigest()[:8]
+    label = f"{'+'.join(tasks[:2])}+{len(tasks) - 2}more-{digest}"
+  name = f"step{int(step)}_{label}_{int(episodes)}x{int(seeds)}_seed{int(seed)}"
+  if domain and domain != "none":
+    name += f"_{domain}"
+  return re.sub(r"[^A-Za-z0-9_.+-]", "-", name)
+
+
+def new_evaluation_dir(root: str, name: str) -> str:
+  """Creates and returns ``<root>/<name>``, or ``<root>/<name>_<YYYYmmdd-HHMMSS>[_<k>]`` when
+  that exists: a folder no earlier evaluation wrote (created atomically, ``os.mkdir``)."""
+  os.makedirs(root, exist_ok=True)
+  stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+  for candidate in [name, f"{name}_{stamp}"] + [f"{name}_{stamp}_{i}" for i in range(2, 1000)]:
+    path = os.path.join(root, candidate)
+    try:
+      os.mkdir(path)
+      return path
+    except FileExistsError:
+      continue
+  raise FileExistsError(f"no free folder name for {name!r} under {root}")
+
+
+def read_index(root: str) -> list[dict]:
+  """The entries of ``<root>/index.json`` (oldest first; empty when there is none)."""
+  path = os.path.join(root, INDEX_JSON)
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return json.load(f)
+
+
+def _write_atomic(path: str, text: str) -> None:
+  tmp = f"{path}.tmp{os.getpid()}"
+  with open(tmp, "w") as f:
+    f.write(text)
+  os.replace(tmp, path)
+
+
+def record_evaluation(root: str, out_dir: str, summary: Mapping[str, Any]) -> dict:
+  """Lists the evaluation in ``out_dir`` (a folder under ``root``) in ``<root>/index.json`` and
+  ``index.md``, and points ``<root>/latest`` and ``latest.txt`` at it. Returns its entry."""
+  name = os.path.relpath(os.path.abspath(out_dir), os.path.abspath(root))
+  entry = {
+      "dir": name, "step": summary.get("step"), "tasks": list(summary.get("tasks", {})),
+      "skipped": sorted(summary.get("skipped", {})),
+      "episodes_per_seed": summary.get("episodes_per_seed"), "seeds": summary.get("seeds"),
+      "seed": summary.get("seed"), "domain": summary.get("domain", "none"),
+      "mean_success": summary.get("mean_success"),
+      "std_over_seeds": summary.get("std_over_seeds"), "date": summary.get("date"),
+      "checkpoint": summary.get("checkpoint"), "command": summary.get("command"),
+  }
+  entries = [e for e in read_index(root) if e.get("dir") != name] + [entry]
+  _write_atomic(os.path.join(root, INDEX_JSON), json.dumps(entries, indent=1))
+  lines = ["# Evaluations", "", f"Latest: [{name}]({name}/results.md)", "",
+           "| folder | step | tasks | episodes x seeds | seed | domain | mean success | date |",
+           "|---|---|---|---|---|---|---|---|"]
+  for e in reversed(entries):
+    mean = (f"{e['mean_success']:.3f} ± {e['std_over_seeds']:.3f}"
+            if e.get("mean_success") is not None else "")
+    lines.append(f"| [{e['dir']}]({e['dir']}/results.md) | {e.get('step')} | "
+                 f"{len(e.get('tasks') or [])} | {e.get('episodes_per_seed')} x {e.get('seeds')} "
+                 f"| {e.get('seed')} | {e.get('domain')} | {mean} | {e.get('date')} |")
+  _write_atomic(os.path.join(root, INDEX_MD), "\n".join(lines) + "\n")
+  _write_atomic(os.path.join(root, LATEST_TXT), name + "\n")
+  link = os.path.join(root, LATEST)
+  if os.path.islink(link) or not os.path.exists(link):
+    tmp = f"{link}.tmp{os.getpid()}"
+    try:
+      if os.path.lexists(tmp):
+        os.remove(tmp)
+      os.symlink(name, tmp)
+      os.replace(tmp, link)  # atomic: a reader sees the old or the new target
+    except OSError:
+      pass  # no symlinks here (some network and Windows file systems): latest.txt says it
+  return entry
+
+
+def latest_evaluation(root: str) -> str | None:
+  """The folder of the latest evaluation under ``root`` (from ``latest.txt``), or None."""
+  path = os.path.join(root, LATEST_TXT)
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    return os.path.join(root, f.read().strip())
