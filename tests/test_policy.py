@@ -193,6 +193,9 @@ def _bad(setup, mutate):
      r"obs\['point_cloud'\]: 1 non-finite"),
     (lambda o: o.pop("point_cloud"), r"obs\['point_cloud'\]: missing"),
     (lambda o: o.pop("tokens"), r"obs\['tokens'\]: missing, .*policy_fn.tokenize"),
+    (lambda o: o["tokens"].__setitem__((1, 3), 99999),
+     r"obs\['tokens'\]: 1 ids outside the vocabulary \[0, \d+\) .*e.g. 99999"),
+    (lambda o: o["tokens"].__setitem__((0, 0), -1), r"obs\['tokens'\]: 1 ids outside"),
     (lambda o: o.update(images=np.zeros((2, 16, 16, 3), np.uint8)),
      r"obs\['images'\]: expected a dict \{camera"),
 ])
@@ -208,6 +211,60 @@ def test_bad_shapes_are_caught_under_jit_too(setup):
   obs = _bad(setup, lambda o: o["images"].update(front=np.zeros((2, 8, 8, 3), np.uint8)))
   with pytest.raises(ValueError, match=r"obs\['images'\]\['front'\]"):
     jax.jit(setup["pf"])(setup["params"], obs)
+
+
+def test_a_nan_obs_under_jit_gives_the_safe_action_and_a_flag(setup):
+  """Under jit values cannot be checked: a NaN state or cloud reaches the model, and its
+  non-finite chunk leaves the policy as the documented hold (PolicyFn.hold_if_not_finite): zero
+  deltas, the gripper the state's (binarised), aux["unsafe_action"] set for that element only."""
+  c, pf, f = setup["config"].model, setup["pf"], setup["jit"]
+  obs = pfx.robot_obs(c, 2, policy=pf)
+  key = jax.random.PRNGKey(3)
+  clean, aux = f(setup["params"], obs, key)
+  np.testing.assert_array_equal(np.asarray(aux["unsafe_action"]), [False, False])
+  for name, mutate, bad in (("state", lambda o: o["state"].__setitem__((1, 0), np.nan), 1),
+                            ("cloud", lambda o: o["point_cloud"].__setitem__((0, 5), np.nan), 0)):
+    nan_obs = pfx.robot_obs(c, 2, policy=pf)
+    mutate(nan_obs)
+    actions, aux = f(setup["params"], nan_obs, key)
+    actions = np.asarray(actions)
+    assert np.all(np.isfinite(actions)), name
+    np.testing.assert_array_equal(np.asarray(aux["unsafe_action"]), [bad == 0, bad == 1])
+    gripper = float(obs["state"][bad, -1] > 0.5)
+    hold = np.tile(np.array([0, 0, 0, 0, 0, 0, gripper], np.float32), (c.action_chunk, 1))
+    np.testing.assert_array_equal(actions[bad], hold, err_msg=name)
+    np.testing.assert_allclose(actions[1 - bad], np.asarray(clean)[1 - bad], atol=1e-6)
+
+
+def test_safe_action_rules_in_both_translation_modes(setup):
+  """hold_if_not_finite's gripper: the state's where finite, else the model's own, else open;
+  zero deltas also where absolute targets are turned into offsets from a NaN state."""
+  config = setup["config"].copy_and_resolve_references()
+  config.model.action_translation = "absolute"
+  pf_abs = policy_lib.make_policy_fn(config, setup["stats"])
+  y = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 2, 7)), jnp.float32)  # [B, H, A]
+  state = np.array([[0.4, 0.0, 0.3, 0, 0, 0, 0.9],       # finite: not held
+                    [np.nan, 0.0, 0.3, 0, 0, 0, 0.2],    # NaN position: held, gripper 0
+                    [0.4, 0.0, 0.3, 0, 0, 0, np.nan]], np.float32)  # NaN gripper reading
+  out, unsafe = pf_abs.postprocess(y, state, return_unsafe=True)
+  out, unsafe = np.asarray(out), np.asarray(unsafe)
+  np.testing.assert_array_equal(unsafe, [[False, False], [True, True], [False, False]])
+  np.testing.assert_array_equal(out[1], [[0, 0, 0, 0, 0, 0, 0.0]] * 2)
+  assert np.all(np.isfinite(out))
+  # A NaN model output (relative mode): the state's gripper, else the model's, else open.
+  raw = np.asarray(y).copy()
+  raw[0, :, 0] = np.nan  # a NaN translation, finite gripper output
+  raw[1, :, 6] = np.nan  # a NaN gripper output
+  relative = setup["pf"]
+  own = np.asarray(relative.postprocess(jnp.asarray(np.asarray(y))))[..., 6]
+  with_state = np.asarray(relative.postprocess(jnp.asarray(raw), state))
+  np.testing.assert_array_equal(with_state[0], [[0, 0, 0, 0, 0, 0, 1.0]] * 2)  # state 0.9
+  np.testing.assert_array_equal(with_state[1], [[0, 0, 0, 0, 0, 0, 0.0]] * 2)  # state 0.2
+  without = np.asarray(relative.postprocess(jnp.asarray(raw)))
+  np.testing.assert_array_equal(without[0, :, 6], own[0])  # the model's own gripper
+  np.testing.assert_array_equal(without[1, :, 6], [1.0, 1.0])  # nothing known: open
+  np.testing.assert_array_equal(without[:2, :, :6], np.zeros((2, 2, 6)))
+  np.testing.assert_array_equal(without[2], np.asarray(relative.postprocess(y))[2])
 
 
 def test_runner_sends_no_action_for_a_bad_obs(setup):
@@ -242,7 +299,8 @@ def test_absolute_targets_leave_the_policy_as_offsets(setup):
   np.testing.assert_allclose(offsets[:, 0, :3], targets[:, 0, :3] - state[:, :3], atol=1e-6)
   np.testing.assert_allclose(offsets[:, 1, :3], targets[:, 1, :3] - targets[:, 0, :3],
                              atol=1e-6)
-  np.testing.assert_array_equal(offsets[..., 3:], targets[..., 3:])
+  # Rotation and gripper pass through (to float32 rounding: two programs, fused differently).
+  np.testing.assert_allclose(offsets[..., 3:], targets[..., 3:], rtol=0, atol=1e-6)
   y = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (2, 7)), jnp.float32)
   one = np.asarray(pf_abs.postprocess(y, obs["state"]), np.float64)  # one action: from the state
   np.testing.assert_allclose(one[:, :3], np.asarray(setup["pf"].postprocess(y))[:, :3]

@@ -48,10 +48,14 @@ skip System 2.
 
 Validation: :meth:`PolicyFn.check_obs` raises a ``ValueError`` naming the key, the expected and
 the received shape and dtype (missing camera, wrong image size or dtype, ...) and, on concrete
-arrays, for non-finite state, points or depth. Every un-jitted call runs it, so no action comes
-out of a bad observation; under ``jit`` the shapes and dtypes are still checked (at trace time)
-but values cannot be, so check the observation first (the :class:`~fisjax.inference.runner.Runner`
-does).
+arrays, for non-finite state, points or depth and for token ids outside the vocabulary. Every
+un-jitted call runs it, so no action comes out of a bad observation; under ``jit`` the shapes and
+dtypes are still checked (at trace time) but values cannot be, so check the observation first
+(the :class:`~fisjax.inference.runner.Runner` does). As a last guard, under ``jit`` too, an
+action that comes out NaN/inf is replaced by the safe action, *hold position* (zero deltas, the
+gripper as the state reads it: :meth:`PolicyFn.hold_if_not_finite`), and
+``aux["unsafe_action"]`` (bool, ``[B]`` or a scalar) says which decisions were held: no NaN
+reaches a robot.
 """
 
 from __future__ import annotations
@@ -238,6 +242,7 @@ class PolicyFn:
       raise ValueError(f"obs['tokens']: expected [{lead_txt}{mc.text.max_len}] int32 "
                        f"(model.text.max_len), got {_describe(tokens)}")
     check("token_mask", get("token_mask", f"[{lead_txt}{length}] bool"), (length,), np.bool_)
+    self._check_token_ids(tokens)
     if "image" in self.inputs:
       s = mc.image_size
       images = get("images", f"{{camera: [{lead_txt}{s}, {s}, 3] uint8}} for cameras "
@@ -266,6 +271,18 @@ class PolicyFn:
                          f"(world frame, m) or 'depth' + 'intrinsics' + 'extrinsics' per "
                          f"camera; got keys {sorted(obs)}")
     return batched
+
+  def _check_token_ids(self, tokens) -> None:
+    """Concrete token ids must index the vocabulary: an id outside it embeds as NaN (JAX's
+    out-of-bounds gather) and no action would be computed from it."""
+    vocab = int(self.model_config.llm.vocab_size)
+    if _is_concrete(tokens):
+      t = np.asarray(tokens)
+      bad = (t < 0) | (t >= vocab)
+      if bad.any():
+        raise ValueError(f"obs['tokens']: {int(bad.sum())} ids outside the vocabulary [0, {vocab}) "
+                         f"(model.llm.vocab_size), e.g. {int(t[bad].flat[0])}; make the prompt "
+                         "with policy_fn.tokenize(instruction)")
 
   def _check_depth(self, obs, check, finite, lead_txt):
     depth = obs["depth"]
@@ -364,12 +381,15 @@ class PolicyFn:
       return sampling.autoregressive_actions(params, self.model_config, model_obs, rng), {}
     return sampling.refresh_fn(params, self.model_config, rng, model_obs)
 
-  def postprocess(self, actions: jax.Array, state: jax.Array | None = None) -> jax.Array:
+  def postprocess(self, actions: jax.Array, state: jax.Array | None = None, *,
+                  return_unsafe: bool = False) -> jax.Array:
     """Normalised [..., A] (or chunks [..., H, A]) -> robot units: clip to [-1, 1] where
     normalised, un-normalise, binarise the gripper at 0.5; with
     ``config.model.action_translation="absolute"`` the target positions become offsets from the
     robot-unit ``state [..., S]`` (:func:`fisjax.actions.to_relative`; required then, else
-    unused)."""
+    only the safe action's gripper reads it). An action that is not finite becomes the safe
+    action (:meth:`hold_if_not_finite`); ``return_unsafe``: ``(actions, unsafe [...])``."""
+    raw = actions
     stats = self.stats["action"]
     mask = jnp.asarray(stats["mask"])
     actions = jnp.where(mask, jnp.clip(actions, -1.0, 1.0), actions)
@@ -382,7 +402,54 @@ class PolicyFn:
         raise ValueError("postprocess: the robot state is needed to turn the absolute targets "
                          "(config.model.action_translation='absolute') into offsets")
       actions = actions_lib.to_relative(actions, jnp.asarray(state, jnp.float32))
-    return actions
+    actions, unsafe = self.hold_if_not_finite(raw, actions, state)
+    return (actions, unsafe) if return_unsafe else actions
+
+  def _robot_state(self, obs: Mapping[str, Any], batched: bool) -> jax.Array | None:
+    """``obs["state"]`` as [B, S] float32 when it is there and of the config's size (read for
+    absolute targets and the safe action's gripper), else None."""
+    mc = self.model_config
+    if "state" not in obs or _shape(obs["state"])[-1:] != (mc.state_dim,) or \
+        len(_shape(obs["state"])) != 1 + batched:
+      return None
+    state = jnp.asarray(obs["state"], jnp.float32)
+    return state if batched else state[None]
+
+  def hold_if_not_finite(self, raw: jax.Array, actions: jax.Array,
+                         state: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """The safe action in place of every action that is not finite: ``(actions, unsafe)``.
+
+    An action (the last axis) is unsafe when the model's normalised output ``raw [..., A]`` or
+    the robot-unit ``actions [..., A]`` made from it holds NaN/inf (a NaN observation under
+    ``jit``, where :meth:`check_obs` cannot look at values), or, with absolute targets, when the
+    state position they are offsets from is not finite (every action of the chunk then, also
+    the later ones that are offsets between finite targets). It is replaced by *hold
+    position*: zero translation and rotation deltas (the output is an offset in both
+    ``action_translation`` modes, so zeros mean "stay" in both), and the gripper unchanged:
+    the robot-unit ``state [..., S]``'s last dimension (the gripper opening 0..1 of the built-in
+    suite) binarised at 0.5 like the policy's own gripper, where that is finite; else the
+    model's own binarised gripper where its output was finite; else 1 (open, the sim's "do
+    nothing"). Without a gripper dimension all of the action is zeros. ``unsafe`` is bool
+    ``actions.shape[:-1]``; :meth:`__call__` reports it (any over the chunk) as
+    ``aux["unsafe_action"]``.
+    """
+    unsafe = ~jnp.all(jnp.isfinite(raw), axis=-1) | ~jnp.all(jnp.isfinite(actions), axis=-1)
+    state = None if state is None else jnp.asarray(state, jnp.float32)
+
+    def per_action(x):  # [...] of the state's lead -> actions.shape[:-1] (over a chunk's H)
+      return jnp.broadcast_to(x.reshape(x.shape + (1,) * (unsafe.ndim - x.ndim)), unsafe.shape)
+
+    if self.absolute and state is not None:  # every offset of the chunk comes from that state
+      unsafe = unsafe | per_action(~jnp.all(jnp.isfinite(state[..., actions_lib.POSITION]), -1))
+    hold = jnp.zeros_like(actions)
+    if self.gripper_dim is not None:
+      g = self.gripper_dim
+      grip = jnp.where(jnp.isfinite(raw[..., g]), actions[..., g], 1.0)
+      if state is not None:
+        held = per_action(state[..., -1])
+        grip = jnp.where(jnp.isfinite(held), jnp.where(held > 0.5, 1.0, 0.0), grip)
+      hold = hold.at[..., g].set(grip)
+    return jnp.where(unsafe[..., None], hold, actions), unsafe
 
   # --- the whole policy -------------------------------------------------------------------------
 
@@ -413,10 +480,9 @@ class PolicyFn:
         raise ValueError(f"latent: missing {missing}; pass the aux that policy_fn returned")
       # System 1's key inside refresh_fn: the same rng with a reused latent gives the same chunk.
       chunk = self.system1(params, model_obs, aux, jax.random.split(k_act)[1])
-    state = None
-    if self.absolute:
-      state = jnp.asarray(obs["state"]) if batched else jnp.asarray(obs["state"])[None]
-    actions = self.postprocess(chunk, state)
+    state = self._robot_state(obs, batched)
+    actions, unsafe = self.postprocess(chunk, state, return_unsafe=True)
+    aux = {**aux, "unsafe_action": jnp.any(unsafe, axis=-1)}  # [B]: the chunk was held
     if not batched:
       actions = actions[0]
       aux = jax.tree.map(lambda x: x[0], aux)
