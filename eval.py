@@ -125,4 +125,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=fisjax.config.flags_parser("eval.py", "configs/tiny.py"))

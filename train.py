@@ -39,10 +39,13 @@ def main(argv):
   distributed.maybe_initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
   try:
     trainer.train(_CONFIG.value, _WORKDIR.value)
-  except (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError,
-          guard.WorkdirError) as e:
-    if flags.FLAGS["verbosity"].present:  # asked for detail: the traceback too
-      raise
+  except Exception as e:  # noqa: BLE001  (re-raised below unless the user acts on it)
+    # A damaged dataset folder too (fisjax.data.rlds.DatasetError; imported only by the loader).
+    dataset_error = getattr(sys.modules.get("fisjax.data.rlds"), "DatasetError", None)
+    user_errors = (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError,
+                   guard.WorkdirError) + ((dataset_error,) if dataset_error else ())
+    if not isinstance(e, user_errors) or flags.FLAGS["verbosity"].present:
+      raise  # not the user's to fix, or detail asked for: the traceback too
     # Errors the user acts on: said plainly, without a traceback through the trainer.
     print(f"train.py: {type(e).__name__}: {e} (--verbosity=1 shows the traceback)",
           file=sys.stderr, flush=True)
@@ -51,4 +54,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=fisjax.config.flags_parser("train.py", "configs/tiny.py"))

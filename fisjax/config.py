@@ -111,3 +111,69 @@ def load_config(path: str | os.PathLike,
     raise TypeError(f"get_config() in {path!r} returned {type(config).__name__}, "
                     "expected ml_collections.ConfigDict")
   return apply_overrides(config, overrides)
+
+
+# ------------------------------------------------------------------------------------------------
+# Command-line flags (train.py, eval.py).
+
+def _flag_value(argv: list[str], name: str) -> str | None:
+  """The value of ``--name=V`` or ``--name V`` in ``argv`` (the last one), else None."""
+  value = None
+  for i, arg in enumerate(argv):
+    if arg.startswith(f"--{name}="):
+      value = arg.split("=", 1)[1]
+    elif arg == f"--{name}" and i + 1 < len(argv):
+      value = argv[i + 1]
+  return value
+
+
+def explain_config_flag_error(argv: list[str], default_config: str | None = None) -> str | None:
+  """One line naming the ``--config.KEY=...`` flag of ``argv`` whose key the config file does not
+  have (the valid keys at that level, and the closest), or None when every key exists."""
+  import difflib  # noqa: PLC0415
+
+  path = _flag_value(argv, "config") or default_config
+  if path is None:
+    return None
+  try:
+    config = load_config(path)
+  except Exception:  # noqa: BLE001  (the config file's own error is reported elsewhere)
+    return None
+  for arg in argv:
+    if not arg.startswith("--config."):
+      continue
+    dotted = arg[len("--config."):].split("=", 1)[0]
+    node, parts = config, dotted.split(".")
+    for i, part in enumerate(parts):
+      keys = list(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+      if part not in keys:
+        where = ".".join(parts[:i]) or "the config"
+        close = difflib.get_close_matches(part, keys, n=1)
+        hint = f" (did you mean {'.'.join(parts[:i] + close)!r}?)" if close else ""
+        return (f"unknown config key {dotted!r} in {arg.split('=', 1)[0]}: {where!r} has no key "
+                f"{part!r}{hint}; valid keys there: {', '.join(sorted(keys)) or 'none'}")
+      node = node[part]
+  return None
+
+
+def flags_parser(prog: str, default_config: str | None = None):
+  """``app.run(main, flags_parser=flags_parser("train.py", "configs/tiny.py"))``: absl's flag
+  parsing, with a bad ``--config.KEY`` (a key the config file lacks, a value of the wrong type)
+  said in one line on stderr and exit status 1 instead of a 30-line traceback through
+  ml_collections. ``default_config``: the ``--config`` flag's default file."""
+
+  def parse(argv):
+    import sys  # noqa: PLC0415
+
+    from absl import flags  # noqa: PLC0415
+    try:
+      return flags.FLAGS(argv)
+    except flags.Error as e:  # absl's own (an unknown flag, a bad integer): also one line
+      message = str(e)
+    except Exception as e:  # noqa: BLE001  (ml_collections raises KeyError, AttributeError, ...)
+      message = (explain_config_flag_error(list(argv), default_config)
+                 or f"{type(e).__name__}: {str(e).strip()}")
+    print(f"{prog}: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(1)
+
+  return parse

@@ -97,3 +97,28 @@ def test_cache_written_then_reused_and_invalidated(tmp_path):
   assert second == first
   normalization.load_or_compute_stats(**{**kw, "fingerprint": "f2"})  # mapping changed
   assert len(calls) == 2
+
+
+def test_corrupt_cache_is_reported_and_rebuilt(tmp_path):
+  """A stats cache with non-numbers or cut-off JSON: a warning naming the file, then the stats
+  are computed again (equal to a fresh computation) and a valid cache is written back."""
+  rng = np.random.default_rng(4)
+  episodes = [(rng.normal(size=(5, 2)), rng.normal(size=(5, 3))) for _ in range(3)]
+  kw = dict(dataset="d", version_dir=tmp_path, mapping_name="m", fingerprint="f1",
+            num_episodes=3, read_action_state=lambda: iter(episodes),
+            action_mask=np.array([True, False]), state_mask=np.array([True, True, False]),
+            log=lambda _: None)
+  fresh = normalization.load_or_compute_stats(**kw)
+  path = normalization.stats_cache_path(tmp_path, "m")
+  good = json.loads(path.read_text())
+  bad = json.loads(path.read_text())
+  bad["action"]["q99"] = ["abc", 1.0]
+  for text, why in ((json.dumps(bad), r"action.q99 must be a list of numbers"),
+                    (path.read_text()[:40], r"Expecting|Unterminated")):
+    path.write_text(text)
+    with pytest.warns(UserWarning, match=rf"normalisation statistics cache {path} is corrupt "
+                      rf"\(.*({why}).*\); it is computed again"):
+      again = normalization.load_or_compute_stats(**kw)
+    assert again == fresh
+    assert json.loads(path.read_text()) == good
+  normalization.check_stats(fresh, "fresh")  # a computed one passes

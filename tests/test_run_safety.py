@@ -22,6 +22,7 @@ import pytest
 
 import fisjax  # noqa: F401  (XLA flags)
 import training_toy as toy
+from fisjax.inference import policy as policy_lib
 from fisjax.training import checkpoint, guard, logger, trainer
 
 
@@ -171,6 +172,71 @@ def test_inference_loading_falls_back_past_a_damaged_latest_checkpoint(toy_run, 
     with pytest.raises(checkpoint.UnreadableCheckpointError,
                        match=rf"checkpoint step 4 \({run}/checkpoints/4\) cannot be read"):
       checkpoint.load_for_inference(run, step=4)
+    with pytest.warns(UserWarning, match=rf"skipping checkpoint {run}/checkpoints/4"):
+      assert policy_lib.load_policy(run).step == 2  # fisjax.load_policy and eval.py read so
+    with pytest.raises(checkpoint.UnreadableCheckpointError, match="step 4 .* cannot be read"):
+      policy_lib.load_policy(os.path.join(run, "checkpoints", "4"))
     assert _snapshot(run) == before  # loading never moves anything
   with pytest.raises(FileNotFoundError, match=r"no checkpoint step 3 .*steps: \[2, 4\]"):
     checkpoint.load_for_inference(toy_run, step=3)
+
+
+# --- one-line errors instead of tracebacks (issue 26, item 6) ----------------------------------
+
+
+class _NoDataLoader(toy.ToyLoader):
+  """A loader that fails the test when read: config errors must come before any data."""
+
+  def __next__(self):
+    raise AssertionError("the data was read before the config was checked")
+
+
+def test_bad_workdir_and_batch_settings_fail_before_any_data(tmp_path):
+  a_file = tmp_path / "file"
+  a_file.write_text("not a workdir")
+  for workdir, message in ((a_file, r"--workdir .*/file is a file, expected a directory"),
+                           (a_file / "run", r"--workdir .*/file/run cannot be created")):
+    with pytest.raises(guard.WorkdirError, match=message):
+      trainer.train(toy.toy_config(), str(workdir), init_fn=toy.init_fn, loss_fn=toy.loss_fn,
+                    loader=_NoDataLoader(16), progress=False)
+  assert a_file.read_text() == "not a workdir"
+  for overrides, message in (
+      ({"data.batch_size": 0}, r"config.data.batch_size must be an integer >= 1, got 0"),
+      ({"train.grad_accum_steps": 3},
+       r"config.data.batch_size=16 must be a multiple of config.train.grad_accum_steps=3")):
+    config = toy.toy_config()
+    fisjax.apply_overrides(config, overrides)
+    with pytest.raises(trainer.ConfigError, match=message):
+      trainer.train(config, str(tmp_path / "run"), init_fn=toy.init_fn, loss_fn=toy.loss_fn,
+                    loader=_NoDataLoader(16), progress=False)
+
+
+def test_unknown_config_key_is_one_line(tmp_path):
+  proc = subprocess.run(
+      [sys.executable, "train.py", "--config", "configs/tiny.py", "--workdir",
+       str(tmp_path / "run"), "--config.train.stpes=802"],
+      cwd=toy.ROOT, capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 1
+  assert proc.stderr.strip() == proc.stderr.strip().splitlines()[0]  # one line
+  assert proc.stderr.startswith("train.py: unknown config key 'train.stpes' in "
+                                "--config.train.stpes: 'train' has no key 'stpes' (did you "
+                                "mean 'train.steps'?); valid keys there: adam_b1, ")
+  assert not os.path.exists(tmp_path / "run")  # nothing made
+
+
+def test_damaged_dataset_folders_are_named(tmp_path):
+  import _data_fixtures as dfx  # noqa: PLC0415
+  from fisjax.data import rlds  # noqa: PLC0415
+  dfx.write_sim(str(tmp_path / "data"), num_episodes=2)
+  (version_dir,) = glob.glob(str(tmp_path / "data" / "fisjax_sim" / "*"))
+  (record,) = glob.glob(os.path.join(version_dir, "*.array_record*"))
+  with open(record, "r+b") as f:  # a copy that did not finish
+    f.truncate(os.path.getsize(record) // 2)
+  source = rlds.RldsSource("fisjax_sim", str(tmp_path / "data"))
+  with pytest.raises(rlds.DatasetError, match=rf"dataset 'fisjax_sim': episode 0 cannot be read "
+                     rf"from {version_dir} .*damaged or truncated"):
+    list(source.read(0, 2, ["steps/action"]))
+  os.remove(os.path.join(version_dir, "features.json"))
+  with pytest.raises(rlds.DatasetError, match=rf"{version_dir} has no features.json: the "
+                     "dataset folder is incomplete"):
+    rlds.RldsSource("fisjax_sim", str(tmp_path / "data"))

@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from typing import Any, Callable, Iterable, Mapping
 
 import jax
@@ -105,11 +106,54 @@ def _fallback_cache_path(dataset: str, mapping_name: str, fingerprint: str) -> e
   return epath.Path(root) / "norm_stats" / f"{dataset.replace('/', '_')}.{mapping_name}.{key}.json"
 
 
-def _read(path: epath.Path) -> dict | None:
+def check_stats(stats: Any, where: str) -> None:
+  """Raises ValueError naming ``where`` (a file) unless ``stats`` is ``{"action": ..., "state":
+  ...}`` as the module docstring gives it: every ``STAT_NAMES`` entry finite numbers of one
+  length, ``mask`` booleans of that length."""
+  if not isinstance(stats, Mapping):
+    raise ValueError(f"{where}: expected a JSON object of statistics, got {type(stats).__name__}")
+  for part in ("action", "state"):
+    entry = stats.get(part)
+    if not isinstance(entry, Mapping):
+      raise ValueError(f"{where}: no {part!r} statistics (keys {sorted(stats)})")
+    sizes = set()
+    for name in (*STAT_NAMES, "mask"):
+      values = entry.get(name)
+
+      def ok(v, name=name):  # bool is an int in Python: told apart explicitly
+        return isinstance(v, bool) if name == "mask" else (
+            isinstance(v, (int, float)) and not isinstance(v, bool))
+
+      if not isinstance(values, list) or not all(ok(v) for v in values):
+        raise ValueError(f"{where}: {part}.{name} must be a list of "
+                         f"{'booleans' if name == 'mask' else 'numbers'}, got {values!r:.80}")
+      if name != "mask" and not np.all(np.isfinite(np.asarray(values, np.float64))):
+        raise ValueError(f"{where}: {part}.{name} holds non-finite values {values!r:.80}")
+      sizes.add(len(values))
+    if len(sizes) != 1:
+      raise ValueError(f"{where}: the {part} statistics have different lengths {sorted(sizes)}")
+
+
+def _read(path: epath.Path, key: Mapping[str, Any] | None = None) -> dict | None:
+  """The cache at ``path``; None when it is absent, of another ``key`` (stale), or corrupt (not
+  JSON, or not statistics: :func:`check_stats`), which is reported with a warning because it is
+  then computed again."""
   try:
-    return json.loads(path.read_text())
-  except (FileNotFoundError, json.JSONDecodeError, OSError):
+    text = path.read_text()
+  except OSError:
     return None
+  try:
+    payload = json.loads(text)
+    if not isinstance(payload, dict):
+      raise ValueError(f"expected a JSON object, got {type(payload).__name__}")
+    if key is not None and payload.get("key") != key:
+      return None
+    check_stats(payload, str(path))
+  except ValueError as e:  # json.JSONDecodeError is a ValueError
+    warnings.warn(f"normalisation statistics cache {path} is corrupt ({e}); it is computed "
+                  "again and rewritten", stacklevel=3)
+    return None
+  return payload
 
 
 def _write_atomic(path: epath.Path, payload: dict) -> None:
@@ -158,8 +202,8 @@ def load_or_compute_stats(
   primary = stats_cache_path(version_dir, mapping_name)
   fallback = _fallback_cache_path(dataset, mapping_name, fingerprint)
   for path in (primary, fallback):
-    cached = _read(path)
-    if cached is not None and cached.get("key") == key:
+    cached = _read(path, key)
+    if cached is not None:
       return {"action": cached["action"], "state": cached["state"]}
 
   from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top

@@ -51,6 +51,26 @@ def find_version_dir(data_dir: epath.PathLike, name: str,
   return max(versions, key=lambda p: tuple(int(x) for x in p.name.split(".")))
 
 
+class DatasetError(ValueError):
+  """A dataset folder that is incomplete or damaged; the message names the folder and files."""
+
+
+def _open_builder(name: str, version_dir: epath.Path):
+  """``tfds.builder_from_directory``, with errors that say what is wrong with the folder (tfds
+  blames "an old TFDS version" for a missing ``features.json``)."""
+  missing = [f for f in ("dataset_info.json", "features.json") if not (version_dir / f).exists()]
+  if missing:
+    raise DatasetError(
+        f"dataset {name!r}: {version_dir} has no {' and no '.join(missing)}: the dataset folder "
+        "is incomplete (a copy that did not finish, or files deleted); copy it again or rebuild "
+        "it")
+  try:
+    return tfds.builder_from_directory(str(version_dir))
+  except Exception as e:  # noqa: BLE001  (tfds raises many kinds)
+    raise DatasetError(f"dataset {name!r}: {version_dir} cannot be opened as a tfds dataset: "
+                       f"{type(e).__name__}: {str(e)[:300]}") from e
+
+
 def _import_tf():
   """TensorFlow, imported on first use, kept off any GPU (JAX owns the accelerators)."""
   import tensorflow as tf  # pylint: disable=g-import-not-at-top
@@ -122,7 +142,7 @@ class RldsSource:
           f"{root / name}{'/' + version if version else '/<version>'}; {root} holds {present}")
     self.name = name
     self.version_dir = version_dir
-    self.builder = tfds.builder_from_directory(str(version_dir))
+    self.builder = _open_builder(name, version_dir)
     self.features = self.builder.info.features
     if split not in self.builder.info.splits:
       raise ValueError(f"dataset {name!r}: no split {split!r}; it has "
@@ -191,15 +211,29 @@ class RldsSource:
         yield from self._read_tf(indices[run_start], indices[k - 1] + 1, paths)
         run_start = k
 
+  def _damaged(self, what: str, error: Exception) -> DatasetError:
+    files = sorted(p.name for p in self.version_dir.iterdir()
+                   if f"-{self.split}.{self.file_format}" in p.name)
+    return DatasetError(
+        f"dataset {self.name!r}: {what} cannot be read from {self.version_dir} ({files}): "
+        f"{type(error).__name__}: {str(error)[:200] or 'no detail'}. A data file is damaged or "
+        "truncated (e.g. a copy that did not finish): copy the dataset again or rebuild it")
+
   def _read_array_record(self, indices, paths):
     key = tuple(sorted(paths))
     if key not in self._data_sources:
-      self._data_sources[key] = self.builder.as_data_source(
-          self.split, decoders=self._skip_decoders(paths) or None)
+      try:
+        self._data_sources[key] = self.builder.as_data_source(
+            self.split, decoders=self._skip_decoders(paths) or None)
+      except Exception as e:  # noqa: BLE001  (array_record / tfds raise many kinds)
+        raise self._damaged(f"its {self.split!r} split", e) from e
     source = self._data_sources[key]
     step_paths = [p for p in paths if p.startswith("steps/")]
     for i in indices:
-      episode = source[i]
+      try:
+        episode = source[i]
+      except Exception as e:  # noqa: BLE001
+        raise self._damaged(f"episode {i}", e) from e
       steps = episode["steps"]
       step_list = [steps[k] for k in range(len(steps))]
       out = {}

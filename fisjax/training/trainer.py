@@ -214,6 +214,18 @@ def _config_changes(saved: dict, current: dict) -> list[str]:
           if a.get(k) != b.get(k)]
 
 
+def _check_batch_config(config: ml_collections.ConfigDict) -> None:
+  """The batch settings, before any data is decoded (ValueError naming the key)."""
+  batch, accum = config.data.batch_size, config.train.grad_accum_steps
+  for key, value in (("data.batch_size", batch), ("train.grad_accum_steps", accum)):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      raise ValueError(f"config.{key} must be an integer >= 1, got {value!r}")
+  if batch % accum:
+    raise ValueError(f"config.data.batch_size={batch} must be a multiple of "
+                     f"config.train.grad_accum_steps={accum} (each step averages {accum} "
+                     "micro-batches of equal size)")
+
+
 def _resume_check(ckpt: checkpoint_lib.Checkpointer, config_json: dict):
   """``check_config(step, saved_config)`` for ``restore_latest``: refuses a changed config."""
   def check(step: int, saved: dict) -> None:
@@ -306,6 +318,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   # The mesh, the optimizer and the abstract model first: they check the config (the schedule's
   # warmup, the model's sizes), and the loader may spend minutes collecting the dataset.
   try:
+    _check_batch_config(config)
     mesh = sharding_lib.make_mesh(tc.mesh)
     divisor = math.lcm(sharding_lib.batch_divisor(mesh), jax.process_count())
     if int(config.data.batch_size) % divisor:
