@@ -4,8 +4,12 @@
     python train.py --config configs/tiny.py --workdir runs/tiny --config.train.steps=500 \
         --config.train.mesh.fsdp=2
 
-Runs again on the same workdir resume from its latest checkpoint. The workdir receives
-``checkpoints/``, ``metrics.jsonl``, TensorBoard event files and ``learning_curve.png``.
+Runs again on the same workdir resume from its latest checkpoint, with the same config (only
+``fisjax.training.guard.RESUME_SAFE_KEYS`` such as ``train.steps`` may change; anything else is
+refused, listing the keys, and changes nothing); one train.py per workdir at a time (a second
+exits naming the first's pid and host). The workdir receives ``checkpoints/``, ``metrics.jsonl``
+(appended to, never truncated), TensorBoard event files and ``learning_curve.png``
+(docs/design.md, "What fisjax promises about your runs").
 
 Several hosts: start the same command on every host with the coordinator's address, the number
 of processes and this process's id (flags below, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
