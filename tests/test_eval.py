@@ -376,6 +376,7 @@ def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
   import os  # noqa: PLC0415
 
   from fisjax.eval import cli  # noqa: PLC0415
+  from fisjax.eval import evaluate_lib  # noqa: PLC0415
 
   root = str(tmp_path / "eval")
 
@@ -410,6 +411,8 @@ def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
   assert os.path.basename(again) in open(os.path.join(root, "index.md")).read()
   with pytest.raises(FileExistsError, match="holds an evaluation already"):
     report.write_report(json.loads(big_json), [], big)
+  with pytest.raises(FileExistsError, match="holds an evaluation already"):  # before any rollout
+    evaluate_lib.evaluate(None, None, out_dir=big)
   assert open(os.path.join(big, "results.json")).read() == big_json
 
   # Folder names: "all", long task lists (shortened with a hash), domain variations.

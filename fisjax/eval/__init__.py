@@ -1,6 +1,7 @@
 """Batched evaluation in the MJX suite: rollouts, success tables, plots and GIFs.
 
-    summary = fisjax.eval.evaluate(fisjax.load_policy("runs/tiny"), config, out_dir="runs/tiny/eval")
+    out = fisjax.eval.report.new_evaluation_dir("runs/tiny/eval", "my_check")  # a new folder
+    summary = fisjax.eval.evaluate(fisjax.load_policy("runs/tiny"), config, out_dir=out)
 
 ``eval.py`` is the command-line front end (README, "Quick start"). Diagnostics of a policy's
 failures: ``python -m fisjax.eval.offline`` (on the training data, no simulator) and

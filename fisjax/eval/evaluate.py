@@ -105,7 +105,9 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     config: the evaluation config: ``sim`` (mode, image size, domain variations) and ``eval``
       (episodes, seeds, tasks, gifs_per_task, temporal_ensemble, ...); ``model`` must be the
       policy's.
-    out_dir: where ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` go.
+    out_dir: where ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` go; a folder
+      that holds an evaluation already is refused (``report.new_evaluation_dir`` makes a new one;
+      ``report.record_evaluation`` indexes it).
     episodes, seeds, tasks, record: default ``config.eval.episodes``, ``.seeds``, ``.tasks``,
       ``.gifs_per_task``.
     seed: base PRNG seed of resets and policy noise.
@@ -122,6 +124,9 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
   Returns:
     The summary (see :func:`fisjax.eval.report.summarize`).
   """
+  if out_dir is not None and os.path.exists(os.path.join(out_dir, "results.json")):
+    raise FileExistsError(f"{out_dir} holds an evaluation already (results.json); it is not "
+                          "overwritten: write into a new folder (report.new_evaluation_dir)")
   ev = config.eval
   episodes = int(ev.episodes if episodes is None else episodes)
   seeds = int(ev.seeds if seeds is None else seeds)

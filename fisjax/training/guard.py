@@ -32,11 +32,12 @@ import jax
 #: how the state is laid out on the devices and what ``eval.py`` does, not what the saved state
 #: means: ``train.steps`` extends (or shortens) the run, and the schedule then spans the new
 #: number of steps; ``train.mesh`` / ``fsdp_min_size`` restore the same arrays into other
-#: shardings; ``data.prefetch`` and ``data.build_if_missing`` change no batch.
+#: shardings; ``data.prefetch`` and ``data.build_if_missing`` change no batch; ``init.*``
+#: (pretrained weights) is read by a fresh run only.
 RESUME_SAFE_KEYS = (
     "train.steps", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
     "train.tensorboard", "train.compilation_cache_dir", "train.mesh.", "train.fsdp_min_size",
-    "data.prefetch", "data.build_if_missing", "eval.", "sim.domain.",
+    "data.prefetch", "data.build_if_missing", "eval.", "sim.domain.", "init.",
 )
 
 
