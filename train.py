@@ -4,8 +4,12 @@
     python train.py --config configs/tiny.py --workdir runs/tiny --config.train.steps=500 \
         --config.train.mesh.fsdp=2
 
-Runs again on the same workdir resume from its latest checkpoint. The workdir receives
-``checkpoints/``, ``metrics.jsonl``, TensorBoard event files and ``learning_curve.png``.
+Runs again on the same workdir resume from its latest checkpoint, with the same config (only
+``fisjax.training.guard.RESUME_SAFE_KEYS`` such as ``train.steps`` may change; anything else is
+refused, listing the keys, and changes nothing); one train.py per workdir at a time (a second
+exits naming the first's pid and host). The workdir receives ``checkpoints/``, ``metrics.jsonl``
+(appended to, never truncated), TensorBoard event files and ``learning_curve.png``
+(docs/design.md, "What fisjax promises about your runs").
 
 Several hosts: start the same command on every host with the coordinator's address, the number
 of processes and this process's id (flags below, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
@@ -35,13 +39,17 @@ def main(argv):
   del argv
   if not flags.FLAGS["verbosity"].present:  # orbax and JAX log much at INFO, under the progress bar
     logging.set_verbosity(logging.WARNING)
-  from fisjax.training import distributed, trainer  # noqa: PLC0415
+  from fisjax.training import distributed, guard, trainer  # noqa: PLC0415
   distributed.maybe_initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
   try:
     trainer.train(_CONFIG.value, _WORKDIR.value)
-  except (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError) as e:
-    if flags.FLAGS["verbosity"].present:  # asked for detail: the traceback too
-      raise
+  except Exception as e:  # noqa: BLE001  (re-raised below unless the user acts on it)
+    # A damaged dataset folder too (fisjax.data.rlds.DatasetError; imported only by the loader).
+    dataset_error = getattr(sys.modules.get("fisjax.data.rlds"), "DatasetError", None)
+    user_errors = (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError,
+                   guard.WorkdirError) + ((dataset_error,) if dataset_error else ())
+    if not isinstance(e, user_errors) or flags.FLAGS["verbosity"].present:
+      raise  # not the user's to fix, or detail asked for: the traceback too
     # Errors the user acts on: said plainly, without a traceback through the trainer.
     print(f"train.py: {type(e).__name__}: {e} (--verbosity=1 shows the traceback)",
           file=sys.stderr, flush=True)
@@ -50,4 +58,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=fisjax.config.flags_parser("train.py", "configs/tiny.py"))

@@ -27,6 +27,7 @@ import ml_collections
 import numpy as np
 
 from fisjax.training import checkpoint as checkpoint_lib
+from fisjax.training import guard
 from fisjax.training import logger as logger_lib
 from fisjax.training import sharding as sharding_lib
 from fisjax.training import train_step as train_step_lib
@@ -212,6 +213,25 @@ def _config_changes(saved: dict, current: dict) -> list[str]:
           if a.get(k) != b.get(k)]
 
 
+def _check_batch_config(config: ml_collections.ConfigDict) -> None:
+  """The batch settings, before any data is decoded (ValueError naming the key)."""
+  batch, accum = config.data.batch_size, config.train.grad_accum_steps
+  for key, value in (("data.batch_size", batch), ("train.grad_accum_steps", accum)):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+      raise ValueError(f"config.{key} must be an integer >= 1, got {value!r}")
+  if batch % accum:
+    raise ValueError(f"config.data.batch_size={batch} must be a multiple of "
+                     f"config.train.grad_accum_steps={accum} (each step averages {accum} "
+                     "micro-batches of equal size)")
+
+
+def _resume_check(ckpt: checkpoint_lib.Checkpointer, config_json: dict):
+  """``check_config(step, saved_config)`` for ``restore_latest``: refuses a changed config."""
+  def check(step: int, saved: dict) -> None:
+    guard.check_resume_config(ckpt.step_dir(step), saved, config_json)
+  return check
+
+
 @jax.jit
 def _all_finite(tree) -> jax.Array:
   leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
@@ -251,6 +271,7 @@ def _print0(*args, **kwargs):
 
 # ------------------------------------------------------------------------------------------------
 
+@guard.one_writer  # a usable workdir, locked for this process (guard.WorkdirError otherwise)
 def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss_fn=None,
           loader: Iterator | None = None, until_step: int | None = None,
           progress: bool = True) -> dict:
@@ -275,6 +296,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
 
   Raises:
     ConfigError: the config is invalid (found before any data is read).
+    fisjax.training.guard.WorkdirError: the workdir is a file, not writable or in use by another
+      trainer, or its checkpoint was written with another config (the keys are listed; only
+      ``guard.RESUME_SAFE_KEYS`` may change) or is a policy-only export. Nothing is changed.
     NonFiniteError: the loss or gradients of some step were NaN/Inf. The message names the step
       and the metrics; no checkpoint of that state (or any later one) is written.
   """
@@ -293,6 +317,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   # The mesh, the optimizer and the abstract model first: they check the config (the schedule's
   # warmup, the model's sizes), and the loader may spend minutes collecting the dataset.
   try:
+    _check_batch_config(config)
     mesh = sharding_lib.make_mesh(tc.mesh)
     divisor = math.lcm(sharding_lib.batch_divisor(mesh), jax.process_count())
     if int(config.data.batch_size) % divisor:
@@ -309,7 +334,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
 
   config_json = json.loads(config.to_json_best_effort())
   ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
-  restored = ckpt.restore_latest(training.abstract_state)
+  restored = ckpt.restore_latest(training.abstract_state,
+                                 check_config=_resume_check(ckpt, config_json))
   if restored is not None:
     state = restored["state"]
     if restored["data_position"] is not None:
