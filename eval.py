@@ -3,6 +3,7 @@
     python eval.py --config configs/tiny.py --workdir runs/tiny
     python eval.py --config configs/tiny.py --workdir runs/tiny --episodes 20 --seeds 3 --tasks all
     python eval.py --config configs/tiny.py --workdir runs/tiny --config.sim.domain.colours=True
+    python eval.py --server ws://127.0.0.1:8000 --out runs/served_eval   # any openpi server
 
 The model (architecture, normalisation statistics) comes from the workdir's checkpoint; the
 ``sim`` and ``eval`` sections from ``--config`` and its overrides. A ``--config.model.*``
@@ -11,6 +12,10 @@ inference-time settings such as ``slow_fast_ratio`` or ``diffusion.sample_timest
 Writes ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` into ``--out`` (default
 ``<workdir>/eval``, or ``<workdir>/eval_<domain>`` with domain variations); the last line
 printed is ``mean success: <m> +- <s>``.
+
+With ``--server``, the policy answering there (``python -m fisjax.serve``, or any server of
+openpi's websocket protocol) is evaluated instead of a checkpoint (fisjax/eval/remote.py); the
+model section comes from a fisjax server's metadata, else from ``--config``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import fisjax  # noqa: F401  isort: skip  (sets XLA flags before JAX starts)
 import os
 import sys
 
+import ml_collections
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -39,6 +45,8 @@ _COMPILE_WORKERS = flags.DEFINE_integer(
     "compile_workers", 0, "Threads preparing upcoming tasks' envs during rollouts (0: each "
     "in turn, the fastest on 2 cores when the env programs come from the compilation cache).")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar.")
+_SERVER = flags.DEFINE_string("server", None, "ws://HOST:PORT of a policy server to evaluate "
+                              "instead of the workdir's checkpoint.")
 
 
 def _domain_tag(config) -> str:
@@ -59,6 +67,8 @@ def main(argv):
 
   config = _CONFIG.value
   workdir = os.path.abspath(_WORKDIR.value)
+  if _SERVER.value:
+    return _evaluate_server(config, workdir, eval_lib, trainer)
   try:
     policy = policy_lib.load_policy(workdir, step=_STEP.value, ema=_EMA.value)
   except (FileNotFoundError, KeyError) as e:
@@ -84,6 +94,52 @@ def main(argv):
     return 1
   print(eval_lib.report.markdown_table(summary, eval_lib.evaluate_lib._method_name(policy)))
   print(f"eval: {summary['wall_s']:.0f} s wall; results in {out}")
+  print(eval_lib.report.final_line(summary), flush=True)
+  return 0
+
+
+def _config_tree(tree):
+  """A metadata dict -> ConfigDict, lists back to tuples (as the config files write them)."""
+  if isinstance(tree, dict):
+    return ml_collections.ConfigDict({k: _config_tree(v) for k, v in tree.items()})
+  return tuple(_config_tree(v) for v in tree) if isinstance(tree, list) else tree
+
+
+def _evaluate_server(config, workdir, eval_lib, trainer):
+  from fisjax.eval import remote  # noqa: PLC0415
+
+  try:
+    controller = remote.RemoteController(_SERVER.value)
+  except OSError as e:
+    print(f"eval.py: no policy server at {_SERVER.value}: {e}", file=sys.stderr, flush=True)
+    return 1
+  served = controller.model_config()
+  if served:  # the served architecture (cameras, image size, points the envs must render)
+    config.model = _config_tree(served)
+  overrides = {k: v for k, v in config_flags.get_override_values(flags.FLAGS["config"]).items()
+               if k.startswith("model.")}
+  if overrides:
+    fisjax.apply_overrides(config, overrides)
+  if os.path.isdir(workdir):
+    trainer.use_run_compilation_cache(config, workdir)
+  tag = _domain_tag(config)
+  out = _OUT.value or os.path.join(workdir, "eval_server" + (f"_{tag}" if tag else ""))
+  method = f"server {_SERVER.value}" + (f" (fisjax step {controller.metadata.get('step')})"
+                                        if controller.fisjax else "")
+  try:
+    summary = eval_lib.evaluate(
+        None, config, out_dir=out, episodes=_EPISODES.value, seeds=_SEEDS.value,
+        tasks=_TASKS.value, seed=_SEED.value, compile_workers=_COMPILE_WORKERS.value,
+        progress=_PROGRESS.value, method=method, controller=controller,
+        meta={"command": " ".join(sys.argv), "domain": tag or "none", "server": _SERVER.value,
+              "server_metadata": {k: v for k, v in controller.metadata.items() if k != "model"}})
+  except ValueError as e:
+    print(f"eval.py: {e}", file=sys.stderr, flush=True)
+    return 1
+  finally:
+    controller.close()
+  print(eval_lib.report.markdown_table(summary, method))
+  print(f"eval: {summary['wall_s']:.0f} s wall, {controller.requests} requests; results in {out}")
   print(eval_lib.report.final_line(summary), flush=True)
   return 0
 

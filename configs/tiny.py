@@ -260,4 +260,10 @@ def get_config(arg: str | None = None):
   evaluation.tasks = "all"
   evaluation.gifs_per_task = 2
   evaluation.temporal_ensemble = False
+
+  # The policy server (python -m fisjax.serve; docs/design.md, "Policy server").
+  serve = config.serve = ml_collections.ConfigDict()
+  # The client's observation keys -> fisjax's, "client=fisjax,..." (a prefix maps the keys under
+  # it). LIBERO-style clients: "observation/image=images/front,observation/state=state".
+  serve.obs_keys = ""
   return config

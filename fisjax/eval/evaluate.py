@@ -97,11 +97,12 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
              seeds: int | None = None, tasks: str | Sequence[str] | None = None,
              seed: int = 0, record: int | None = None, compile_workers: int = 0,
              progress: bool = True, method: str | None = None, meta: dict | None = None,
-             log=print) -> dict:
+             log=print, controller=None) -> dict:
   """Rolls ``policy`` out on the requested tasks and (if ``out_dir``) writes the report.
 
   Args:
-    policy: a :class:`fisjax.inference.policy.Policy` (``load_policy``).
+    policy: a :class:`fisjax.inference.policy.Policy` (``load_policy``); None with
+      ``controller``.
     config: the evaluation config: ``sim`` (mode, image size, domain variations) and ``eval``
       (episodes, seeds, tasks, gifs_per_task, temporal_ensemble, ...); ``model`` must be the
       policy's.
@@ -118,6 +119,8 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     progress: a tqdm bar over control steps.
     method: the row name of the table.
     meta: extra entries for ``results.json``.
+    controller: acts instead of the policy's :class:`~fisjax.eval.rollout.PolicyController`
+      (e.g. a :class:`~fisjax.eval.remote.RemoteController`: ``eval.py --server``).
 
   Returns:
     The summary (see :func:`fisjax.eval.report.summarize`).
@@ -136,12 +139,16 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
 
   t_start = time.perf_counter()
   cache_before = utils.compilation_cache_counts()
-  policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
   loop_options = {"temporal_ensemble": bool(ev.temporal_ensemble)}
   if "ensemble_weight" in ev:
     loop_options["ensemble_weight"] = float(ev.ensemble_weight)
-  controller = rollout_lib.PolicyController(policy_fn, policy.params, trace_lock=_TRACE_LOCK,
-                                            **loop_options)
+  if controller is None:
+    policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
+    controller = rollout_lib.PolicyController(policy_fn, policy.params, trace_lock=_TRACE_LOCK,
+                                              **loop_options)
+  elif loop_options["temporal_ensemble"]:
+    raise ValueError("eval.temporal_ensemble: a remote policy's chunks are executed open loop; "
+                     "run without --config.eval.temporal_ensemble")
 
   pool = None
   if compile_workers > 0:
@@ -188,9 +195,10 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
       pool.shutdown(wait=False, cancel_futures=True)
 
   from fisjax.sim import tasks as sim_tasks  # noqa: PLC0415
-  mc = policy.config.model
+  mc = config.model if policy is None else policy.config.model
   info = {
-      "checkpoint": policy.path, "step": policy.step, "episodes_per_seed": episodes,
+      "checkpoint": None if policy is None else policy.path,
+      "step": None if policy is None else policy.step, "episodes_per_seed": episodes,
       "seeds": seeds, "seed": seed, "wall_s": time.perf_counter() - t_start,
       "date": datetime.datetime.now().isoformat(timespec="seconds"),
       "machine": machine_info(),
@@ -218,6 +226,8 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
 
 
 def _method_name(policy) -> str:
+  if policy is None:
+    return "remote policy"
   mc = policy.config.model
   return f"fisjax {mc.variant} (step {policy.step})"
 
