@@ -366,3 +366,41 @@ class _EnvState:
   done: np.ndarray
   metrics: dict
   info: dict
+
+
+def test_wire_format_is_openpi_clients_both_ways():
+  from openpi_client import msgpack_numpy  # noqa: PLC0415
+
+  rng = np.random.default_rng(0)
+  tree = {"images": {"front": rng.integers(0, 256, (4, 5, 3), np.uint8)},
+          "state": rng.normal(size=7), "mask": np.array([True, False]),
+          "n": np.int64(3), "x": np.float32(0.5), "prompt": "close the box", "ids": [1, 2]}
+  for packed in (protocol.packb(tree), msgpack_numpy.packb(tree)):
+    for unpack in (protocol.unpackb, msgpack_numpy.unpackb):
+      back = unpack(packed)
+      assert back["prompt"] == "close the box" and list(back["ids"]) == [1, 2]
+      for k in ("state", "mask", "n", "x"):
+        assert back[k].dtype == np.asarray(tree[k]).dtype
+        np.testing.assert_array_equal(back[k], tree[k])
+      np.testing.assert_array_equal(back["images"]["front"], tree["images"]["front"])
+  with pytest.raises(protocol.ProtocolError, match="only numeric and bool"):
+    protocol.packb({"o": np.array([object()])})
+  with pytest.raises(protocol.ProtocolError, match="not msgpack"):
+    protocol.unpackb(b"\xc1")
+  flat = protocol.flatten({"images": {"front": 1, "wrist": 2}, "state": 3})
+  assert flat == {"images/front": 1, "images/wrist": 2, "state": 3}
+  assert protocol.unflatten(flat) == {"images": {"front": 1, "wrist": 2}, "state": 3}
+  assert protocol.rename({"observation/images/wrist": 1, "observation/state": 2},
+                         {"observation/images": "images", "observation/state": "state"}) == {
+                             "images/wrist": 1, "state": 2}
+
+
+def test_serve_cli_names_a_missing_run(tmp_path):
+  import subprocess  # noqa: PLC0415
+  import sys  # noqa: PLC0415
+
+  out = subprocess.run([sys.executable, "-m", "fisjax.serve", "--workdir", str(tmp_path / "no")],
+                       capture_output=True, text=True, timeout=300, cwd=pfx.root(),
+                       env={**os.environ, "PYTHONPATH": pfx.root()})
+  assert out.returncode == 1
+  assert "fisjax.serve: cannot load a policy from" in out.stderr and "Traceback" not in out.stderr
