@@ -111,7 +111,7 @@ def _evaluate_server(config, workdir, eval_lib, trainer):
   try:
     controller = remote.RemoteController(_SERVER.value)
   except OSError as e:
-    print(f"eval.py: no policy server at {_SERVER.value}: {e}", file=sys.stderr, flush=True)
+    print(f"eval.py: {e}", file=sys.stderr, flush=True)
     return 1
   served = controller.model_config()
   if served:  # the served architecture (cameras, image size, points the envs must render)

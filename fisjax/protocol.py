@@ -19,6 +19,7 @@ from typing import Any, Mapping
 
 import msgpack
 import numpy as np
+from websockets import exceptions as ws_exceptions
 from websockets.sync import client as ws_client
 
 _ARRAY, _SCALAR = b"__ndarray__", b"__npgeneric__"
@@ -163,14 +164,19 @@ def rename(flat: Mapping[str, Any], key_map: Mapping[str, str]) -> dict[str, Any
 class Client:
   """``Client("ws://127.0.0.1:8000")``: ``.metadata``, ``infer(obs) -> dict``, ``close()``.
 
+  Raises ``ConnectionError`` naming the address when nothing answers there.
+
   ``send`` / ``recv`` split ``infer`` so that requests on several connections overlap.
   """
 
   def __init__(self, url: str, *, open_timeout: float = 30.0):
     self.url = url if url.startswith("ws") else f"ws://{url}"
-    self._ws = ws_client.connect(self.url, compression=None, max_size=None,
-                              open_timeout=open_timeout)
-    self.metadata = unpackb(self._ws.recv())
+    try:
+      self._ws = ws_client.connect(self.url, compression=None, max_size=None,
+                                   open_timeout=open_timeout)
+      self.metadata = unpackb(self._ws.recv())
+    except (OSError, ValueError, ws_exceptions.WebSocketException) as e:
+      raise ConnectionError(f"no policy server at {self.url}: {type(e).__name__}: {e}") from e
 
   def send(self, obs: Mapping[str, Any]) -> None:
     self._ws.send(packb(dict(obs)))

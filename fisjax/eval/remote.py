@@ -111,7 +111,7 @@ class RemoteController:
     return {"rng": rng, "chunks": chunks, "since": since + 1}, action
 
   def close(self) -> None:
-    for c in self._clients:
+    for c in getattr(self, "_clients", ()):
       try:
         c.close()
       except Exception:  # noqa: BLE001, S110  (a connection already gone)
