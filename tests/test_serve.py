@@ -395,7 +395,7 @@ def test_wire_format_is_openpi_clients_both_ways():
                              "images/wrist": 1, "state": 2}
 
 
-def test_serve_cli_names_a_missing_run(tmp_path):
+def test_serve_and_eval_clis_name_a_missing_run_or_server(tmp_path):
   import subprocess  # noqa: PLC0415
   import sys  # noqa: PLC0415
 
@@ -404,3 +404,11 @@ def test_serve_cli_names_a_missing_run(tmp_path):
                        env={**os.environ, "PYTHONPATH": pfx.root()})
   assert out.returncode == 1
   assert "fisjax.serve: cannot load a policy from" in out.stderr and "Traceback" not in out.stderr
+  with socket.socket() as s:  # a port nothing listens on
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  out = subprocess.run([sys.executable, "eval.py", "--server", f"ws://127.0.0.1:{port}"],
+                       capture_output=True, text=True, timeout=300, cwd=pfx.root(),
+                       env={**os.environ, "PYTHONPATH": pfx.root()})
+  assert out.returncode == 1 and "Traceback" not in out.stderr
+  assert f"eval.py: no policy server at ws://127.0.0.1:{port}" in out.stderr
