@@ -3,6 +3,7 @@
     python eval.py --config configs/tiny.py --workdir runs/tiny
     python eval.py --config configs/tiny.py --workdir runs/tiny --episodes 20 --seeds 3 --tasks all
     python eval.py --config configs/tiny.py --workdir runs/tiny --config.sim.domain.colours=True
+    python eval.py --server ws://127.0.0.1:8000 --out runs/served_eval   # any openpi server
 
 The model (architecture, normalisation statistics) comes from the workdir's checkpoint; the
 ``sim`` and ``eval`` sections from ``--config`` and its overrides. A ``--config.model.*``
@@ -20,6 +21,11 @@ JAX's persistent compilation cache: ``~/.cache/fisjax/xla`` (``$XDG_CACHE_HOME/f
 cache holds executables that JAX runs, so the workdir's own cache (``train.compilation_cache_dir``,
 e.g. ``<workdir>/xla_cache``) is used only with ``--workdir_compilation_cache``: evaluating a
 workdir someone else gave you then runs no code from it.
+
+With ``--server``, the policy answering there (``python -m fisjax.serve``, or any server of
+openpi's websocket protocol) is evaluated instead of a checkpoint (fisjax/eval/remote.py), into
+a new ``server_...`` folder under ``--out``; the model section comes from a fisjax server's
+metadata, else from ``--config``.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import fisjax  # noqa: F401  isort: skip  (sets XLA flags before JAX starts)
 import os
 import sys
 
+import ml_collections
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -56,6 +63,8 @@ _CACHE = flags.DEFINE_string(
 _WORKDIR_CACHE = flags.DEFINE_bool(
     "workdir_compilation_cache", False, "Use the run's own cache (train.compilation_cache_dir, "
     "e.g. <workdir>/xla_cache) instead: only for a workdir you made yourself.")
+_SERVER = flags.DEFINE_string("server", None, "ws://HOST:PORT of a policy server to evaluate "
+                              "instead of the workdir's checkpoint.")
 
 
 def _domain_tag(config) -> str:
@@ -77,6 +86,8 @@ def main(argv):
 
   config = _CONFIG.value
   workdir = os.path.abspath(_WORKDIR.value)
+  if _SERVER.value:
+    return _evaluate_server(config, workdir, eval_lib, eval_cli, trainer)
   try:
     policy = policy_lib.load_policy(workdir, step=_STEP.value, ema=_EMA.value)
   except (FileNotFoundError, KeyError, checkpoint.UnreadableCheckpointError) as e:
@@ -120,6 +131,68 @@ def main(argv):
   eval_lib.report.record_evaluation(root, out, summary)
   print(eval_lib.report.markdown_table(summary, eval_lib.evaluate_lib._method_name(policy)))
   print(f"eval: {summary['wall_s']:.0f} s wall; results in {out}")
+  print(eval_lib.report.final_line(summary), flush=True)
+  return 0
+
+
+def _config_tree(tree):
+  """A metadata dict -> ConfigDict, lists back to tuples (as the config files write them)."""
+  if isinstance(tree, dict):
+    return ml_collections.ConfigDict({k: _config_tree(v) for k, v in tree.items()})
+  return tuple(_config_tree(v) for v in tree) if isinstance(tree, list) else tree
+
+
+def _evaluate_server(config, workdir, eval_lib, eval_cli, trainer):
+  from fisjax.eval import remote  # noqa: PLC0415
+
+  try:
+    controller = remote.RemoteController(_SERVER.value)
+  except OSError as e:
+    print(f"eval.py: {e}", file=sys.stderr, flush=True)
+    return 1
+  served = controller.model_config()
+  if served:  # the served architecture (cameras, image size, points the envs must render)
+    config.model = _config_tree(served)
+  overrides = {k: v for k, v in config_flags.get_override_values(flags.FLAGS["config"]).items()
+               if k.startswith("model.")}
+  if overrides:
+    fisjax.apply_overrides(config, overrides)
+  cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
+  if cache:
+    trainer.use_compilation_cache(cache)
+  tag = _domain_tag(config)
+  root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
+  ev = config.eval
+  requested = ev.tasks if _TASKS.value is None else _TASKS.value
+  try:
+    task_list, _ = eval_lib.evaluate_lib.resolve_tasks(requested)
+    tasks = "all" if isinstance(requested, str) and requested.strip() == "all" else task_list
+    name = "server_" + eval_lib.report.evaluation_name(
+        controller.metadata.get("step", 0), tasks,
+        ev.episodes if _EPISODES.value is None else _EPISODES.value,
+        ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag)
+  except ValueError as e:
+    controller.close()
+    print(f"eval.py: {e}", file=sys.stderr, flush=True)
+    return 1
+  out = eval_lib.report.new_evaluation_dir(root, name)
+  method = f"server {_SERVER.value}" + (f" (fisjax step {controller.metadata.get('step')})"
+                                        if controller.fisjax else "")
+  try:
+    summary = eval_lib.evaluate(
+        None, config, out_dir=out, episodes=_EPISODES.value, seeds=_SEEDS.value,
+        tasks=_TASKS.value, seed=_SEED.value, compile_workers=_COMPILE_WORKERS.value,
+        progress=_PROGRESS.value, method=method, controller=controller,
+        meta={"command": " ".join(sys.argv), "domain": tag or "none", "server": _SERVER.value,
+              "server_metadata": {k: v for k, v in controller.metadata.items() if k != "model"}})
+  except ValueError as e:
+    print(f"eval.py: {e}", file=sys.stderr, flush=True)
+    return 1
+  finally:
+    controller.close()
+  eval_lib.report.record_evaluation(root, out, summary)
+  print(eval_lib.report.markdown_table(summary, method))
+  print(f"eval: {summary['wall_s']:.0f} s wall, {controller.requests} requests; results in {out}")
   print(eval_lib.report.final_line(summary), flush=True)
   return 0
 

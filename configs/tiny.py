@@ -261,4 +261,10 @@ def get_config(arg: str | None = None):
   evaluation.tasks = "all"  # tasks to evaluate: "all" or comma-separated names
   evaluation.gifs_per_task = 2  # episodes per task saved as GIFs
   evaluation.temporal_ensemble = False  # System 1 every step, its overlapping chunks averaged
+
+  # The policy server (python -m fisjax.serve; docs/design.md, "Policy server").
+  serve = config.serve = ml_collections.ConfigDict()
+  # The client's observation keys -> fisjax's, "client=fisjax,..." (a prefix maps the keys under
+  # it). LIBERO-style clients: "observation/image=images/front,observation/state=state".
+  serve.obs_keys = ""
   return config
