@@ -12,10 +12,9 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from fisjax import models
+from fisjax import models, spec
 from fisjax.models.objectives import slow_loss
 
 __all__ = ["fast_loss", "fis_loss", "slow_loss", "validate_batch"]
@@ -35,16 +34,11 @@ def validate_batch(batch, model_config) -> None:
   if models.get(c).system1_reads_obs:
     models.validate_obs(batch["s1_obs"], c, "s1")
   b = np.shape(batch["s2_obs"]["tokens"])[0]
-  expected = (b, c.action_chunk, c.action_dim)
-  a = batch["actions"]
-  if tuple(np.shape(a)) != expected or getattr(a, "dtype", None) != jnp.float32:
-    raise ValueError(f"batch['actions']: expected shape [B={b}, {c.action_chunk}, "
-                     f"{c.action_dim}] float32, got {list(np.shape(a))} "
-                     f"{getattr(a, 'dtype', type(a).__name__)}")
-  m = batch["action_mask"]
-  if tuple(np.shape(m)) != expected[:2] or getattr(m, "dtype", None) != jnp.bool_:
-    raise ValueError(f"batch['action_mask']: expected shape [B={b}, {c.action_chunk}] bool, "
-                     f"got {list(np.shape(m))} {getattr(m, 'dtype', type(m).__name__)}")
+  for key, want in spec.action_chunk(c).items():
+    x = batch[key]
+    if not want.matches(x, (b,)):
+      raise ValueError(f"batch[{key!r}]: expected shape {want.describe(f'B={b}')}, got "
+                       f"{list(np.shape(x))} {getattr(x, 'dtype', type(x).__name__)}")
 
 
 def fast_loss(params, model_config, s2, s1_obs, actions, action_mask, t, noise,

@@ -45,6 +45,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from fisjax import actions as actions_lib
+from fisjax import spec
 from fisjax.data import images as image_ops
 from fisjax.data import mappings as mappings_lib
 from fisjax.data import normalization
@@ -344,6 +345,7 @@ class TrainLoader:
     self.seed = int(data.shuffle_seed)
     self.weights = weights / weights.sum()
     self.return_info = return_info
+    self._batch_spec = spec.training_batch(config.model, tuple(config.model.system1_inputs))
     self._prompt_fn = prompt_fn or make_prompt_fn(config.model)
     self._augment = dict(_DEFAULT_AUGMENT)
     for key in _DEFAULT_AUGMENT:
@@ -480,6 +482,7 @@ class TrainLoader:
     batch = {"s2_obs": s2_obs, "s1_obs": s1_obs,
              "actions": cat("actions").astype(np.float32),
              "action_mask": cat("action_mask").astype(bool)}
+    spec.check_tree(batch, self._batch_spec)  # the contract the model and the loss check too
     if self.return_info:
       batch["info"] = {k: np.concatenate([p["info"][k] for p in parts])[inverse]
                        for k in ("dataset", "episode", "t", "s2_step", "j")}

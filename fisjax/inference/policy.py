@@ -70,7 +70,7 @@ import ml_collections
 import numpy as np
 
 from fisjax import actions as actions_lib
-from fisjax import geometry, models, tokenizers
+from fisjax import geometry, models, spec, tokenizers
 from fisjax.data import normalization, validation
 
 STAT_KEYS = ("q01", "q99", "mask")
@@ -234,12 +234,14 @@ class PolicyFn:
         raise ValueError(f"obs[{key!r}]: missing, expected {what}; got keys {sorted(obs)}")
       return obs[key]
 
+    want = spec.robot_obs(mc, tuple(self.inputs))
     length = _shape(tokens)[-1]
-    check("tokens", tokens, (length,), np.int32)
-    if length != mc.text.max_len:
+    check("tokens", tokens, (length,), want["tokens"].dtype)
+    if (length,) != want["tokens"].shape:
       raise ValueError(f"obs['tokens']: expected [{lead_txt}{mc.text.max_len}] int32 "
                        f"(model.text.max_len), got {_describe(tokens)}")
-    check("token_mask", get("token_mask", f"[{lead_txt}{length}] bool"), (length,), np.bool_)
+    check("token_mask", get("token_mask", f"[{lead_txt}{length}] bool"), (length,),
+          want["token_mask"].dtype)
     self._check_token_ids(tokens)
     if "image" in self.inputs:
       s = mc.image_size
@@ -252,15 +254,18 @@ class PolicyFn:
         if cam not in images:
           raise ValueError(f"obs['images'][{cam!r}]: missing camera, expected "
                            f"[{lead_txt}{s}, {s}, 3] uint8; got cameras {sorted(images)}")
-        check("images", images[cam], (s, s, 3), np.uint8, f"obs['images'][{cam!r}]")
+        check("images", images[cam], want["images"][cam].shape, want["images"][cam].dtype,
+              f"obs['images'][{cam!r}]")
     if "state" in self.inputs or self.absolute:
-      state = get("state", f"[{lead_txt}{mc.state_dim}] float32")
-      check("state", state, (mc.state_dim,), np.float32)
+      state_spec = spec.model_obs(mc, ("state",))["state"]  # also read for absolute targets
+      state = get("state", state_spec.describe("B" if batched else ""))
+      check("state", state, state_spec.shape, state_spec.dtype)
       finite("obs['state']", state)
     if "point_cloud" in self.inputs:
       n = mc.pointcloud.num_points
       if "point_cloud" in obs:
-        check("point_cloud", obs["point_cloud"], (n, 3), np.float32)
+        check("point_cloud", obs["point_cloud"], want["point_cloud"].shape,
+              want["point_cloud"].dtype)
         finite("obs['point_cloud']", obs["point_cloud"])
       elif "depth" in obs:
         self._check_depth(obs, check, finite, lead_txt)

@@ -47,6 +47,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
 from fisjax import actions as actions_lib
+from fisjax import spec as spec_lib
 from fisjax.models import layers, llama, vit
 from fisjax.models.pointcloud import PointTokenizer, resolve_fps, validate_point_cloud
 
@@ -316,20 +317,15 @@ def _shape_str(x) -> str:
   return f"{list(np.shape(x))} {getattr(x, 'dtype', type(x).__name__)}"
 
 
-def _check(obs, key: str, expected_shape, dtype_ok, dtype_name: str, batch):
-  """Raises ValueError unless obs[key] has ``expected_shape`` (None = any) and an ok dtype."""
-  expected = "[" + ", ".join("B" if i == 0 else str(s) if s is not None else "L"
-                             for i, s in enumerate(expected_shape)) + f"] {dtype_name}"
+def _check(obs, key: str, want: spec_lib.ArraySpec, batch):
+  """Raises ValueError unless ``obs[key]`` matches ``want`` after a batch axis (of ``batch``)."""
+  expected = want.describe("B")
   if key not in obs:
     raise ValueError(f"obs[{key!r}]: missing; expected shape {expected}, got keys "
                      f"{sorted(obs)}")
   x = obs[key]
   shape = tuple(np.shape(x))
-  dtype = getattr(x, "dtype", None)
-  ok = (len(shape) == len(expected_shape) and dtype is not None and dtype_ok(dtype)
-        and all(s is None or s == d for s, d in zip(expected_shape[1:], shape[1:]))
-        and (batch is None or shape[0] == batch))
-  if not ok:
+  if not want.matches(x, shape[:1] if batch is None else (batch,)):
     what = f"batch {batch}, " if batch is not None and shape and shape[0] != batch else ""
     raise ValueError(f"obs[{key!r}]: expected shape {expected} ({what}B the batch size), got "
                      f"{_shape_str(x)}")
@@ -357,24 +353,16 @@ def validate_obs(obs, model_config, system: str = "s1", require_targets: bool = 
   if not hasattr(obs, "keys"):
     raise ValueError(f"obs: expected a dict of arrays, got {type(obs).__name__}")
   inputs = c.system2_inputs if system == "s2" else c.system1_inputs
-  is_uint8 = lambda d: d == jnp.uint8
-  is_f32 = lambda d: d == jnp.float32
-  is_int32 = lambda d: d == jnp.int32
-  is_bool = lambda d: d == jnp.bool_
+  want = spec_lib.model_obs(c, inputs, text=system == "s2")
   batch = None
-  if "image" in inputs:
-    s = c.image_size
-    _check(obs, "images", (None, len(c.cameras), s, s, 3), is_uint8, "uint8", batch)
-    batch = np.shape(obs["images"])[0]
-  if "point_cloud" in inputs:
-    _check(obs, "point_cloud", (None, c.pointcloud.num_points, 3), is_f32, "float32", batch)
-    batch = np.shape(obs["point_cloud"])[0]
+  for key in ("images", "point_cloud", "state"):
+    if key in want:
+      _check(obs, key, want[key], batch)
+      batch = np.shape(obs[key])[0]
+  if "point_cloud" in want:
     validate_point_cloud(obs["point_cloud"], c.pointcloud.num_points, name="obs['point_cloud']")
-  if "state" in inputs:
-    _check(obs, "state", (None, c.state_dim), is_f32, "float32", batch)
-    batch = np.shape(obs["state"])[0]
   if system == "s2":
-    _check(obs, "tokens", (None, None), is_int32, "int32", batch)
+    _check(obs, "tokens", want["tokens"], batch)
     batch, length = np.shape(obs["tokens"])
     if length > c.text.max_len:
       raise ValueError(f"obs['tokens']: expected shape [B, L] int32 with L <= text.max_len="
@@ -385,9 +373,10 @@ def validate_obs(obs, model_config, system: str = "s1", require_targets: bool = 
                        f"{c.llm.max_seq_len - num_tokens(c, inputs)} (llm.max_seq_len="
                        f"{c.llm.max_seq_len} minus the observation tokens), got "
                        f"{_shape_str(obs['tokens'])}")
-    _check(obs, "token_mask", (None, length), is_bool, "bool", batch)
+    mask = spec_lib.ArraySpec((length,), want["token_mask"].dtype)
+    _check(obs, "token_mask", mask, batch)
     if require_targets or "target_mask" in obs:
-      _check(obs, "target_mask", (None, length), is_bool, "bool", batch)
+      _check(obs, "target_mask", mask, batch)
   else:
     total = (num_tokens(c, c.system2_inputs, c.text.max_len) + num_tokens(c, inputs)
              + 1 + c.action_chunk)
