@@ -54,8 +54,8 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   from fisjax import eval as eval_lib  # noqa: PLC0415
+  from fisjax import compile_cache  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
 
   config = _CONFIG.value
   workdir = os.path.abspath(_WORKDIR.value)
@@ -71,7 +71,7 @@ def main(argv):
     fisjax.apply_overrides(policy.config, overrides)
   config.model = policy.config.model  # the architecture the params were trained with
   # Reuse the compiled env steps of the collection and of earlier evaluations.
-  trainer.use_run_compilation_cache(config, workdir)
+  compile_cache.use_run_compilation_cache(config, workdir)
   tag = _domain_tag(config)
   out = _OUT.value or os.path.join(workdir, "eval" + (f"_{tag}" if tag else ""))
   try:

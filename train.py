@@ -35,10 +35,13 @@ def main(argv):
   del argv
   if not flags.FLAGS["verbosity"].present:  # orbax and JAX log much at INFO, under the progress bar
     logging.set_verbosity(logging.WARNING)
+  from fisjax import datagen  # noqa: PLC0415
   from fisjax.training import distributed, trainer  # noqa: PLC0415
   distributed.maybe_initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
   try:
-    trainer.train(_CONFIG.value, _WORKDIR.value)
+    # The sim dataset is collected first when it is missing (config.data.build_if_missing),
+    # after the trainer's config checks.
+    trainer.train(_CONFIG.value, _WORKDIR.value, prepare_data=datagen.ensure_sim_dataset)
   except (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError) as e:
     if flags.FLAGS["verbosity"].present:  # asked for detail: the traceback too
       raise

@@ -6,7 +6,7 @@
 Two fresh processes share one compilation-cache directory, as ``train.py`` and ``eval.py``
 share ``<workdir>/xla_cache``:
 
-1. ``collect``: :func:`fisjax.sim.collect.collect` of ``--episodes`` per task (what ``train.py``
+1. ``collect``: :func:`fisjax.datagen.collect.collect` of ``--episodes`` per task (what ``train.py``
    runs when the dataset is missing), with the cache on.
 2. ``eval``: first a model's init is traced and compiled (standing in for the policy, which
    ``eval.py`` loads before its envs), then each task's env is prepared as
@@ -65,18 +65,18 @@ def stage(args) -> dict:
   import jax  # noqa: PLC0415
 
   import fisjax  # noqa: PLC0415
-  from fisjax import utils  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
+  from fisjax import compile_cache, utils  # noqa: PLC0415
 
-  trainer.use_compilation_cache(os.path.join(args.dir, "xla_cache"))
+  compile_cache.use_compilation_cache(os.path.join(args.dir, "xla_cache"))
   utils.compilation_cache_counts()
   config = _config(args)
   t0 = time.perf_counter()
   prep = {}
   if args.stage == "collect":
-    from fisjax.sim import collect  # noqa: PLC0415
+    from fisjax.datagen import collect  # noqa: PLC0415
+    from fisjax.sim import episodes  # noqa: PLC0415
     collect.collect(args.tasks, args.episodes, os.path.join(args.dir, "data"),
-                    settings=collect.settings_from_config(config), progress=False,
+                    settings=episodes.settings_from_config(config), progress=False,
                     log=lambda *_: None)
   else:
     import importlib  # noqa: PLC0415

@@ -23,7 +23,7 @@ INPUT_VARIANTS = {
 }
 
 
-#: The DAgger round's dataset (``python -m fisjax.training.dagger``): the states a trained policy
+#: The DAgger round's dataset (``python -m fisjax.datagen.dagger``): the states a trained policy
 #: reached, labelled by the expert. Normalised with the demonstrations' statistics (stats_from),
 #: so that the policy un-normalises its actions with one set of them.
 DAGGER_DATASET = dict(name="fisjax_sim_dagger", data_dir="data", weight=1.0,
@@ -191,7 +191,7 @@ def get_config(arg: str | None = None):
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
   # DART-style collection: std (m, per axis) of the noise on the executed translation at every
-  # decision; the stored actions stay the expert's corrections (fisjax/sim/collect.py). 0: none.
+  # decision; the stored actions stay the expert's corrections (fisjax/sim/episodes.py). 0: none.
   data.collect_action_noise = 0.0
   # ... plus this much std per metre of the expert's move (the approach, the carry get most).
   data.collect_action_noise_relative = 0.0

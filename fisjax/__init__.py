@@ -31,7 +31,8 @@ _LAZY = {
 
 
 # `fisjax.sim.make(...)`, `fisjax.weights.load_pretrained(...)`, ... after a plain `import fisjax`.
-_SUBPACKAGES = ("data", "eval", "inference", "models", "sim", "training", "weights")
+_SUBPACKAGES = ("data", "datagen", "eval", "inference", "models", "sim", "training",
+                "weights")
 
 
 def __getattr__(name):

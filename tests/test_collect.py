@@ -1,6 +1,7 @@
-"""fisjax/sim/collect.py: the collected RLDS dataset read back with fisjax's reader, checked
-against an independent replay of the episodes (tests/sim_cache.py's camera-less env, its own
-jitted reset/step/expert), and interrupted runs that resume.
+"""fisjax/datagen/collect.py (the episodes of fisjax/sim/episodes.py): the collected RLDS
+dataset read back with fisjax's reader, checked against an independent replay of the episodes
+(tests/sim_cache.py's camera-less env, its own jitted reset/step/expert), and interrupted runs
+that resume.
 
 One collector compile (close_box, 16 px images, batch 4) serves every test here.
 """
@@ -20,14 +21,16 @@ import pytest
 import fisjax
 import sim_cache
 from fisjax.data import rlds
+from fisjax.datagen import collect as collect_lib
+from fisjax.datagen import sim_dataset
 from fisjax.eval import rollout as rollout_lib
 from fisjax import sim
-from fisjax.sim import collect as collect_lib
+from fisjax.sim import episodes as episodes_lib
 from fisjax.sim import tasks as tasks_lib
 
 TASK = "close_box"
 BATCH = 4  # = tests/test_sim_env.py's BATCH: the replay reuses sim_cache's compiled functions
-SETTINGS = collect_lib.Settings(batch=BATCH, image_size=16, num_points=32)
+SETTINGS = episodes_lib.Settings(batch=BATCH, image_size=16, num_points=32)
 EPISODES = 3
 PATHS = ("steps/observation/image", "steps/observation/depth", "steps/observation/point_cloud",
          "steps/observation/state", "steps/observation/joint_pos", "steps/action", "steps/plan",
@@ -71,13 +74,13 @@ def _replay(keys, max_steps):
 def test_dataset_matches_an_independent_expert_replay(collected):
   out, result = collected
   source, episodes = _read(out)
-  env = collect_lib.make_env(TASK, SETTINGS)
+  env = episodes_lib.make_env(TASK, SETTINGS)
   assert source.num_episodes == EPISODES
   assert result["stats"][TASK]["kept"] == EPISODES
   assert source.builder.info.metadata["tasks"] == [TASK]
 
   states, actions, phases, done_before, success = _replay(
-      collect_lib.episode_keys(TASK, 0, SETTINGS), env.horizon)
+      episodes_lib.episode_keys(TASK, 0, SETTINGS), env.horizon)
   kept = np.flatnonzero(success)[:EPISODES]  # only successful episodes, in batch order
   assert len(kept) == EPISODES, "close_box's expert should succeed in 3 of these 4 episodes"
   assert result["stats"][TASK]["attempts"] == BATCH
@@ -181,11 +184,11 @@ def test_eval_builds_the_collections_env_programs(collected):
   config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
       "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
       "model.pointcloud.num_points": 32, "eval.episodes": BATCH})
-  settings = collect_lib.settings_from_config(config)
+  settings = episodes_lib.settings_from_config(config)
   assert settings == SETTINGS  # the collection's batch is eval.episodes
-  collected_step = sim.batched(collect_lib.make_env(TASK, settings)).step
+  collected_step = sim.batched(episodes_lib.make_env(TASK, settings)).step
   eval_step = sim.batched(rollout_lib.make_env(TASK, config)).step
-  state = collect_lib._batched(TASK, SETTINGS).reset(collect_lib.episode_keys(TASK, 0, SETTINGS))
+  state = episodes_lib._batched(TASK, SETTINGS).reset(episodes_lib.episode_keys(TASK, 0, SETTINGS))
   args = (state, rollout_lib.hold_action(BATCH))
   a = collected_step._fn.lower(*args).as_text()
   b = eval_step._fn.lower(*args).as_text()
@@ -202,8 +205,8 @@ def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(c
   own path, and the collection's compiled programs serve the noisy rollout (no compile)."""
   sigma, relative = 0.01, 0.1
   noisy = dataclasses.replace(SETTINGS, action_noise=sigma, action_noise_relative=relative)
-  keys = collect_lib.episode_keys(TASK, 0, noisy)
-  collect_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
+  keys = episodes_lib.episode_keys(TASK, 0, noisy)
+  episodes_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
   compiles = []
 
   def on_event(name, secs, **kw):
@@ -211,7 +214,7 @@ def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(c
       compiles.append(name)
   jax.monitoring.register_event_duration_secs_listener(on_event)
   try:
-    out = collect_lib.rollout(TASK, noisy, keys)
+    out = episodes_lib.rollout(TASK, noisy, keys)
   finally:
     jax.monitoring.unregister_event_duration_listener(on_event)
   assert not compiles, compiles
@@ -236,9 +239,9 @@ def test_dart_noise_moves_the_executed_translation_and_keeps_the_expert_labels(c
   moved = np.abs(steps["obs"]["state"][:, 1, :3] - clean_states[:, 1, :3]).max()
   assert moved > 0.005, moved  # >= 1 cm of noise per axis moved the first keyframe reached
   with pytest.raises(ValueError, match="action_noise"):
-    collect_lib.Settings(action_noise=-0.01)
+    episodes_lib.Settings(action_noise=-0.01)
   with pytest.raises(ValueError, match="action_noise_relative"):
-    collect_lib.Settings(action_noise_relative=float("nan"))
+    episodes_lib.Settings(action_noise_relative=float("nan"))
 
 
 def test_dagger_driver_acts_first_and_the_expert_labels_every_state(collected):
@@ -249,14 +252,14 @@ def test_dagger_driver_acts_first_and_the_expert_labels_every_state(collected):
   collection's compiled programs serve the rollout."""
   push = np.array([0.03, -0.02, 0.01, 0.0, 0.0, 0.1, 1.0], np.float32)  # a "policy" that misses
   driven = dataclasses.replace(SETTINGS, driver="a constant push")
-  keys = collect_lib.episode_keys(TASK, 0, driven)
-  assert not np.array_equal(np.asarray(keys), np.asarray(collect_lib.episode_keys(TASK, 0,
+  keys = episodes_lib.episode_keys(TASK, 0, driven)
+  assert not np.array_equal(np.asarray(keys), np.asarray(episodes_lib.episode_keys(TASK, 0,
                                                                                   SETTINGS)))
-  env = collect_lib.make_env(TASK, SETTINGS)
-  lead = collect_lib.lead_decisions(env, keys)
+  env = episodes_lib.make_env(TASK, SETTINGS)
+  lead = episodes_lib.lead_decisions(env, keys)
   assert lead.shape == (BATCH,) and lead.min() >= 1 and lead.max() <= env.task.num_waypoints
-  np.testing.assert_array_equal(lead, collect_lib.lead_decisions(env, keys))  # keys fix it
-  collect_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
+  np.testing.assert_array_equal(lead, episodes_lib.lead_decisions(env, keys))  # keys fix it
+  episodes_lib._batched(TASK, SETTINGS)  # compiled by the fixture's collection
   compiles, calls = [], []
 
   def on_event(name, secs, **kw):
@@ -269,7 +272,7 @@ def test_dagger_driver_acts_first_and_the_expert_labels_every_state(collected):
 
   jax.monitoring.register_event_duration_secs_listener(on_event)
   try:
-    out = collect_lib.rollout(TASK, driven, keys, act)
+    out = episodes_lib.rollout(TASK, driven, keys, act)
   finally:
     jax.monitoring.unregister_event_duration_listener(on_event)
   assert not compiles, compiles
@@ -292,8 +295,8 @@ def test_dagger_collection_counts_rollouts_and_records_its_driver(collected, tmp
   """``collect(driver=...)``: ``episodes`` rollouts per task, the successful ones written (with
   the expert as the driver every one succeeds that the expert's would), the driver recorded in
   the metadata; a resume with another driver is refused."""
-  fns = collect_lib._batched(TASK, SETTINGS)
-  driver = collect_lib.Driver("the expert", lambda task, env: lambda s: fns.expert(s)[0])
+  fns = episodes_lib._batched(TASK, SETTINGS)
+  driver = episodes_lib.Driver("the expert", lambda task, env: lambda s: fns.expert(s)[0])
   result = collect_lib.collect(TASK, BATCH, str(tmp_path), settings=SETTINGS, driver=driver,
                                name="fisjax_sim_dagger", progress=False, log=lambda *_: None)
   stats = result["stats"][TASK]
@@ -316,18 +319,18 @@ def test_dagger_collection_counts_rollouts_and_records_its_driver(collected, tmp
       "data.episodes_per_task": EPISODES})
   config.data.datasets[0].data_dir = str(collected[0])
   config.data.datasets[1].data_dir = str(tmp_path)
-  trainer.ensure_dataset(config, log=lambda *_: None)
+  sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)
   config.sim.image_size = 32
   with pytest.raises(trainer.UnavailableError, match="'fisjax_sim'.*sim.image_size: dataset 16"):
-    trainer.ensure_dataset(config, log=lambda *_: None)
+    sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)
   config.data.datasets = config.data.datasets[1:]  # the round alone: its own check
   with pytest.raises(trainer.UnavailableError, match="'fisjax_sim_dagger'.*sim.image_size"):
-    trainer.ensure_dataset(config, log=lambda *_: None)
+    sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)
   config.data.datasets[0].data_dir = str(tmp_path / "elsewhere")
-  with pytest.raises(trainer.UnavailableError, match="python -m fisjax.training.dagger"):
-    trainer.ensure_dataset(config, log=lambda *_: None)
+  with pytest.raises(trainer.UnavailableError, match="python -m fisjax.datagen.dagger"):
+    sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)
 
-  other = collect_lib.Driver("another policy", driver.act_for)
+  other = episodes_lib.Driver("another policy", driver.act_for)
   stage = collect_lib.staging_dir(str(tmp_path / "resume"))
   os.makedirs(stage)
   with open(os.path.join(stage, "settings.json"), "w") as f:
@@ -345,7 +348,7 @@ def test_successful_episodes_keeps_successes_and_their_valid_prefix():
                    "valid": valid},
          "success": np.array([True, False, True]), "instruction": np.array([2, 0, 1]),
          "extrinsics": np.stack([np.eye(4) * i for i in range(3)])}
-  got = collect_lib.successful_episodes(out)
+  got = episodes_lib.successful_episodes(out)
   np.testing.assert_array_equal(got["lengths"], [3, 2])
   np.testing.assert_array_equal(got["steps/action"][:, 0], [0, 1, 2, 10, 11])
   state = out["steps"]["obs"]["state"]
@@ -355,13 +358,13 @@ def test_successful_episodes_keeps_successes_and_their_valid_prefix():
   assert (int(got["attempts"]), int(got["successes"])) == (3, 2)
   out["steps"]["valid"] = valid[:, ::-1]  # not a prefix: the env did not freeze
   with pytest.raises(AssertionError, match="prefix"):
-    collect_lib.successful_episodes(out)
+    episodes_lib.successful_episodes(out)
 
 
 def test_resume_with_other_settings_is_an_error(tmp_path):
   stage = collect_lib.staging_dir(str(tmp_path))
   os.makedirs(stage)
-  other = collect_lib.Settings(batch=8, image_size=16, num_points=32)
+  other = episodes_lib.Settings(batch=8, image_size=16, num_points=32)
   with open(os.path.join(stage, "settings.json"), "w") as f:
     json.dump(collect_lib.dataclasses.asdict(other), f)
   with pytest.raises(ValueError, match=r"other settings.*'batch': \(8, 4\)"):
@@ -373,33 +376,33 @@ def test_task_selection_and_bad_arguments(monkeypatch):
   monkeypatch.setattr(tasks_lib, "_IMPLEMENTED", {"close_box": tasks_lib._IMPLEMENTED["close_box"]})
   with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    assert collect_lib.resolve_tasks("all") == ("close_box",)
+    assert episodes_lib.resolve_tasks("all") == ("close_box",)
   assert any("phone_on_base" in str(w.message) and "not implemented" in str(w.message)
              for w in caught)
   with pytest.raises(NotImplementedError, match="phone_on_base"):
-    collect_lib.resolve_tasks("close_box,phone_on_base")
+    episodes_lib.resolve_tasks("close_box,phone_on_base")
   with pytest.raises(ValueError, match="unknown task 'open_box'"):
-    collect_lib.resolve_tasks(["open_box"])
+    episodes_lib.resolve_tasks(["open_box"])
   with pytest.raises(ValueError, match="batch must be an integer >= 1, got 0"):
-    collect_lib.Settings(batch=0)
+    episodes_lib.Settings(batch=0)
   with pytest.raises(ValueError, match="mode must be one of"):
-    collect_lib.Settings(mode="fast")
+    episodes_lib.Settings(mode="fast")
   for bad in (("wrist",), ("front", "top"), ("front", "wrist", "wrist"), ()):
     with pytest.raises(ValueError, match=r"cameras \(config.model.cameras\) must start with "
                                          r"'front'"):
-      collect_lib.Settings(cameras=bad)
-  two = collect_lib.Settings(cameras=["front", "wrist"])  # a JSON list: stored as a tuple
+      episodes_lib.Settings(cameras=bad)
+  two = episodes_lib.Settings(cameras=["front", "wrist"])  # a JSON list: stored as a tuple
   assert two.cameras == ("front", "wrist") and hash(two)
-  assert collect_lib.obs_keys(two.cameras) == ("image", "image_wrist", "depth", "point_cloud",
-                                               "state", "joint_pos")
+  assert episodes_lib.obs_keys(two.cameras) == ("image", "image_wrist", "depth", "point_cloud",
+                                                "state", "joint_pos")
   config = fisjax.load_config("tiny", {"model.cameras": ("front", "wrist")})
-  assert collect_lib.settings_from_config(config).cameras == ("front", "wrist")
+  assert episodes_lib.settings_from_config(config).cameras == ("front", "wrist")
   with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
     collect_lib.collect(TASK, 0, "unused", progress=False)
 
 
 def test_train_refuses_a_dataset_collected_with_other_settings(collected):
-  """train.py's ensure_dataset reads the collector's metadata.json: a config that matches the
+  """train.py's ensure_sim_dataset reads the collector's metadata.json: a config that matches the
   collection passes; each changed collection setting (which would not rebuild the dataset) is
   an error naming the config key, both values and the train.py flag that matches the dataset."""
   from fisjax.training import trainer  # noqa: PLC0415
@@ -410,24 +413,24 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
       "data.episodes_per_task": EPISODES})
   ds = config.data.datasets[0]
   ds.data_dir = str(collected[0])
-  assert trainer.sim_dataset_mismatches(config, ds) == {}
-  trainer.ensure_dataset(config, log=lambda *_: None)  # present and matching: nothing to do
+  assert sim_dataset.sim_dataset_mismatches(config, ds) == {}
+  sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)  # present and matching: nothing to do
   config.seed = 7  # chooses other episodes, not another kind: not compared
-  assert trainer.sim_dataset_mismatches(config, ds) == {}
+  assert sim_dataset.sim_dataset_mismatches(config, ds) == {}
 
   changed = {"data.collect_action_noise": 0.01, "data.collect_action_noise_relative": 0.2,
              "sim.image_size": 32, "sim.domain.colours": True,
              "data.episodes_per_task": 50, "sim.tasks": "close_box,phone_on_base",
              "model.cameras": ("front", "wrist")}
   fisjax.config.apply_overrides(config, changed)
-  diff = trainer.sim_dataset_mismatches(config, ds)
+  diff = sim_dataset.sim_dataset_mismatches(config, ds)
   assert diff == {"data.collect_action_noise": (0.0, 0.01),
                   "data.collect_action_noise_relative": (0.0, 0.2), "sim.image_size": (16, 32),
                   "sim.domain.colours": (False, True), "data.episodes_per_task": (EPISODES, 50),
                   "sim.tasks": ([TASK], ["close_box", "phone_on_base"]),
                   "model.cameras": (["front"], ["front", "wrist"])}
   with pytest.raises(trainer.UnavailableError) as e:
-    trainer.ensure_dataset(config, log=lambda *_: None)
+    sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)
   msg = str(e.value)
   assert "sim.image_size: dataset 16, config 32" in msg
   for flag in ("data.collect_action_noise=0.0", "data.collect_action_noise_relative=0.0",
@@ -454,10 +457,10 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
 
 
 def test_dagger_cli_loads_the_run_and_rejects_bad_arguments(trained_run, tmp_path, capsys):
-  """``python -m fisjax.training.dagger``'s path up to the first env: the run's policy loads and
+  """``python -m fisjax.datagen.dagger``'s path up to the first env: the run's policy loads and
   becomes a driver named by its checkpoint; a bad task is an error naming the valid ones, and a
   rollout count below 1 is refused by the parser (the rollouts: the driver tests above)."""
-  from fisjax.training import dagger  # noqa: PLC0415
+  from fisjax.datagen import dagger  # noqa: PLC0415
 
   with pytest.raises(ValueError, match=r"unknown task 'closebox'"):
     dagger.main(["--workdir", trained_run["workdir"], "--tasks", "closebox",

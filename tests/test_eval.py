@@ -249,7 +249,7 @@ def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
 
 
 @pytest.mark.parametrize("tool", ["fisjax.eval.imitation", "fisjax.eval.offline",
-                                  "fisjax.training.dagger"])
+                                  "fisjax.datagen.dagger"])
 def test_policy_tools_name_a_missing_run_without_a_traceback(tool, tmp_path):
   """A --workdir with no checkpoints: the tool exits with one line naming the folder (as
   eval.py does), not a traceback."""

@@ -144,13 +144,17 @@ def test_global_batch_error_names_the_key():
 
 
 def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
-  from fisjax.sim import collect as collect_lib  # noqa: PLC0415
+  from fisjax.datagen import collect as collect_lib  # noqa: PLC0415
+  from fisjax.datagen import sim_dataset  # noqa: PLC0415
+  from fisjax.sim import episodes as episodes_lib  # noqa: PLC0415
   from fisjax.training import trainer  # noqa: PLC0415
   config = training_toy.toy_config()
   config.data.datasets[0].data_dir = str(tmp_path / "nowhere")
   config.data.build_if_missing = False
-  with pytest.raises(trainer.UnavailableError, match=r"'fisjax_sim' not found.*fisjax\.sim\.collect"):
-    trainer.ensure_dataset(config, log=lambda *_: None)
+  for check in (sim_dataset.ensure_sim_dataset, lambda c, **_: trainer.check_datasets(c)):
+    with pytest.raises(trainer.UnavailableError,
+                       match=r"'fisjax_sim' not found.*fisjax\.datagen\.collect"):
+      check(config, log=lambda *_: None)
   assert not (tmp_path / "nowhere").exists()  # nothing was made up
 
   # build_if_missing: the collector runs with the config's sim settings (tests/test_collect.py
@@ -161,17 +165,20 @@ def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
   config.data.episodes_per_task = 7
   config.sim.image_size, config.sim.num_points, config.seed = 32, 64, 5
   config.eval.episodes = 12  # also the collection's batch: eval.py reuses its env programs
-  trainer.ensure_dataset(config, log=lines.append)
+  with pytest.raises(trainer.UnavailableError, match=r"train\.py collects it first"):
+    trainer.check_datasets(config)  # the trainer alone never collects
+  assert not calls
+  sim_dataset.ensure_sim_dataset(config, log=lines.append)
   (args, kwargs), = calls
   assert args == ("all", 7, str(tmp_path / "nowhere"))
-  assert kwargs["settings"] == collect_lib.Settings(batch=12, seed=5, mode="keyframe",
-                                                    image_size=32, num_points=64)
+  assert kwargs["settings"] == episodes_lib.Settings(batch=12, seed=5, mode="keyframe",
+                                                     image_size=32, num_points=64)
   assert kwargs["name"] == "fisjax_sim"
   assert "7 successful episodes per task" in lines[0]
   assert "config.data.episodes_per_task" in lines[0]
   config.data.datasets[0].version = "2.0.0"
   with pytest.raises(trainer.UnavailableError, match=r"version '2.0.0'.*writes version 1.0.0"):
-    trainer.ensure_dataset(config, log=lambda *_: None)
+    sim_dataset.ensure_sim_dataset(config, log=lambda *_: None)
 
 
 def test_distributed_needs_all_three_settings(monkeypatch):
@@ -192,7 +199,7 @@ def test_compilation_cache_hits_from_another_directory(tmp_path):
   compiled all its env programs again)."""
   import shutil  # noqa: PLC0415
 
-  from fisjax import utils  # noqa: PLC0415
+  from fisjax import compile_cache, utils  # noqa: PLC0415
 
   old_dir = jax.config.jax_compilation_cache_dir
   old_min = jax.config.jax_persistent_cache_min_compile_time_secs
@@ -200,14 +207,14 @@ def test_compilation_cache_hits_from_another_directory(tmp_path):
   x = np.ones((8, 8), np.float32)  # a host array: nothing but fn is compiled
   try:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    trainer.use_compilation_cache(str(tmp_path / "a"))
+    compile_cache.use_compilation_cache(str(tmp_path / "a"))
     utils.compilation_cache_counts()  # starts the counting
     jax.clear_caches()  # earlier tests' in-memory programs would not reach the new directory
     jax.jit(fn)(x).block_until_ready()
     written = sorted(os.listdir(tmp_path / "a"))
     assert any(name.startswith("jit_") for name in written), written
     shutil.copytree(tmp_path / "a", tmp_path / "b")
-    trainer.use_compilation_cache(str(tmp_path / "b"))
+    compile_cache.use_compilation_cache(str(tmp_path / "b"))
     jax.clear_caches()
     before = utils.compilation_cache_counts()
     jax.jit(fn)(x).block_until_ready()
@@ -217,14 +224,16 @@ def test_compilation_cache_hits_from_another_directory(tmp_path):
   finally:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
     if old_dir:
-      trainer.use_compilation_cache(old_dir)
+      compile_cache.use_compilation_cache(old_dir)
     else:
       jax.config.update("jax_compilation_cache_dir", None)
 
 
 def test_train_reports_a_bad_config_before_it_collects_the_dataset(tmp_path):
   """A config error (the schedule's warmup, the model's System 1 share) is a ConfigError from
-  ``trainer.train`` before the loader runs: the missing sim dataset is not collected first."""
+  ``trainer.train`` before the loader runs: the missing sim dataset is not collected first (by
+  the prepare_data that train.py passes)."""
+  from fisjax.datagen import sim_dataset  # noqa: PLC0415
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   data_dir = tmp_path / "data"
   for override, match in (({"train.steps": 4}, r"warmup_steps must be in \[0, train.steps=4\)"),
@@ -233,5 +242,6 @@ def test_train_reports_a_bad_config_before_it_collects_the_dataset(tmp_path):
     config.data.datasets[0].data_dir = str(data_dir)
     assert config.data.build_if_missing
     with pytest.raises(trainer.ConfigError, match=match):
-      trainer.train(config, str(tmp_path / "run"), progress=False)
+      trainer.train(config, str(tmp_path / "run"), progress=False,
+                    prepare_data=sim_dataset.ensure_sim_dataset)
     assert not data_dir.exists()  # nothing collected

@@ -15,7 +15,8 @@ from fisjax import geometry
 from fisjax.data import points, validation
 from fisjax.data.mappings import get_mapping
 from fisjax.inference.policy import PolicyFn
-from fisjax.sim import collect as collect_lib
+from fisjax.datagen import collect as collect_lib
+from fisjax.sim import episodes as episodes_lib
 
 BOX = ((-0.1, -0.2, 0.05), (0.3, 0.2, 0.5))
 
@@ -147,23 +148,23 @@ def test_policy_crops_depth_clouds():
 
 def test_collect_settings_take_the_models_box_and_resume_with_it(tmp_path):
   config = policy_config(**{"pointcloud.bounds": BOX})
-  settings = collect_lib.settings_from_config(config, batch=2)
+  settings = episodes_lib.settings_from_config(config, batch=2)
   assert settings.point_bounds == tuple(tuple(float(np.float32(x)) for x in r) for r in BOX)
   hash(settings)  # the env caches are keyed by the settings
-  assert collect_lib.settings_from_config(policy_config()).point_bounds is None
+  assert episodes_lib.settings_from_config(policy_config()).point_bounds is None
   stage = str(tmp_path / "stage")
   collect_lib._check_settings(stage, settings)
   collect_lib._check_settings(stage, settings)  # a resume with the same box is accepted
   with open(f"{stage}/settings.json") as f:
     assert json.load(f)["point_bounds"] == [list(r) for r in settings.point_bounds]
   with pytest.raises(ValueError, match="other settings"):
-    collect_lib._check_settings(stage, collect_lib.settings_from_config(policy_config(),
-                                                                        batch=2))
+    collect_lib._check_settings(stage, episodes_lib.settings_from_config(policy_config(),
+                                                                         batch=2))
   with pytest.raises(ValueError, match="point_bounds: expected"):
-    collect_lib.Settings(point_bounds=(1.0, 2.0))
+    episodes_lib.Settings(point_bounds=(1.0, 2.0))
   # Shards staged before point_bounds existed resume as the default (no box), not as a mismatch.
   old = str(tmp_path / "old")
-  plain = collect_lib.settings_from_config(policy_config(), batch=2)
+  plain = episodes_lib.settings_from_config(policy_config(), batch=2)
   collect_lib._check_settings(old, plain)
   with open(f"{old}/settings.json") as f:
     stored = json.load(f)

@@ -7,7 +7,7 @@ scripted expert (teacher forcing: the expert's action is the one executed) and a
 also asks the policy what it would do in the same state, then compares the two actions. It does
 so on two sets of initial states:
 
-* ``train``: the collection's own reset keys (:func:`fisjax.sim.collect.episode_keys`, shard 0),
+* ``train``: the collection's own reset keys (:func:`fisjax.sim.episodes.episode_keys`, shard 0),
   so the observations are exactly those of training episodes;
 * ``unseen``: the reset keys ``eval.py`` uses (:func:`fisjax.eval.rollout.reset_keys`), which the
   policy never saw.
@@ -33,6 +33,13 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from fisjax import compile_cache, sim
+from fisjax.eval import cli
+from fisjax.eval import rollout as rollout_lib
+from fisjax.eval.evaluate import resolve_tasks, sim_stats_dataset
+from fisjax.inference.policy import from_sim_obs
+from fisjax.sim import episodes as episodes_lib
 
 #: A decision's translation is "on target" when the policy's lands within this distance (m) of
 #: the expert's (the suite's grasps tolerate about a centimetre).
@@ -135,8 +142,6 @@ def first_action_fn(policy_fn) -> Callable:
   for a batch of sim observations, System 2 run fresh, a fixed noise key (so both splits see
   the same noise). One function for every task: tasks that give it the same shapes share its
   compiled program."""
-  from fisjax.inference.policy import from_sim_obs  # noqa: PLC0415
-
   def fn(params, sim_obs, prompt, cameras):
     actions, _ = policy_fn(params, from_sim_obs(sim_obs, prompt, cameras), jax.random.PRNGKey(0))
     return actions[:, 0]
@@ -148,8 +153,6 @@ def policy_act_for(policy) -> Callable:
   """``act_for(env) -> act``, ``act(state) -> [B, 7]`` for :func:`paired_rollout` (and a DAgger
   driver): a loaded policy's :func:`first_action_fn`, with the sim dataset's statistics, on each
   env's own instruction. One compiled first-action function serves every env."""
-  from fisjax.eval.evaluate import sim_stats_dataset  # noqa: PLC0415
-
   policy_fn = policy.policy_fn(dataset=sim_stats_dataset(policy))
   first_action = first_action_fn(policy_fn)
 
@@ -175,12 +178,8 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
   ``episodes`` per split, at most the collection's batch (``config.eval.episodes``); equal to
   it, the env programs are the collection's and load from the compilation cache.
   """
-  from fisjax import sim  # noqa: PLC0415
-  from fisjax.eval import rollout as rollout_lib  # noqa: PLC0415
-  from fisjax.sim import collect  # noqa: PLC0415
-
   act_for = policy_act_for(policy)
-  settings = collect.settings_from_config(config)
+  settings = episodes_lib.settings_from_config(config)
   if not 1 <= episodes <= settings.batch:
     raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
                      f"config.eval.episodes), got {episodes}")
@@ -190,7 +189,7 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
     fns = sim.batched(env)
     sim.warm_up(fns, episodes)  # the collection's trace order: its cached programs load
     act = act_for(env)
-    splits = {"train": collect.episode_keys(task, 0, settings)[:episodes],
+    splits = {"train": episodes_lib.episode_keys(task, 0, settings)[:episodes],
               "unseen": rollout_lib.reset_keys(0, 0, task, episodes)}
     for split, keys in splits.items():
       gap = action_gap(task, split, *paired_rollout(fns, act, keys, drive))
@@ -240,9 +239,6 @@ def decision_table(gaps: Sequence[Gap]) -> str:
 
 
 def main(argv=None) -> int:
-  from fisjax.eval import cli, resolve_tasks  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
-
   parser = cli.policy_parser("python -m fisjax.eval.imitation", __doc__.split("\n\n")[1],
                              "imitation.md")
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
@@ -255,7 +251,7 @@ def main(argv=None) -> int:
 
   policy, overrides = cli.load_policy(args, "imitation")
   config = policy.config  # the run's sim section made its data: the same envs
-  trainer.use_run_compilation_cache(config, args.workdir)  # the collection's env programs load
+  compile_cache.use_run_compilation_cache(config, args.workdir)  # the collection's programs load
   tasks, skipped = resolve_tasks(args.tasks)
   for t, why in skipped.items():
     print(f"imitation: skipping {t!r}: {why}")

@@ -10,22 +10,22 @@ part in every checkpoint, and only process 0 writes logs, the progress bar and t
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
-import re
-import shlex
 import sys
 import time
 import warnings
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from fisjax import compile_cache
+from fisjax import data as data_lib
+from fisjax.data import rlds
 from fisjax.training import checkpoint as checkpoint_lib
 from fisjax.training import logger as logger_lib
 from fisjax.training import sharding as sharding_lib
@@ -49,13 +49,12 @@ class UnavailableError(RuntimeError):
 # The dataset.
 
 SIM_DATASET = "fisjax_sim"
-#: A DAgger round's data (fisjax.training.dagger): made by a trained policy, never built here.
+#: A DAgger round's data (fisjax.datagen.dagger): made by a trained policy, never built here.
 DAGGER_DATASET = "fisjax_sim_dagger"
 
 
 def _version_dir(ds):
   """The dataset's ``<data_dir>/<name>/<version>`` folder, or None when it is not there."""
-  from fisjax.data import rlds  # noqa: PLC0415
   return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None)
 
 
@@ -63,125 +62,42 @@ def _dataset_present(ds) -> bool:
   return _version_dir(ds) is not None
 
 
-def _jsonable(value):
-  return json.loads(json.dumps(value))  # tuples -> lists, numpy scalars are not expected here
+def missing_dataset_error(config: ml_collections.ConfigDict, ds) -> UnavailableError:
+  """The error for the built-in dataset ``ds`` (:data:`SIM_DATASET` or :data:`DAGGER_DATASET`)
+  missing under its ``data_dir``: it names the command that makes it."""
+  where = f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r}"
+  if ds.name == DAGGER_DATASET:
+    return UnavailableError(
+        f"{where}: a DAgger round's data comes from a trained policy; make it with `python -m "
+        f"fisjax.datagen.dagger --workdir <a run trained on {SIM_DATASET!r}> --data-dir "
+        f"{ds.data_dir}`")
+  command = (f"`python -m fisjax.datagen.collect --tasks all --episodes "
+             f"{config.data.episodes_per_task} --out {ds.data_dir}`")
+  if not config.data.build_if_missing:
+    return UnavailableError(f"{where} and config.data.build_if_missing is False; build it with "
+                            f"{command}")
+  return UnavailableError(
+      f"{where}: train.py collects it first (config.data.build_if_missing, through "
+      "fisjax.datagen.ensure_sim_dataset, which train() runs as its prepare_data); the trainer "
+      f"itself does not. Build it with {command}")
 
 
-def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, tuple[Any, Any]]:
-  """``{config key: (dataset's value, config's value)}`` for each collection setting in which the
-  sim dataset present under ``ds.data_dir`` differs from ``config``.
-
-  Read from the ``metadata.json`` that :func:`fisjax.sim.collect.collect` writes. A dataset
-  without it (written by another tool) is not checked: ``{}``. A setting an older collector did
-  not record counts as :class:`fisjax.sim.collect.Settings`' default, which it then was.
-  """
-  from fisjax.sim import collect as collect_lib  # noqa: PLC0415
-  path = _version_dir(ds)
-  meta_path = None if path is None else os.path.join(str(path), "metadata.json")
-  if meta_path is None or not os.path.exists(meta_path):
-    return {}
-  with open(meta_path) as f:
-    meta = json.load(f)
-  if not isinstance(meta, dict) or not isinstance(meta.get("settings"), dict):
-    return {}
-  stored = dataclasses.asdict(collect_lib.Settings())
-  stored.update(meta["settings"])
-  stored.update(tasks=meta.get("tasks"), episodes_per_task=meta.get("episodes_per_task"))
-  wanted = dataclasses.asdict(collect_lib.settings_from_config(config))
-  wanted.update(tasks=list(collect_lib.resolve_tasks(config.sim.tasks, warn=False)),
-                episodes_per_task=int(config.data.episodes_per_task))
-  # What the collector records -> the config key that sets it: the tasks, the episodes per task
-  # and the Settings fields (collect.CONFIG_KEYS).
-  keys = {"tasks": "sim.tasks", "episodes_per_task": "data.episodes_per_task",
-          **collect_lib.CONFIG_KEYS}
-  out = {}
-  for key, config_key in keys.items():
-    have, want = _jsonable(stored.get(key)), _jsonable(wanted[key])
-    if have is None and key in ("tasks", "episodes_per_task"):
-      continue  # not recorded: nothing to compare with
-    if have != want:
-      out[config_key] = (have, want)
-  return out
-
-
-def _train_flag(key: str, value) -> str:
-  """The train.py flag (``--config.<key>=...``, ml_collections' config_flags) that gives ``key``
-  the value ``value``, as one word that a POSIX shell passes on unchanged."""
-  if key == "sim.tasks":
-    text = ",".join(value)  # resolve_tasks splits the string at commas
-  elif isinstance(value, str):
-    text = value
-  else:
-    text = repr(value).replace(" ", "")
-  if shlex.quote(text) != text:  # brackets, parentheses, quotes: double-quoted for the shell
-    text = '"' + re.sub(r'(["\\$`])', r"\\\1", text) + '"'
-  return f"--config.{key}={text}"
-
-
-def _check_sim_dataset(config: ml_collections.ConfigDict, ds) -> None:
-  """An error when the sim dataset present was collected with other settings than the config's:
-  train.py would otherwise train on it silently (a changed setting does not rebuild it)."""
-  diff = sim_dataset_mismatches(config, ds)
-  if not diff:
-    return
-  lines = "; ".join(f"{k}: dataset {have!r}, config {want!r}" for k, (have, want) in diff.items())
-  flags = " ".join(_train_flag(k, have) for k, (have, _) in diff.items())
-  raise UnavailableError(
-      f"dataset {ds.name!r} under {ds.data_dir!r} was collected with other settings than the "
-      f"config's ({lines}). Either rebuild it for this config (delete "
-      f"{os.path.join(ds.data_dir, ds.name)!r}, or point data_dir elsewhere, and train.py "
-      f"collects it again), or train on it as it is by matching the config (train.py {flags}).")
-
-
-def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
-  """Builds the built-in sim dataset first if it is configured, missing and
-  ``config.data.build_if_missing``; checks that a sim dataset present was collected with the
-  config's settings (:func:`sim_dataset_mismatches`), and a DAgger round's the same way (one
-  missing is an error naming the command that makes it). Other datasets are the user's; the
+def check_datasets(config: ml_collections.ConfigDict) -> None:
+  """Raises :func:`missing_dataset_error` for the first built-in sim dataset the config names
+  and its data directory lacks. The trainer never collects one (train.py's ``prepare_data``,
+  :func:`fisjax.datagen.ensure_sim_dataset`, does); other datasets are the user's, and the
   loader reports them."""
   for ds in config.data.datasets:
-    if ds.name not in (SIM_DATASET, DAGGER_DATASET):
-      continue
-    if _dataset_present(ds):
-      _check_sim_dataset(config, ds)
-      continue
-    if ds.name == DAGGER_DATASET:
-      raise UnavailableError(
-          f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r}: a DAgger round's data "
-          "comes from a trained policy; make it with `python -m fisjax.training.dagger "
-          f"--workdir <a run trained on {SIM_DATASET!r}> --data-dir {ds.data_dir}`")
-    if not config.data.build_if_missing:
-      raise UnavailableError(
-          f"dataset {ds.name!r} not found under data_dir={ds.data_dir!r} and "
-          "config.data.build_if_missing is False; build it with `python -m fisjax.sim.collect "
-          f"--tasks all --episodes {config.data.episodes_per_task} --out {ds.data_dir}`")
-    if jax.process_index() == 0:
-      from fisjax.sim import collect as collect_lib  # noqa: PLC0415
-      if ds.get("version", None) not in (None, "", collect_lib.VERSION):
-        raise UnavailableError(
-            f"dataset {ds.name!r} version {ds.version!r} not found under {ds.data_dir!r}; the "
-            f"collector writes version {collect_lib.VERSION} (set version='' to read it)")
-      episodes = int(config.data.episodes_per_task)
-      settings = collect_lib.settings_from_config(config)
-      tasks = config.sim.tasks if isinstance(config.sim.tasks, str) else ",".join(config.sim.tasks)
-      log(f"dataset {ds.name!r} not found under {ds.data_dir!r}: collecting it first with the "
-          f"scripted experts ({episodes} successful episodes per task, "
-          f"config.data.episodes_per_task; tasks={tasks!r}, mode={settings.mode!r}, "
-          f"{settings.image_size} px images, {settings.num_points} points). The same as "
-          f"`python -m fisjax.sim.collect --tasks {tasks} --episodes {episodes} "
-          f"--out {ds.data_dir}`; an interrupted collection resumes on the next run.")
-      t0 = time.time()
-      result = collect_lib.collect(tasks, episodes, ds.data_dir, settings=settings,
-                                   name=ds.name, log=log)
-      log(f"dataset {ds.name!r} built in {time.time() - t0:.0f} s at {result['path']}")
-    if jax.process_count() > 1:
-      from jax.experimental import multihost_utils  # noqa: PLC0415
-      multihost_utils.sync_global_devices(f"fisjax_dataset_{ds.name}")
+    if ds.name in (SIM_DATASET, DAGGER_DATASET) and not _dataset_present(ds):
+      raise missing_dataset_error(config, ds)
 
 
-def make_loader(config: ml_collections.ConfigDict, log=print):
-  ensure_dataset(config, log)
-  from fisjax import data as data_lib  # noqa: PLC0415
+def make_loader(config: ml_collections.ConfigDict, log=print, prepare_data=None):
+  """The default training loader; ``prepare_data(config, log)`` first (see :func:`train`), then
+  :func:`check_datasets`."""
+  if prepare_data is not None:
+    prepare_data(config, log)
+  check_datasets(config)
   return data_lib.make_train_loader(config, jax.process_index(), jax.process_count(), log=log)
 
 
@@ -220,31 +136,6 @@ def _all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
-def use_run_compilation_cache(config: ml_collections.ConfigDict, workdir: str) -> None:
-  """:func:`use_compilation_cache` at the run's ``config.train.compilation_cache_dir``
-  (``{workdir}`` replaced by ``workdir``, made absolute); nothing when that is ""."""
-  template = config.train.compilation_cache_dir
-  if template:
-    use_compilation_cache(template.format(workdir=os.path.abspath(workdir)))
-
-
-def use_compilation_cache(path: str) -> None:
-  """Points JAX's persistent compilation cache at ``path`` (also mid-process): a restarted run
-  then loads its compiled train step instead of compiling it again. The cache runs code it
-  finds, so it must be a directory only you write to."""
-  from jax.experimental.compilation_cache import compilation_cache as cc  # noqa: PLC0415
-  path = os.path.abspath(os.path.expanduser(path))
-  # JAX (0.10) points XLA's GPU autotune cache into the cache directory through the compile
-  # options (xla_gpu_per_fusion_autotune_cache_dir), and that path enters every program's cache
-  # key: a copy of a cache, or one workdir's cache read from another, never hits (on the CPU
-  # too). Without that XLA-side cache the key depends on the program alone (and a hit skips
-  # autotuning anyway). tests/test_training_units.py checks a hit from a copied directory.
-  jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
-  if jax.config.jax_compilation_cache_dir != path:
-    cc.set_cache_dir(path)
-    cc.reset_cache()
-
-
 def _print0(*args, **kwargs):
   if jax.process_index() == 0:
     print(*args, **kwargs, flush=True)
@@ -254,7 +145,9 @@ def _print0(*args, **kwargs):
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss_fn=None,
           loader: Iterator | None = None, until_step: int | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True,
+          prepare_data: Callable[[ml_collections.ConfigDict, Callable], None] | None = None
+          ) -> dict:
   """Trains ``config`` in ``workdir``, resuming from its latest checkpoint.
 
   Args:
@@ -264,11 +157,14 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     loss_fn: ``loss_fn(params, model_config, batch, rng) -> (loss, metrics)``; defaults to
       ``fisjax.losses.fis_loss``.
     loader: an iterator of host-local NumPy batches with ``norm_stats``, ``state()`` and
-      ``restore(state)``; defaults to ``fisjax.data.make_train_loader`` (building the sim
-      dataset first if it is missing).
+      ``restore(state)``; defaults to ``fisjax.data.make_train_loader`` (a built-in sim dataset
+      missing is an :class:`UnavailableError` naming the command that makes it).
     until_step: stop (with a checkpoint) after this many steps instead of ``config.train.steps``;
       the schedule still spans ``config.train.steps``. For staged runs and resume tests.
     progress: show the tqdm progress bar (process 0 only).
+    prepare_data: ``prepare_data(config, log)``, run after the config's checks and before the
+      default loader is made (so a bad config fails before any data is made): train.py passes
+      :func:`fisjax.datagen.ensure_sim_dataset`, which collects a missing sim dataset.
 
   Returns:
     ``{"start_step", "step", "wall_time", "final_loss", "workdir", "state"}`` (``state`` the final
@@ -283,7 +179,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   tc = config.train
   workdir = os.path.abspath(workdir)
   os.makedirs(workdir, exist_ok=True)
-  use_run_compilation_cache(config, workdir)
+  compile_cache.use_run_compilation_cache(config, workdir)
   validate_batch = None
   if init_fn is None or loss_fn is None:
     default_init, default_loss, default_validate = _default_model()
@@ -306,7 +202,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     raise ConfigError(str(e)) from e
   own_loader = loader is None
   if own_loader:
-    loader = make_loader(config, _print0)
+    loader = make_loader(config, _print0, prepare_data)
 
   config_json = json.loads(config.to_json_best_effort())
   ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))

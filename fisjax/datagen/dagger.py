@@ -1,6 +1,6 @@
 """One DAgger round: a trained policy drives the sim, the scripted expert labels its states.
 
-    python -m fisjax.training.dagger --workdir runs/tiny --rollouts 100 --data-dir data
+    python -m fisjax.datagen.dagger --workdir runs/tiny --rollouts 100 --data-dir data
     python train.py --config configs/tiny.py:dagger --workdir runs/tiny_dagger
 
 A policy trained on clean demonstrations misses its first move by a few centimetres and then
@@ -9,7 +9,7 @@ makes the demonstration's next move from wherever it is (``python -m fisjax.eval
 learned the way back. DAgger (Ross, Gordon and Bagnell, 2011) collects exactly those states. Here
 the run's policy acts for the first 1 .. K decisions of each episode (K the task's keyframes,
 drawn per episode), then the expert finishes it; every step stores the observation and the
-expert's action from that state (:class:`fisjax.sim.collect.Driver`). The successful rollouts
+expert's action from that state (:class:`fisjax.sim.episodes.Driver`). The successful rollouts
 become the dataset ``<out>/fisjax_sim_dagger/1.0.0``, with new initial states (neither the clean
 collection's nor evaluation's). ``configs/tiny.py:dagger`` trains on it beside the clean
 demonstrations, normalised with the clean data's statistics (``stats_from``), so that one set of
@@ -27,24 +27,23 @@ import fisjax  # noqa: F401  isort: skip  (sets the MJX XLA flag before JAX star
 
 import sys
 
+from fisjax import compile_cache
+from fisjax.datagen import collect
+from fisjax.eval import cli, imitation
+from fisjax.sim import episodes
+from fisjax.training import trainer
+
 
 def policy_driver(policy):
-  """The :class:`fisjax.sim.collect.Driver` of a loaded policy (:func:`fisjax.load_policy`):
+  """The :class:`fisjax.sim.episodes.Driver` of a loaded policy (:func:`fisjax.load_policy`):
   its first action with System 2 fresh at each decision, on each env's own instruction."""
-  from fisjax.eval import imitation  # noqa: PLC0415
-  from fisjax.sim import collect  # noqa: PLC0415
-
   act_for = imitation.policy_act_for(policy)
-  return collect.Driver(name=f"policy step {policy.step} of {policy.path}",
-                        act_for=lambda task, env: act_for(env))
+  return episodes.Driver(name=f"policy step {policy.step} of {policy.path}",
+                         act_for=lambda task, env: act_for(env))
 
 
 def main(argv=None) -> int:
-  from fisjax.eval import cli  # noqa: PLC0415
-  from fisjax.sim import collect  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
-
-  parser = cli.policy_parser("python -m fisjax.training.dagger", __doc__.split("\n\n")[1])
+  parser = cli.policy_parser("python -m fisjax.datagen.dagger", __doc__.split("\n\n")[1])
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
   parser.add_argument("--rollouts", type=int, default=100,
                       help="policy-led rollouts per task, in whole batches of the run's "
@@ -60,9 +59,9 @@ def main(argv=None) -> int:
 
   policy, _ = cli.load_policy(args, "dagger")
   config = policy.config  # the run's sim section made its data: the same envs
-  trainer.use_run_compilation_cache(config, args.workdir)  # the collection's env programs load
+  compile_cache.use_run_compilation_cache(config, args.workdir)  # the collection's programs load
   collect.collect(args.tasks, args.rollouts, args.data_dir,
-                  settings=collect.settings_from_config(config), name=args.name,
+                  settings=episodes.settings_from_config(config), name=args.name,
                   overwrite=args.overwrite, driver=policy_driver(policy))
   return 0
 
