@@ -8,6 +8,9 @@ import argparse
 import os
 from typing import Any
 
+import fisjax
+from fisjax.inference import policy as policy_lib
+
 
 def policy_parser(prog: str, description: str,
                   out_name: str | None = None) -> argparse.ArgumentParser:
@@ -35,9 +38,6 @@ def load_policy(args: argparse.Namespace, prog: str):
     ValueError: a setting outside ``model.*`` (only those act at inference), or a key the run's
       config does not have (``fisjax.apply_overrides`` names it and the valid ones).
   """
-  import fisjax  # noqa: PLC0415
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
-
   workdir = os.path.abspath(args.workdir)
   try:
     policy = policy_lib.load_policy(workdir, step=args.step)

@@ -28,9 +28,10 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
-from fisjax import utils
+from fisjax import sim, utils
 from fisjax.eval import report as report_lib
 from fisjax.eval import rollout as rollout_lib
+from fisjax.sim import tasks as sim_tasks
 
 
 def resolve_tasks(tasks: str | Sequence[str]) -> tuple[list[str], dict[str, str]]:
@@ -39,8 +40,6 @@ def resolve_tasks(tasks: str | Sequence[str]) -> tuple[list[str], dict[str, str]
   Raises:
     ValueError: an unknown task, or an explicitly requested task that is not implemented yet.
   """
-  from fisjax.sim import tasks as sim_tasks  # noqa: PLC0415
-
   implemented = set(sim_tasks.implemented())
   if isinstance(tasks, str):
     names = list(sim_tasks.TASKS) if tasks.strip() == "all" else [
@@ -70,8 +69,6 @@ _TRACE_LOCK = threading.Lock()
 def _prepare_env(task: str, config, episodes: int) -> dict:
   """Builds a task's env and compiles its batched reset and step (warm-up calls)."""
   t0 = time.perf_counter()
-  from fisjax import sim  # noqa: PLC0415
-
   env = rollout_lib.make_env(task, config)
   # The same programs as the dataset collection's (sim.batched): with the compilation cache on
   # and episodes == the collection batch, these load instead of compiling.
@@ -187,7 +184,6 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     if pool is not None:
       pool.shutdown(wait=False, cancel_futures=True)
 
-  from fisjax.sim import tasks as sim_tasks  # noqa: PLC0415
   mc = policy.config.model
   info = {
       "checkpoint": policy.path, "step": policy.step, "episodes_per_seed": episodes,

@@ -21,6 +21,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from fisjax.eval.rollout import TaskResult
+from fisjax.sim import media
 
 
 def summarize(results: Sequence[TaskResult], *, batch: int,
@@ -144,8 +145,6 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> None:
 def save_gifs(results: Iterable[TaskResult], folder: str, fps: float = 4.0,
               scale: int = 4) -> list[str]:
   """GIFs of the recorded episodes: ``<folder>/<task>_<i>_{success,failure}.gif``."""
-  from fisjax.sim import media  # noqa: PLC0415
-
   paths = []
   for r in results:
     for i, (frames, ok) in enumerate(zip(r.frames, r.frame_success)):

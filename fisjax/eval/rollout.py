@@ -24,6 +24,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
+from fisjax import sim
 from fisjax.inference.policy import from_sim_obs
 from fisjax.inference.runner import ControlLoop, placed_like
 from fisjax.sim import tasks as tasks_lib
@@ -74,8 +75,6 @@ class TaskResult:
 def make_env(task: str, config):
   """The task's env from ``config.sim`` (mode, image size, domain), the model's cameras and its
   point clouds' workspace box (``model.pointcloud.bounds``)."""
-  from fisjax import sim  # noqa: PLC0415
-
   s, d = config.sim, config.sim.domain
   if int(s.image_size) != int(config.model.image_size):
     raise ValueError(f"config.sim.image_size={s.image_size} differs from the model's "

@@ -33,6 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fisjax import sim
+from fisjax.eval import rollout
+from fisjax.eval.evaluate import resolve_tasks
+
 #: Action components withheld by each rotation variant (indices into the 7-D ee action).
 ROTATION_MASKS = {"expert": (), "no_yaw": (5,), "no_rotation": (3, 4, 5)}
 
@@ -121,8 +125,6 @@ def task_rates(env, reset, step, perturbations: Sequence[Perturbation], episodes
   """Success rates ``[len(perturbations)]`` of ``env``'s perturbed expert, ``episodes`` vmapped
   episodes each, from the same initial states; ``reset``/``step`` are ``env``'s batched
   (``fisjax.sim.batched``) functions."""
-  from fisjax.eval import rollout  # noqa: PLC0415
-
   fn = NoisyExpert.make_fn(env)
   return np.array([
       rollout.rollout_task(env, NoisyExpert(fn, p, env.action_dim), episodes=episodes, seeds=1,
@@ -134,8 +136,6 @@ def tolerance_table(tasks: Sequence[str], perturbations: Sequence[Perturbation],
                     seed: int = 0, mode: str = "keyframe", progress: bool = True) -> np.ndarray:
   """Success rates ``[len(tasks), len(perturbations)]`` of the perturbed expert, ``episodes``
   vmapped episodes per cell, the same initial states in every column of a task."""
-  from fisjax import sim  # noqa: PLC0415
-
   rates = np.zeros((len(tasks), len(perturbations)))
   for i, task in enumerate(tasks):
     t0 = time.perf_counter()
@@ -192,8 +192,6 @@ def parse_combined(text: str) -> Perturbation:
 
 
 def main(argv=None) -> int:
-  from fisjax.eval import resolve_tasks  # noqa: PLC0415
-
   parser = argparse.ArgumentParser("python -m fisjax.eval.tolerance",
                                    description=__doc__.split("\n\n")[1])
   parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")

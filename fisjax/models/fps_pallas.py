@@ -17,8 +17,6 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from fisjax.models import pointcloud
-
 
 def farthest_point_sample(points: jax.Array, num_samples: int, valid: jax.Array | None = None,
                           start: int = 0, interpret: bool = False) -> jax.Array:
@@ -52,7 +50,9 @@ def farthest_point_sample(points: jax.Array, num_samples: int, valid: jax.Array 
   m_pad = max(16, 1 << (num_samples - 1).bit_length())
   xyz = jnp.moveaxis(jnp.pad(points, ((0, 0), (0, n_pad - n), (0, 1))), 2, 1)  # [B, 4, Np]
   val = jnp.pad(valid, ((0, 0), (0, n_pad - n))).astype(jnp.int32)
-  first = pointcloud.first_sample(valid, start)
+  # pointcloud.first_sample, written out (pointcloud imports this module; tests/test_pointcloud.py
+  # checks both against one reference): start if valid, else the first valid point.
+  first = jnp.where(valid[:, start], start, jnp.argmax(valid, axis=1)).astype(jnp.int32)
 
   def kernel(xyz_ref, val_ref, first_ref, out_ref):
     x = xyz_ref[0, 0, :]

@@ -24,6 +24,7 @@ import numpy as np
 
 from fisjax import geometry
 from fisjax.sim import panda
+from fisjax.sim.camera import Camera  # the ray-cast renderer (fisjax/sim/camera.py)
 from fisjax.sim.controller import Controller, euler_to_mat, mat_to_euler, rotation_error
 from fisjax.sim.controller import rotvec_to_mat
 from fisjax.sim.tasks import base, get_task
@@ -133,7 +134,6 @@ class Env:
     self.horizon = self.task.max_keyframes * self.expert_period
 
     if cameras:
-      from fisjax.sim.camera import Camera  # the ray-cast renderer (fisjax/sim/camera.py)
       self.cameras = tuple(Camera(self.mj_model, camera=c, width=image_size, height=image_size)
                            for c in cameras)
     else:
@@ -382,7 +382,7 @@ class Batched(NamedTuple):
 def batched(env: Env) -> Batched:
   """The batched reset, step and expert of ``env``.
 
-  Collection (:mod:`fisjax.sim.collect`), evaluation (:mod:`fisjax.eval`) and the tests all
+  Collection (:mod:`fisjax.datagen.collect`), evaluation (:mod:`fisjax.eval`) and the tests all
   build them here, so that equal envs at equal batch sizes give the same programs: with JAX's
   persistent compilation cache on (``config.train.compilation_cache_dir``, which ``train.py``
   and ``eval.py`` both use), ``eval.py`` loads the env programs that the dataset collection in
