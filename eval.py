@@ -80,17 +80,17 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   from fisjax import eval as eval_lib  # noqa: PLC0415
+  from fisjax import compile_cache  # noqa: PLC0415
   from fisjax.eval import cli as eval_cli  # noqa: PLC0415
   from fisjax.inference import policy as policy_lib  # noqa: PLC0415
-  from fisjax.training import checkpoint, trainer  # noqa: PLC0415
 
   config = _CONFIG.value
   workdir = os.path.abspath(_WORKDIR.value)
   if _SERVER.value:
-    return _evaluate_server(config, workdir, eval_lib, eval_cli, trainer)
+    return _evaluate_server(config, workdir, eval_lib, eval_cli, compile_cache)
   try:
     policy = policy_lib.load_policy(workdir, step=_STEP.value, ema=_EMA.value)
-  except (FileNotFoundError, KeyError, checkpoint.UnreadableCheckpointError) as e:
+  except (FileNotFoundError, KeyError, policy_lib.UnreadableCheckpointError) as e:
     print(f"eval.py: cannot load a policy from {workdir}: {e}", file=sys.stderr, flush=True)
     return 1
   overrides = {k: v for k, v in config_flags.get_override_values(flags.FLAGS["config"]).items()
@@ -103,7 +103,7 @@ def main(argv):
   # cache, never a received workdir's unless asked (a cache holds executables).
   cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
   if cache:
-    trainer.use_compilation_cache(cache)
+    compile_cache.use_compilation_cache(cache)
   tag = _domain_tag(config)
   root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
   ev = config.eval
@@ -142,7 +142,7 @@ def _config_tree(tree):
   return tuple(_config_tree(v) for v in tree) if isinstance(tree, list) else tree
 
 
-def _evaluate_server(config, workdir, eval_lib, eval_cli, trainer):
+def _evaluate_server(config, workdir, eval_lib, eval_cli, compile_cache):
   from fisjax.eval import remote  # noqa: PLC0415
 
   try:
@@ -159,7 +159,7 @@ def _evaluate_server(config, workdir, eval_lib, eval_cli, trainer):
     fisjax.apply_overrides(config, overrides)
   cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
   if cache:
-    trainer.use_compilation_cache(cache)
+    compile_cache.use_compilation_cache(cache)
   tag = _domain_tag(config)
   root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
   ev = config.eval

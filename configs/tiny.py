@@ -23,7 +23,7 @@ INPUT_VARIANTS = {
 }
 
 
-#: The DAgger round's dataset (``python -m fisjax.training.dagger``): the states a trained policy
+#: The DAgger round's dataset (``python -m fisjax.datagen.dagger``): the states a trained policy
 #: reached, labelled by the expert. Normalised with the demonstrations' statistics (stats_from),
 #: so that the policy un-normalises its actions with one set of them.
 DAGGER_DATASET = dict(name="fisjax_sim_dagger", data_dir="data", weight=1.0,

@@ -592,3 +592,11 @@ def load_policy(workdir_or_checkpoint: str | os.PathLike, step: int | None = Non
   return Policy(params=restored["params"], config=config, norm_stats=restored["norm_stats"],
                 step=int(restored["step"]),
                 path=os.path.join(workdir, "checkpoints", str(restored["step"])))
+
+
+def __getattr__(name: str):
+  # The checkpoint's errors without importing orbax until a policy is restored.
+  if name == "UnreadableCheckpointError":
+    from fisjax.training.checkpoint import UnreadableCheckpointError  # noqa: PLC0415
+    return UnreadableCheckpointError
+  raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
