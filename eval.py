@@ -39,6 +39,11 @@ import ml_collections
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from fisjax import compile_cache
+from fisjax import eval as eval_lib
+from fisjax.eval import cli as eval_cli
+from fisjax.inference import policy as policy_lib
+
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.",
                                           lock_config=False)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "The training run to evaluate.")
@@ -79,15 +84,10 @@ def main(argv):
   del argv
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
-  from fisjax import eval as eval_lib  # noqa: PLC0415
-  from fisjax import compile_cache  # noqa: PLC0415
-  from fisjax.eval import cli as eval_cli  # noqa: PLC0415
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
-
   config = _CONFIG.value
   workdir = os.path.abspath(_WORKDIR.value)
   if _SERVER.value:
-    return _evaluate_server(config, workdir, eval_lib, eval_cli, compile_cache)
+    return _evaluate_server(config, workdir)
   try:
     policy = policy_lib.load_policy(workdir, step=_STEP.value, ema=_EMA.value)
   except (FileNotFoundError, KeyError, policy_lib.UnreadableCheckpointError) as e:
@@ -99,25 +99,13 @@ def main(argv):
     print(f"eval.py: model overrides on top of the checkpoint's config: {overrides}", flush=True)
     fisjax.apply_overrides(policy.config, overrides)
   config.model = policy.config.model  # the architecture the params were trained with
-  # Reuse the compiled env steps of the collection and of earlier evaluations: the per-user
-  # cache, never a received workdir's unless asked (a cache holds executables).
-  cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
-  if cache:
-    compile_cache.use_compilation_cache(cache)
+  _use_compilation_cache(config, workdir)
   tag = _domain_tag(config)
-  root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
-  ev = config.eval
-  requested = ev.tasks if _TASKS.value is None else _TASKS.value
   try:
-    task_list, _ = eval_lib.evaluate_lib.resolve_tasks(requested)
-    tasks = "all" if isinstance(requested, str) and requested.strip() == "all" else task_list
-    name = eval_lib.report.evaluation_name(
-        policy.step, tasks, ev.episodes if _EPISODES.value is None else _EPISODES.value,
-        ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag)
+    root, out = _new_evaluation_dir(config, workdir, policy.step, tag)
   except ValueError as e:
     print(f"eval.py: {e}", file=sys.stderr, flush=True)
     return 1
-  out = eval_lib.report.new_evaluation_dir(root, name)
   try:
     summary = eval_lib.evaluate(
         policy, config, out_dir=out, episodes=_EPISODES.value, seeds=_SEEDS.value,
@@ -135,6 +123,28 @@ def main(argv):
   return 0
 
 
+def _use_compilation_cache(config, workdir) -> None:
+  # Reuse the compiled env steps of the collection and of earlier evaluations: the per-user
+  # cache, never a received workdir's unless asked (a cache holds executables).
+  cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
+  if cache:
+    compile_cache.use_compilation_cache(cache)
+
+
+def _new_evaluation_dir(config, workdir, step, tag, prefix=""):
+  """``(root, out)``: a new folder under ``--out`` named by step, tasks, episodes x seeds, seed
+  and domain (ValueError naming an unknown task)."""
+  root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
+  ev = config.eval
+  requested = ev.tasks if _TASKS.value is None else _TASKS.value
+  task_list, _ = eval_lib.evaluate_lib.resolve_tasks(requested)
+  tasks = "all" if isinstance(requested, str) and requested.strip() == "all" else task_list
+  name = prefix + eval_lib.report.evaluation_name(
+      step, tasks, ev.episodes if _EPISODES.value is None else _EPISODES.value,
+      ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag)
+  return root, eval_lib.report.new_evaluation_dir(root, name)
+
+
 def _config_tree(tree):
   """A metadata dict -> ConfigDict, lists back to tuples (as the config files write them)."""
   if isinstance(tree, dict):
@@ -142,7 +152,7 @@ def _config_tree(tree):
   return tuple(_config_tree(v) for v in tree) if isinstance(tree, list) else tree
 
 
-def _evaluate_server(config, workdir, eval_lib, eval_cli, compile_cache):
+def _evaluate_server(config, workdir):
   from fisjax.eval import remote  # noqa: PLC0415
 
   try:
@@ -157,25 +167,15 @@ def _evaluate_server(config, workdir, eval_lib, eval_cli, compile_cache):
                if k.startswith("model.")}
   if overrides:
     fisjax.apply_overrides(config, overrides)
-  cache = eval_cli.compilation_cache_dir(config, workdir, _CACHE.value, _WORKDIR_CACHE.value)
-  if cache:
-    compile_cache.use_compilation_cache(cache)
+  _use_compilation_cache(config, workdir)
   tag = _domain_tag(config)
-  root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
-  ev = config.eval
-  requested = ev.tasks if _TASKS.value is None else _TASKS.value
   try:
-    task_list, _ = eval_lib.evaluate_lib.resolve_tasks(requested)
-    tasks = "all" if isinstance(requested, str) and requested.strip() == "all" else task_list
-    name = "server_" + eval_lib.report.evaluation_name(
-        controller.metadata.get("step", 0), tasks,
-        ev.episodes if _EPISODES.value is None else _EPISODES.value,
-        ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag)
+    root, out = _new_evaluation_dir(config, workdir, controller.metadata.get("step", 0), tag,
+                                    prefix="server_")
   except ValueError as e:
     controller.close()
     print(f"eval.py: {e}", file=sys.stderr, flush=True)
     return 1
-  out = eval_lib.report.new_evaluation_dir(root, name)
   method = f"server {_SERVER.value}" + (f" (fisjax step {controller.metadata.get('step')})"
                                         if controller.fisjax else "")
   try:

@@ -53,6 +53,24 @@ def randomise(module, scale=0.2):
   return module
 
 
+def prismatic_patches(dino, siglip, projector, imgs):
+  """OpenVLA's vision path on uint8 ``imgs`` [B, S, S, 3]: the featurizers'
+  get_intermediate_layers(n={depth-2}) (second-to-last block, patch tokens), DINO then SigLIP on
+  channels, fc1-GELU-fc2-GELU-fc3 -> torch [B, patches, D]."""
+
+  def pixels(mean, std):
+    x = (imgs.astype(np.float32) / np.float32(255) - np.float32(mean)) / np.float32(std)
+    return torch.as_tensor(x.transpose(0, 3, 1, 2).copy())
+
+  with torch.no_grad():
+    fd = dino.get_intermediate_layers(pixels(vit.IMAGENET_MEAN, vit.IMAGENET_STD),
+                                      n={len(dino.blocks) - 2})[0]
+    fs = siglip.get_intermediate_layers(pixels(vit.SIGLIP_MEAN, vit.SIGLIP_STD),
+                                        n={len(siglip.blocks) - 2})[0]
+    gelu = torch.nn.GELU()
+    return projector.fc3(gelu(projector.fc2(gelu(projector.fc1(torch.cat([fd, fs], dim=2))))))
+
+
 def openvla_modules(mc):
   torch.manual_seed(0)
   p, s = mc.vision.patch_size, mc.image_size
@@ -142,18 +160,7 @@ def test_vision_and_projector_match_prismatic(openvla):
   imgs = np.random.default_rng(0).integers(0, 256, (2, mc.image_size, mc.image_size, 3),
                                            dtype=np.uint8)
 
-  def pixels(mean, std):
-    x = (imgs.astype(np.float32) / np.float32(255) - np.float32(mean)) / np.float32(std)
-    return torch.as_tensor(x.transpose(0, 3, 1, 2).copy())
-
-  with torch.no_grad():
-    fd = dino.get_intermediate_layers(pixels(vit.IMAGENET_MEAN, vit.IMAGENET_STD),
-                                      n={len(dino.blocks) - 2})[0]
-    fs = siglip.get_intermediate_layers(pixels(vit.SIGLIP_MEAN, vit.SIGLIP_STD),
-                                        n={len(siglip.blocks) - 2})[0]
-    h = torch.cat([fd, fs], dim=2)
-    gelu = torch.nn.GELU()
-    ref = projector.fc3(gelu(projector.fc2(gelu(projector.fc1(h))))).numpy()
+  ref = prismatic_patches(dino, siglip, projector, imgs).numpy()
   got = jax.jit(lambda p, x: FiSVLA(mc).apply({"params": p}, x, method=FiSVLA.encode_images))(
       params, imgs[:, None])
   err = max_rel_err(got, ref)
@@ -264,17 +271,8 @@ def test_system2_logits_match_prismatic_forward(openvla):
   tokens = gen.integers(3, mc.llm.vocab_size, (2, mc.text.max_len)).astype(np.int32)
   tokens[:, 0] = 1  # BOS
 
-  def pixels(mean, std):
-    x = (imgs.astype(np.float32) / np.float32(255) - np.float32(mean)) / np.float32(std)
-    return torch.as_tensor(x.transpose(0, 3, 1, 2).copy())
-
+  patches = prismatic_patches(dino, siglip, projector, imgs)
   with torch.no_grad():
-    fd = dino.get_intermediate_layers(pixels(vit.IMAGENET_MEAN, vit.IMAGENET_STD),
-                                      n={len(dino.blocks) - 2})[0]
-    fs = siglip.get_intermediate_layers(pixels(vit.SIGLIP_MEAN, vit.SIGLIP_STD),
-                                        n={len(siglip.blocks) - 2})[0]
-    gelu = torch.nn.GELU()
-    patches = projector.fc3(gelu(projector.fc2(gelu(projector.fc1(torch.cat([fd, fs], 2))))))
     text = lm.get_input_embeddings()(torch.as_tensor(tokens, dtype=torch.long))
     embeds = torch.cat([text[:, :1], patches, text[:, 1:]], dim=1)  # Prismatic: after BOS
     logits = lm(inputs_embeds=embeds).logits.numpy()[..., :mc.llm.vocab_size]
@@ -346,16 +344,8 @@ def test_autoregressive_baseline_decodes_and_unnormalises_as_openvla(openvla, tm
 
   n_valid = int(prompt["token_mask"].sum())
   vocab, bins = mc.llm.vocab_size, mc.action_tokens.n_bins
+  patches = prismatic_patches(dino, siglip, projector, img[None])
   with torch.no_grad():
-    x = (img[None].astype(np.float32) / np.float32(255))
-    fd = dino.get_intermediate_layers(torch.as_tensor(
-        ((x - np.float32(vit.IMAGENET_MEAN)) / np.float32(vit.IMAGENET_STD)).transpose(0, 3, 1, 2)
-        .copy()), n={len(dino.blocks) - 2})[0]
-    fs = siglip.get_intermediate_layers(torch.as_tensor(
-        ((x - np.float32(vit.SIGLIP_MEAN)) / np.float32(vit.SIGLIP_STD)).transpose(0, 3, 1, 2)
-        .copy()), n={len(siglip.blocks) - 2})[0]
-    gelu = torch.nn.GELU()
-    patches = projector.fc3(gelu(projector.fc2(gelu(projector.fc1(torch.cat([fd, fs], 2))))))
     ids = list(prompt["tokens"][:n_valid])
     decoded = []
     for _ in range(7):  # greedy, restricted to the action ids
