@@ -27,6 +27,8 @@ def get_config(arg: str | None = None):
   model.s1_blocks = 2  # System 1 = the last 2 of the 32 LLaMA blocks
   model.system2_layout = "openvla"  # [BOS | vision | prompt], the sequence OpenVLA was trained on
   model.latent_norm = True  # System 1 reads the final-RMSNormed latent, as the official code
+  model.s1_act = "gelu_tanh"  # the official ActionEmbedder / FinalLayer GELU
+  model.action_head_norm = True  # the official FinalLayer: RMSNorm, then D -> D -> A
   model.slow_fast_ratio = 4  # System 2 once per 4 System 1 steps (the paper's 1:4)
   model.vision.patch_size = 14  # pixels per patch side (224 px: 16 x 16 patches)
   # SigLIP So400m/14 (timm vit_so400m_patch14_siglip_224): 1152 wide, 27 blocks, MLP 4304.

@@ -72,6 +72,8 @@ def get_config(arg: str | None = None):
   # System 2's order: "vision_first" [vision | BOS prompt] or "openvla" [BOS | vision | prompt].
   model.system2_layout = "vision_first"
   model.latent_norm = False  # True: the latent System 1 reads is final-RMSNormed (official code)
+  model.s1_act = "gelu"  # System 1's MLPs (state, action, head): "gelu" or "gelu_tanh" (official)
+  model.action_head_norm = False  # True: the official FinalLayer's RMSNorm before the action head
   model.dtype = "float32"  # compute dtype ("bfloat16" for mixed precision); params stay float32
 
   model.vision = ml_collections.ConfigDict()

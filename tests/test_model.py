@@ -302,6 +302,47 @@ def test_openvla_layout_puts_bos_first_and_keeps_the_cache_exact():
     assert rel <= 1e-5, (i, rel)
 
 
+def test_official_action_head_and_embedders_match_timm():
+  """``action_head_norm=True, s1_act="gelu_tanh"``: the action head is the official
+  ``FinalLayer`` (timm's ``RmsNorm(eps=1e-6)`` then ``Mlp(D, D, A)`` with tanh-GELU) on the LLM's
+  final-normed output, and the action / state embedders are its ``ActionEmbedder`` (timm ``Mlp``,
+  tanh-GELU), computed here by timm itself on the same weights."""
+  torch = pytest.importorskip("torch")
+  timm_layers = pytest.importorskip("timm.layers")
+  config = micro_config(**{"model.action_head_norm": True, "model.s1_act": "gelu_tanh"})
+  c = config.model
+  params = random_params(config)
+  params["action_head_norm"]["scale"] = 1 + 0.1 * jnp.arange(c.llm.width) / c.llm.width
+  rng = np.random.default_rng(3)
+  h = rng.normal(size=(2, 3, c.llm.width)).astype(np.float32)
+  x = rng.normal(size=(2, 3, c.action_dim)).astype(np.float32)
+  model = FiSVLA(c)
+  got_head = model.apply({"params": params}, jnp.asarray(h), method=lambda m, h: m._action_out(h))
+  got_embed = model.apply({"params": params}, jnp.asarray(x),
+                          method=lambda m, x: m.action_embed(x))
+
+  def mlp(tree, d_in, d_hidden, d_out):
+    m = timm_layers.Mlp(d_in, d_hidden, d_out, act_layer=lambda: torch.nn.GELU("tanh"))
+    with torch.no_grad():
+      for name, layer in (("fc1", m.fc1), ("fc2", m.fc2)):
+        layer.weight.copy_(torch.as_tensor(np.asarray(tree[name]["kernel"]).T))
+        layer.bias.copy_(torch.as_tensor(np.asarray(tree[name]["bias"])))
+    return m
+
+  with torch.no_grad():
+    t = torch.as_tensor(h)
+    final = params["llm"]["final_norm"]["scale"]
+    t = torch.as_tensor(np.asarray(final)) * (t * torch.rsqrt(t.pow(2).mean(-1, keepdim=True)
+                                                              + c.llm.norm_eps))
+    norm = timm_layers.RmsNorm(c.llm.width, eps=1e-6)
+    norm.weight.copy_(torch.as_tensor(np.asarray(params["action_head_norm"]["scale"])))
+    ref_head = mlp(params["action_head"], c.llm.width, c.llm.width, c.action_dim)(norm(t))
+    ref_embed = mlp(params["action_embed"], c.action_dim, c.llm.width, c.llm.width)(
+        torch.as_tensor(x))
+  np.testing.assert_allclose(np.asarray(got_head), ref_head.numpy(), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(got_embed), ref_embed.numpy(), rtol=1e-5, atol=1e-5)
+
+
 # --- 6. input validation ----------------------------------------------------------------------
 
 def _bad(obs, **changes):

@@ -24,8 +24,11 @@ Where System 1's sequence differs from the official code's:
   from the number of valid latent tokens (the prompt's end), so the relative positions are the
   official ones whatever the padding.
 - The action head reads the outputs AT the H action positions, after the shared final norm
-  (HF's last ``hidden_states`` entry is normed), and its last layer starts at zero (official
-  ``FinalLayer``), so an untrained model predicts eps = 0.
+  (HF's last ``hidden_states`` entry is normed), and its last layer starts at zero, so an
+  untrained model predicts eps = 0. The official ``FinalLayer`` adds its own RMSNorm (eps 1e-6)
+  before its MLP (D -> D -> A) and its MLPs (``FinalLayer``, ``x_embedder``,
+  ``proprio_embedder``) use tanh-GELU: ``config.model.action_head_norm=True`` and
+  ``s1_act="gelu_tanh"`` (``fis7b.py``); the tiny config keeps exact GELU and no extra norm.
 
 L_fast runs System 1's prefix ``[latent | image | points | state]`` once through the k shared
 blocks into a KV cache, and only the R suffixes ``[timestep | H noisy actions]`` on it, each
@@ -75,10 +78,12 @@ class FiSVLA(VLM):
     super().setup()
     c = self.config
     d = c.llm.width
+    act = c.get("s1_act", "gelu")  # runs saved before the field: exact GELU
     self.timestep_embed = layers.TimestepEmbed(d, self.dtype)
-    self.action_embed = layers.MLP((d, d), act="gelu", dtype=self.dtype)
-    self.action_head = layers.MLP((d, c.action_dim), act="gelu", dtype=self.dtype,
-                                  zero_last=True)
+    self.action_embed = layers.MLP((d, d), act=act, dtype=self.dtype)
+    if c.get("action_head_norm", False):  # the official FinalLayer's own RMSNorm
+      self.action_head_norm = layers.RMSNorm(1e-6, self.dtype)
+    self.action_head = layers.MLP((d, c.action_dim), act=act, dtype=self.dtype, zero_last=True)
 
   def _s1_prefix(self, latent, latent_mask, obs, encoded=None):
     """(x, valid, positions, position of the first suffix token) of the S1 prefix."""
@@ -101,7 +106,10 @@ class FiSVLA(VLM):
     return jnp.concatenate([t_tok.astype(self.dtype), a_tok.astype(self.dtype)], axis=-2)
 
   def _action_out(self, h):
-    return self.action_head(self.llm.normed(h)).astype(jnp.float32)
+    h = self.llm.normed(h)
+    if self.config.get("action_head_norm", False):
+      h = self.action_head_norm(h)
+    return self.action_head(h).astype(jnp.float32)
 
   def system1(self, latent: Float[Array, "b t2 d"], latent_mask: Bool[Array, "b t2"], obs: Obs,
               timesteps: Int[Array, " b"],

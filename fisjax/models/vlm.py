@@ -147,7 +147,7 @@ class VLM(nn.Module):
     self.projector = layers.MLP((4 * vis, d, d), act="gelu", dtype=self.dtype)
     self.point_tokenizer = PointEncoder(c, self.dtype)
     self.llm = llama.Llama(c.llm, self.dtype)
-    self.state_encoder = layers.MLP((d, d), act="gelu", dtype=self.dtype)
+    self.state_encoder = layers.MLP((d, d), act=c.get("s1_act", "gelu"), dtype=self.dtype)
 
   # --- encoders -----------------------------------------------------------------------------
 
