@@ -16,4 +16,4 @@ set -o pipefail
 timeout 360 python3 benchmarks/gpu_fis7b.py --no-train --chunks 1,8 --iters 20 \
   --variants xla+pallas --json "$OUT/inference.json" 2>&1 | tee "$OUT/inference.log"
 timeout 170 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
-  --config.model.text.tokenizer=bytes --requests 200 2>&1 | tee "$OUT/serve.log"
+  --config.model.text.tokenizer=byte --requests 200 2>&1 | tee "$OUT/serve.log"
