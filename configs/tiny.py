@@ -157,6 +157,13 @@ def get_config(arg: str | None = None):
   # clip_denoised. 0 = never, as the official code samples (it clips only the final action).
   model.diffusion.clip_x0 = 0.0
 
+  # LoRA on the LLM blocks (fisjax/models/lora.py): kernel + (alpha / rank) a @ b, merged into
+  # the kernels for inference and export. rank 0 = off. targets: regexes over the blocks'
+  # dense names (q, k, v, o, gate, up, down; or attn/q ...). freeze_base: the LLM's own weights
+  # (blocks, embeddings, norms, LM head) stay fixed, only the adapters and non-LLM parts train.
+  model.lora = ml_collections.ConfigDict(dict(
+      rank=0, alpha=16.0, targets=("q", "k", "v", "o", "gate", "up", "down"), freeze_base=True))
+
   # The "separate_head" baseline's diffusion transformer (CogACT-like; unused by other variants).
   model.separate_head = ml_collections.ConfigDict(dict(width=128, depth=2, heads=4, mlp_dim=512))
 
@@ -215,6 +222,14 @@ def get_config(arg: str | None = None):
   data.augment_saturation = 0.2
 
   # ----------------------------------------------------------------------------------------------
+  # Where a fresh run's params come from (fisjax/training/init_weights.py). weights: () =
+  # fisjax.init_params; else a directory written by `python -m fisjax.weights.convert`, or raw
+  # checkpoints converted on the fly (HF LLaMA / SigLIP / DINOv2, timm, Prismatic / OpenVLA; a
+  # tuple for several), e.g. --config.init.weights=/ckpt/openvla-7b. Leaves no source holds
+  # start as init_params draws them; a run with checkpoints resumes from those instead.
+  config.init = ml_collections.ConfigDict(dict(weights=()))
+
+  # ----------------------------------------------------------------------------------------------
   # Training (fisjax/training).
   train = config.train = ml_collections.ConfigDict()
   train.steps = 800  # optimizer updates (each of data.batch_size samples, the global batch)
@@ -239,6 +254,19 @@ def get_config(arg: str | None = None):
   # Params (and their optimizer moments) of at least this many elements are sharded over "fsdp"
   # on their largest dimension that the fsdp size divides; smaller ones are replicated.
   train.fsdp_min_size = 2**14
+  # Regexes (re.search) over parameter paths ("vision/dino/block_0/attn/q/kernel") that the
+  # optimizer leaves untouched, with no optimizer state; e.g. ("^vision/",) freezes both towers.
+  train.freeze = ()
+  # Rematerialisation: "block" recomputes every LLM / ViT block in the backward pass (less
+  # activation memory, ~1/3 more compute) under remat_policy, a jax.checkpoint_policies name
+  # ("nothing_saveable", "dots_saveable", ...); "none" keeps every activation.
+  train.remat = "none"
+  train.remat_policy = "nothing_saveable"
+  # Storage dtype of the params (and so of Adam's moments): "float32" master weights or
+  # "bfloat16" (half the memory, coarser updates). frozen_param_dtype: the frozen leaves' own
+  # ("" = param_dtype); "bfloat16" there halves a frozen base without touching the updates.
+  train.param_dtype = "float32"
+  train.frozen_param_dtype = ""
   # JAX's persistent compilation cache, so that a resumed run does not compile its train step
   # again; "{workdir}" is replaced by the run's workdir, "" disables it.
   train.compilation_cache_dir = "{workdir}/xla_cache"

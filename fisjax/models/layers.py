@@ -28,6 +28,25 @@ def compute_dtype(name: str):
   return DTYPES[name]
 
 
+def remat_block(cls, config):
+  """``cls`` (a transformer block's module class), rematerialised when ``config.remat`` is
+  ``"block"`` (``flax.linen.remat`` under ``jax.checkpoint_policies.<config.remat_policy>``): its
+  activations are recomputed in the backward pass instead of stored. Same params, same values.
+  ``config`` is ``config.model.llm`` or ``config.model.vision``, where the train step sets both
+  fields from ``config.train``; without them, ``cls`` itself."""
+  get = config.get if hasattr(config, "get") else lambda k, d: getattr(config, k, d)
+  mode = get("remat", "none")
+  if mode == "none":
+    return cls
+  if mode != "block":
+    raise ValueError(f"config.train.remat: expected 'none' or 'block', got {mode!r}")
+  name = get("remat_policy", "nothing_saveable")
+  policy = getattr(jax.checkpoint_policies, name, None)
+  if policy is None:
+    raise ValueError(f"config.train.remat_policy: {name!r} is not in jax.checkpoint_policies")
+  return nn.remat(cls, policy=policy)
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
   """Scaled dot-product attention, the one core every transformer in fisjax uses.
 

@@ -179,8 +179,9 @@ class Llama(nn.Module):
     c = self.config
     self.embed = nn.Embed(c.vocab_size, c.width, dtype=self.dtype, param_dtype=jnp.float32,
                           embedding_init=nn.initializers.normal(0.02))
+    block = layers.remat_block(LlamaBlock, c)  # config.train.remat (fisjax/training)
     for i in range(c.depth):
-      setattr(self, f"block_{i}", LlamaBlock(c, self.dtype))
+      setattr(self, f"block_{i}", block(c, self.dtype))
     self.final_norm = layers.RMSNorm(c.norm_eps, self.dtype)
     self.lm_head = layers.dense(c.vocab_size, self.dtype, None, use_bias=False)
 

@@ -162,6 +162,8 @@ class ViT(nn.Module):
   std: Sequence[float] = SIGLIP_STD
   pos_embed_init: str = "normal"
   dtype: jnp.dtype = jnp.float32
+  remat: str = "none"  # "block": blocks rematerialised in the backward (layers.remat_block)
+  remat_policy: str = "nothing_saveable"
 
   @property
   def num_patches(self) -> int:
@@ -197,8 +199,9 @@ class ViT(nn.Module):
       self.reg_tokens = self.param("reg_tokens", nn.initializers.normal(1e-6),
                                    (1, self.num_registers, self.width), jnp.float32)
     self.n_blocks = blocks_to_run(self.depth, self.feature_layer)
+    block = layers.remat_block(ViTBlock, {"remat": self.remat, "remat_policy": self.remat_policy})
     for i in range(self.n_blocks):
-      setattr(self, f"block_{i}", ViTBlock(self.width, self.heads, self.mlp_dim, self.act,
+      setattr(self, f"block_{i}", block(self.width, self.heads, self.mlp_dim, self.act,
                                            self.eps, self.layer_scale_init, self.dtype))
 
   def _blocks(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
@@ -296,7 +299,9 @@ def siglip_tower(model_config, dtype, name: str = "siglip") -> ViT:
              patch_size=v.patch_size, image_size=model_config.image_size,
              feature_layer=v.feature_layer, act=c.act, class_token=False, num_registers=0,
              layer_scale_init=None, eps=v.norm_eps, mean=SIGLIP_MEAN, std=SIGLIP_STD,
-             pos_embed_init=v.get("pos_embed_init", "normal"), dtype=dtype, name=name)
+             pos_embed_init=v.get("pos_embed_init", "normal"), dtype=dtype,
+             remat=v.get("remat", "none"), remat_policy=v.get("remat_policy", "nothing_saveable"),
+             name=name)
 
 
 def dino_tower(model_config, dtype, name: str = "dino") -> ViT:
@@ -308,7 +313,9 @@ def dino_tower(model_config, dtype, name: str = "dino") -> ViT:
              feature_layer=v.feature_layer, act=c.act, class_token=True,
              num_registers=c.num_registers, layer_scale_init=c.layer_scale_init,
              eps=v.norm_eps, mean=IMAGENET_MEAN, std=IMAGENET_STD,
-             pos_embed_init=v.get("pos_embed_init", "normal"), dtype=dtype, name=name)
+             pos_embed_init=v.get("pos_embed_init", "normal"), dtype=dtype,
+             remat=v.get("remat", "none"), remat_policy=v.get("remat_policy", "nothing_saveable"),
+             name=name)
 
 
 class DinoSigLIP(nn.Module):

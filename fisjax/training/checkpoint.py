@@ -34,6 +34,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from fisjax.models import lora
+
 _JSON_ITEMS = ("data", "norm_stats", "config")
 
 
@@ -214,7 +216,8 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
   """Params, normalisation stats and config of a run, for evaluation and serving.
 
   Only the params (or EMA params) are read, not the optimizer state, onto this process's first
-  local device whatever mesh wrote them.
+  local device whatever mesh wrote them. A LoRA run's adapters come merged into the kernels
+  (:func:`fisjax.models.lora.merge`): the params are the model's plain tree.
 
   Args:
     workdir: the run's directory (holding ``checkpoints/``).
@@ -251,7 +254,9 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
         norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore()))
   finally:
     manager.close()
-  return {"step": step, "params": out["state"][key],
+  # A LoRA run's adapters are folded into the kernels: the policy and an export see plain params.
+  params = lora.merge(out["state"][key], (out["config"].get("model") or {}).get("lora"))
+  return {"step": step, "params": params,
           "norm_stats": from_jsonable(out["norm_stats"]), "config": out["config"]}
 
 

@@ -27,6 +27,7 @@ import ml_collections
 import numpy as np
 
 from fisjax.training import checkpoint as checkpoint_lib
+from fisjax.training import init_weights
 from fisjax.training import logger as logger_lib
 from fisjax.training import sharding as sharding_lib
 from fisjax.training import train_step as train_step_lib
@@ -250,6 +251,24 @@ def _print0(*args, **kwargs):
     print(*args, **kwargs, flush=True)
 
 
+def _load_init_weights(config, training, init_fn, workdir: str):
+  """The model params of ``config.init.weights`` in the run's shardings; prints the load
+  report's short block and writes ``<workdir>/init_report.json``."""
+  rng = jax.random.split(jax.random.PRNGKey(int(config.seed)))[0]  # init_train_state's init_rng
+  base = jax.eval_shape(init_fn, config, rng)
+  shardings = training.shardings["params"]
+  target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), base,
+                        {k: v for k, v in shardings.items() if k in base})
+  try:
+    params, report = init_weights.load(config, target, rng)
+  except ValueError as e:
+    raise ConfigError(str(e)) from e
+  if jax.process_index() == 0:
+    path = init_weights.write_report(workdir, report)
+    _print0(init_weights.summary_block(report, path, init_weights.sources(config)))
+  return params
+
+
 # ------------------------------------------------------------------------------------------------
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss_fn=None,
@@ -304,12 +323,16 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
     training = train_step_lib.make_training(config, init_fn, loss_fn, mesh)
   except ValueError as e:
     raise ConfigError(str(e)) from e
+  ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
+  # Pretrained weights (config.init.weights) for a fresh run only, checked before the data.
+  pretrained = None
+  if init_weights.sources(config) and ckpt.latest_step() is None:
+    pretrained = _load_init_weights(config, training, init_fn, workdir)
   own_loader = loader is None
   if own_loader:
     loader = make_loader(config, _print0)
 
   config_json = json.loads(config.to_json_best_effort())
-  ckpt = checkpoint_lib.Checkpointer(workdir, keep=int(tc.keep_checkpoints))
   restored = ckpt.restore_latest(training.abstract_state)
   if restored is not None:
     state = restored["state"]
@@ -323,7 +346,12 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
                     "on with the data's, which the next checkpoints store", stacklevel=2)
     changes = _config_changes(restored["config"], config_json)
     _print0(f"resuming from {ckpt.step_dir(restored['step'])}"
-            + (f"; config changes since: {changes}" if changes else ""))
+            + (f"; config changes since: {changes}" if changes else "")
+            + ("; config.init.weights is not read (the checkpoint holds the params)"
+               if init_weights.sources(config) else ""))
+  elif pretrained is not None:
+    state = training.init_from(jax.random.PRNGKey(int(config.seed)), pretrained)
+    del pretrained
   else:
     state = training.init(jax.random.PRNGKey(int(config.seed)))
   start = int(jax.device_get(state["step"]))

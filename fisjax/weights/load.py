@@ -334,12 +334,25 @@ def _check_llm_config(mc, hf: dict, source: str) -> None:
     if value is not None and abs(float(value) - float(mc.llm[field])) > 1e-12 * max(1, value):
       raise CheckpointMismatch(f"{source}/config.json has {field}={value}, config.model.llm."
                                f"{field}={mc.llm[field]}: set the config field to the checkpoint's")
+  # The architecture, named by setting (the shape checks would name a tensor instead; plan()
+  # names config.model.llm.depth itself).
+  sizes = (("hidden_size", "width"), ("num_attention_heads", "heads"), ("num_key_value_heads", "kv_heads"),
+           ("intermediate_size", "mlp_dim"))
+  for hf_field, field in sizes:
+    value = text.get(hf_field)
+    if value is not None and int(value) != int(mc.llm[field]):
+      raise CheckpointMismatch(f"{source}/config.json has {hf_field}={value}, config.model.llm."
+                               f"{field}={mc.llm[field]}: a checkpoint of another architecture")
+  vocab = text.get("vocab_size")
+  if vocab is not None and int(vocab) < int(mc.llm.vocab_size):  # a larger one may be padding
+    raise CheckpointMismatch(f"{source}/config.json has vocab_size={vocab}, config.model.llm."
+                             f"vocab_size={mc.llm.vocab_size}: a checkpoint of another vocabulary")
 
 
 _INIT_FNS: dict = {}  # (config json, paths) -> jitted init: a second load reuses the compile
 
 
-def _init_leaves(config, rng, paths: Sequence[str]) -> dict[str, Any]:
+def init_leaves(config, rng, paths: Sequence[str]) -> dict[str, Any]:
   """``fisjax.init_params`` for ``paths`` only: the outer jit drops the unused initialisers, so
   a 7B model's LLM and vision weights are never drawn (nor held) just to be overwritten."""
   import jax  # pylint: disable=import-outside-toplevel
@@ -429,7 +442,7 @@ def load_pretrained(config, path: str | os.PathLike | Sequence[str | os.PathLike
   report.left_at_init = sorted(p for p in target if p not in out)
   if rng is None:
     rng = jax.random.key(int(config.get("seed", 0)) if "model" in config else 0)
-  init = _init_leaves(config, rng, report.left_at_init)
+  init = init_leaves(config, rng, report.left_at_init)
   for p, v in init.items():
     v = v.astype(DTYPES[dtype]) if dtype != "float32" else v
     out[p] = np.asarray(v) if as_numpy else v
