@@ -2,6 +2,12 @@
 
 System 1 = the last 2 LLM blocks, slow:fast = 1:4, 1024 points, 4 DDIM steps. Starts from
 `configs/tiny.py` and changes values only (mostly sizes), so both configs have the same fields.
+
+    python train.py --config configs/fis7b.py:finetune --config.init.weights=/ckpt/openvla-7b
+
+``finetune`` (combinable with tiny.py's options, e.g. ``:finetune,variant1``) is the authors'
+fine-tuning recipe (CHEN-H01/Fast-in-Slow ``train.sh`` over ``conf/vla.py``'s
+``prism-dinosiglip-224px+oxe+diffusion``), where it differs from ours: see :func:`_finetune`.
 """
 
 import importlib.util
@@ -18,8 +24,30 @@ def _tiny(arg):
   return module.get_config(arg)
 
 
+def _finetune(config):
+  """The authors' fine-tuning run (train.sh, conf/vla.py), one setting a line."""
+  train = config.train
+  train.learning_rate = 2e-5  # LEARNING_RATE=2e-5
+  train.warmup_steps = 0  # lr_scheduler_type "constant", warmup_ratio 0.0 ...
+  train.end_learning_rate = 2e-5  # ... so the cosine runs from 2e-5 to 2e-5: constant
+  train.weight_decay = 0.0  # weight_decay 0.0
+  train.grad_clip = 1.0  # max_grad_norm 1.0
+  config.data.batch_size = 48  # BATCH_SIZE=6 per GPU x NUM_GPUS=8 (global_batch_size 48)
+  # FREEZE_VISON=false, FREEZE_LLM=false: everything trains (conf/vla.py's pretraining stage
+  # freezes the vision backbone: --config.train.freeze='("^vision/",)').
+  train.freeze = ()
+  train.remat = "block"  # enable_gradient_checkpointing True (the LLM's blocks; ours: all blocks)
+  train.mesh.data, train.mesh.fsdp = 1, -1  # train_strategy "fsdp-full-shard" over all GPUs
+  config.data.augment = False  # --image_aug false
+  return config
+
+
 def get_config(arg: str | None = None):
-  """The 7B config; ``arg`` as in ``configs/tiny.py`` (``configs/fis7b.py:variant1``)."""
+  """The 7B config; ``arg`` as in ``configs/tiny.py`` (``configs/fis7b.py:variant1``), plus
+  ``finetune`` (:func:`_finetune`)."""
+  options = [a.strip() for a in (arg or "").split(",") if a.strip()]
+  finetune = "finetune" in options
+  arg = ",".join(a for a in options if a != "finetune") or None
   config = _tiny(arg)
   model = config.model
   model.image_size = 224
@@ -65,4 +93,4 @@ def get_config(arg: str | None = None):
   config.train.learning_rate = 2e-5
   config.train.warmup_steps = 100
   config.train.steps = 2000  # set for the data at hand; tiny's 800 suits its own run only
-  return config
+  return _finetune(config) if finetune else config

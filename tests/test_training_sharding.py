@@ -1,7 +1,7 @@
 """On 8 (forced host) devices with mesh data=4, fsdp=2, the train step gives the single-device
 loss and params, parameters and their Adam moments are really sharded, gradient accumulation
-equals the full batch, bf16 compute keeps float32 master weights, and a checkpoint written on one
-mesh resumes on another."""
+equals the full batch, LoRA with frozen base weights and a frozen head does too, bf16 compute
+keeps float32 master weights, and a checkpoint written on one mesh resumes on another."""
 
 import json
 import os
@@ -71,6 +71,33 @@ out["bf16_param_dtypes"] = sorted({str(x.dtype) for x in jax.tree.leaves(sb["par
 out["bf16_loss_rel"] = abs(lb[0] - l1[0]) / abs(l1[0])
 out["bf16_vs_f32_param_diff"] = max_diff(sb["params"], s1["params"])
 
+# LoRA on a tiny LLaMA (base frozen) with a frozen head: 8 devices == 1 device, and the
+# adapters are sharded like any parameter.
+import test_training_finetune as ft
+lm_cfg = ft.lm_config(freeze=("^head/",), fsdp_min_size=32)
+with lm_cfg.unlocked():
+  lm_cfg.model.lora.rank, lm_cfg.model.lora.targets = 2, ("q", "v", "gate", "down")
+lm_batches = ft.lm_batches(2, batch=8)
+def run_lm(mesh):
+  training = train_step.make_training(lm_cfg, ft.lm_init, ft.lm_loss, mesh)
+  state = training.init(jax.random.PRNGKey(0))
+  start = jax.device_get(state["params"])
+  losses = []
+  for b in lm_batches:
+    state, metrics = training.step(state, sharding.make_global_batch(b, mesh))
+    losses.append(float(metrics["loss"]))
+  return start, state, losses
+lm_start, lm1, ll1 = run_lm(mesh1)
+_, lm8, ll8 = run_lm(mesh8)
+out["lora_loss_diff"] = max(abs(a - b) for a, b in zip(ll1, ll8))
+out["lora_param_diff"] = max_diff(lm1["params"], lm8["params"])
+out["lora_opt_state_diff"] = max_diff(lm1["opt_state"], lm8["opt_state"])
+out["lora_a"] = shard_info(lm8["params"]["lora"]["llm"]["block_0"]["attn"]["q"]["a"])
+out["lora_frozen_moved"] = max_diff({k: v for k, v in lm8["params"].items() if k != "lora"},
+                                    {k: v for k, v in lm_start.items() if k != "lora"})
+out["lora_adapter_moved"] = max_diff(lm8["params"]["lora"], lm_start["lora"])
+out["lora_moment_leaves"] = len(jax.tree.leaves(ft.moments(lm8["opt_state"])[0]))
+
 # The trainer: 2 steps on data=4 x fsdp=2, resumed on data=2 x fsdp=4 to 4 steps, equals 4
 # steps on one device.
 workdir = sys.argv[2]
@@ -109,6 +136,13 @@ def test_sharded_step_equals_single_device(tmp_path):
   assert out["bf16_param_dtypes"] == ["float32"]
   assert out["bf16_loss_rel"] < 2e-2  # bf16 rounding, not a different computation
   assert 0 < out["bf16_vs_f32_param_diff"] < 1e-2  # ... and it really computed in bf16
+  assert out["lora_loss_diff"] <= 1e-5
+  assert out["lora_param_diff"] <= 1e-5 and out["lora_opt_state_diff"] <= 1e-5
+  # lora a [16, 2] of block 0's q: 32 elements >= fsdp_min_size=32, its 16 split over fsdp=2.
+  assert out["lora_a"] == {"shape": [16, 2], "shard": [8, 2], "spec": "P('fsdp', None)",
+                           "devices": 8}
+  assert out["lora_frozen_moved"] == 0.0 and out["lora_adapter_moved"] > 0
+  assert out["lora_moment_leaves"] == 2 * 4 * 2  # a and b of 4 targets in 2 blocks; no others
   assert out["resumed_start"] == 2
   assert out["resharded_kernel"]["shard"] == [8, 16]  # restored straight into fsdp=4
   assert out["reshard_resume_param_diff"] <= 1e-5

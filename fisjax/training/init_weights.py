@@ -87,12 +87,14 @@ def _shape(s) -> list[int]:
   return [int(d) for d in s]
 
 
-def check_converted(path: str, target: dict[str, Any], config) -> list[str]:
+def check_converted(path: str, target: dict[str, Any], config,
+                    was_init: Sequence[str] = ()) -> list[str]:
   """Raises ValueError for a converted directory that does not fit ``target`` (flat path ->
-  ShapeDtypeStruct): another architecture, a mis-shaped, missing or unknown key. Returns the
-  paths the directory provides; reads metadata only."""
+  ShapeDtypeStruct): another architecture, a mis-shaped or unknown key. Returns the paths the
+  directory provides from a checkpoint (``was_init``: those its conversion left at init, which
+  are drawn afresh, so their shapes do not matter); reads metadata only."""
   _check_architecture(path, config)
-  stored = _stored_shapes(path)
+  stored = {p: s for p, s in _stored_shapes(path).items() if p not in set(was_init)}
   problems = [f"{p!r}: expected {_shape(target[p].shape)}, found {_shape(s)}"
               for p, s in stored.items() if p in target and tuple(target[p].shape) != s]
   problems += [f"{p!r} {_shape(s)}: not a parameter of this model" for p, s in stored.items()
@@ -109,7 +111,8 @@ def load(config, target: Any, rng: jax.Array) -> tuple[dict, dict]:
   Args:
     config: the run's config.
     target: the train state's abstract model params (``jax.ShapeDtypeStruct`` with ``sharding``;
-      no ``"lora"``), i.e. ``jax.eval_shape(init_fn)`` with the run's shardings.
+      no ``"lora"``), i.e. ``jax.eval_shape(init_fn)`` with the run's shardings (none: the
+      first local device).
     rng: the key ``init_params`` gets in a fresh run (the state's ``init_rng``): the leaves left
       at init get exactly a fresh run's values.
 
@@ -123,6 +126,9 @@ def load(config, target: Any, rng: jax.Array) -> tuple[dict, dict]:
       any tensor is read.
   """
   paths = sources(config)
+  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(
+      a.shape, a.dtype, sharding=getattr(a, "sharding", None) or device), target)
   for p in paths:
     if not os.path.exists(p):
       raise ValueError(f"config.init.weights: {p!r} does not exist")
@@ -133,19 +139,18 @@ def load(config, target: Any, rng: jax.Array) -> tuple[dict, dict]:
                      f"fisjax.weights.convert); it must be the only source, got {paths}")
   if converted:
     path = converted[0]
-    present = set(check_converted(path, flat_target, config))
-    report = load_lib.LoadReport(layout=["fisjax_converted"], sources=[path])
     saved_report = os.path.join(path, weights_checkpoint.REPORT_FILE)
     saved = {}
     if os.path.isfile(saved_report):
       with open(saved_report) as f:
         saved = json.load(f)
-    report.layout = [f"converted from {', '.join(saved.get('layout', ['?']))}"]
+    was_init = saved.get("left_at_init", [])
+    present = set(check_converted(path, flat_target, config, was_init))
+    report = load_lib.LoadReport(
+        layout=[f"converted from {', '.join(saved.get('layout', ['?']))}"], sources=[path])
     report.skipped = dict(saved.get("skipped", {}))
-    was_init = set(saved.get("left_at_init", []))
-    report.left_at_init = sorted(p for p in flat_target if p not in present or p in was_init)
-    report.mapped = {p: saved.get("mapped", {}).get(p, p) for p in flat_target
-                     if p in present and p not in was_init}
+    report.left_at_init = sorted(p for p in flat_target if p not in present)
+    report.mapped = {p: saved.get("mapped", {}).get(p, p) for p in flat_target if p in present}
     as_f32 = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, np.float32,
                                                          sharding=a.sharding), target)
     subset = load_lib.unflatten({p: a for p, a in load_lib.flatten(as_f32).items()

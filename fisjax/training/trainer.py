@@ -255,7 +255,7 @@ def _load_init_weights(config, training, init_fn, workdir: str):
   """The model params of ``config.init.weights`` in the run's shardings; prints the load
   report's short block and writes ``<workdir>/init_report.json``."""
   rng = jax.random.split(jax.random.PRNGKey(int(config.seed)))[0]  # init_train_state's init_rng
-  base = jax.eval_shape(init_fn, config, rng)
+  base = jax.eval_shape(lambda r: init_fn(config, r), rng)
   shardings = training.shardings["params"]
   target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), base,
                         {k: v for k, v in shardings.items() if k in base})

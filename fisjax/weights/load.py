@@ -336,7 +336,8 @@ def _check_llm_config(mc, hf: dict, source: str) -> None:
                                f"{field}={mc.llm[field]}: set the config field to the checkpoint's")
   # The architecture, named by setting (the shape checks would name a tensor instead; plan()
   # names config.model.llm.depth itself).
-  sizes = (("hidden_size", "width"), ("num_attention_heads", "heads"), ("num_key_value_heads", "kv_heads"),
+  sizes = (("hidden_size", "width"), ("num_attention_heads", "heads"),
+           ("num_key_value_heads", "kv_heads"),
            ("intermediate_size", "mlp_dim"))
   for hf_field, field in sizes:
     value = text.get(hf_field)

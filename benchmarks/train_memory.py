@@ -1,0 +1,130 @@
+"""Peak memory of the compiled fis7b train step, from abstract shapes (nothing is allocated).
+
+    python benchmarks/train_memory.py --settings full,frozen_vision,lora32 --remat none,block \
+        --batches 1,2,4,8
+    python benchmarks/train_memory.py --devices 8 --fsdp 8 --settings full --batches 8
+
+For each setting, remat mode and batch size: ``jax.jit(train_step).lower(abstract state,
+abstract batch).compile().memory_analysis()`` of fisjax's real train step (fisjax/training:
+forward + backward of L_fast + L_slow, clipping, AdamW) for ``configs/fis7b.py`` (32 LLM blocks,
+SigLIP-So400m + DINOv2-L, bf16 compute, fp32 master weights). Per device, in GiB:
+``arguments`` (params + optimizer state + batch), ``temp`` (activations, gradients, workspace),
+``outputs - aliased`` (the new state is written over the donated old one) and their sum, the
+peak the program needs. On the CPU this is XLA:CPU's plan, not a GPU's (other fusion, and bf16
+dots may run in f32); ``--devices N`` fakes N CPU devices for FSDP.
+
+Settings: ``full`` (everything trains), ``frozen_vision`` (``train.freeze=("^vision/",)``),
+``lora32`` (frozen vision, LoRA r=32 on every dense of the LLM blocks, the LLM base frozen),
+``lora32_bf16base`` (the same with the frozen leaves stored in bf16).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+SETTINGS = {
+    "full": {},
+    "frozen_vision": {"train.freeze": ("^vision/",)},
+    "lora32": {"train.freeze": ("^vision/",), "model.lora.rank": 32},
+    "lora32_bf16base": {"train.freeze": ("^vision/",), "model.lora.rank": 32,
+                        "train.frozen_param_dtype": "bfloat16"},
+}
+
+
+def abstract_batch(config, batch_size: int, sharding):
+  """ShapeDtypeStructs of the docs/design.md training batch."""
+  import jax  # noqa: PLC0415
+  import jax.numpy as jnp  # noqa: PLC0415
+  m = config.model
+  views, size, length = len(m.cameras), m.image_size, m.text.max_len
+
+  def s(shape, dtype):
+    return jax.ShapeDtypeStruct((batch_size, *shape), dtype, sharding=sharding)
+
+  return {
+      "s2_obs": {"images": s((views, size, size, 3), jnp.uint8),
+                 "tokens": s((length,), jnp.int32), "token_mask": s((length,), bool),
+                 "target_mask": s((length,), bool)},
+      "s1_obs": {"images": s((views, size, size, 3), jnp.uint8),
+                 "point_cloud": s((m.pointcloud.num_points, 3), jnp.float32),
+                 "state": s((m.state_dim,), jnp.float32)},
+      "actions": s((m.action_chunk, m.action_dim), jnp.float32),
+      "action_mask": s((m.action_chunk,), bool),
+  }
+
+
+def measure(config, batch_size: int) -> dict:
+  import jax  # noqa: PLC0415
+
+  from fisjax import losses  # noqa: PLC0415
+  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  mesh = sharding.make_mesh(config.train.mesh)
+  training = train_step.make_training(config, fis.init_params, losses.fis_loss, mesh)
+  batch = abstract_batch(config, batch_size, sharding.batch_sharding(mesh))
+  t0 = time.perf_counter()
+  compiled = training.step.lower(training.abstract_state, batch).compile()
+  seconds = time.perf_counter() - t0
+  m = compiled.memory_analysis()
+  gib = 2.0 ** 30
+  args, temp = m.argument_size_in_bytes / gib, m.temp_size_in_bytes / gib
+  out = (m.output_size_in_bytes - m.alias_size_in_bytes) / gib
+  trainable = train_step.partition(training.abstract_state["params"], train_step.trainable_mask(
+      training.abstract_state["params"], config))[0]
+  return {"arguments_gib": round(args, 2), "temp_gib": round(temp, 2),
+          "outputs_not_aliased_gib": round(out, 2), "peak_gib": round(args + temp + out, 2),
+          "trainable_params": int(sum(x.size for x in jax.tree.leaves(trainable))),
+          "params": int(sum(x.size for x in jax.tree.leaves(training.abstract_state["params"]))),
+          "compile_s": round(seconds, 1), "devices": len(mesh.devices.flat)}
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--config", default=os.path.join(ROOT, "configs", "fis7b.py"))
+  parser.add_argument("--settings", default="full,frozen_vision,lora32")
+  parser.add_argument("--remat", default="none,block")
+  parser.add_argument("--batches", default="1,2,4,8")
+  parser.add_argument("--devices", type=int, default=1, help="fake CPU devices (before JAX)")
+  parser.add_argument("--fsdp", type=int, default=1, help="mesh fsdp size (the rest: data)")
+  parser.add_argument("--set", dest="overrides", action="append", default=[],
+                      metavar="FIELD=VALUE", help="config override, e.g. model.llm.depth=4")
+  args = parser.parse_args(argv)
+  if args.devices > 1:  # before JAX starts
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={args.devices}").strip()
+  import fisjax  # noqa: PLC0415  (sets the project's XLA flags)
+  import jax  # noqa: PLC0415
+  from tqdm.auto import tqdm  # noqa: PLC0415
+
+  runs = [(s, r, int(b)) for s in args.settings.split(",") for r in args.remat.split(",")
+          for b in args.batches.split(",")]
+  unknown = sorted({s for s, _, _ in runs} - set(SETTINGS))
+  if unknown:
+    raise SystemExit(f"--settings: unknown {unknown}; expected some of {sorted(SETTINGS)}")
+  info = fisjax.utils.run_info()
+  print(f"# {info.get('date')} {info.get('devices')} jax {jax.__version__}; compile-time "
+        f"memory_analysis of the train step, per device, GiB", flush=True)
+  print("| setting | remat | batch | devices | arguments | temp | outputs - aliased | peak | "
+        "trainable params | compile s |", flush=True)
+  print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+  for setting, remat, batch in tqdm(runs, unit="compile", file=sys.stderr):
+    overrides = dict(fisjax.parse_overrides(args.overrides))
+    overrides.update(SETTINGS[setting])
+    overrides.update({"train.remat": remat, "data.batch_size": batch,
+                      "train.mesh": {"data": -1, "fsdp": args.fsdp}})
+    config = fisjax.load_config(args.config, overrides)
+    r = measure(config, batch)
+    print(f"| {setting} | {remat} | {batch} | {r['devices']} | {r['arguments_gib']} | "
+          f"{r['temp_gib']} | {r['outputs_not_aliased_gib']} | {r['peak_gib']} | "
+          f"{r['trainable_params'] / 1e9:.3f} B | {r['compile_s']} |", flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
