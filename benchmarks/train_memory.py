@@ -11,7 +11,8 @@ SigLIP-So400m + DINOv2-L, bf16 compute, fp32 master weights). Per device, in GiB
 ``arguments`` (params + optimizer state + batch), ``temp`` (activations, gradients, workspace),
 ``outputs - aliased`` (the new state is written over the donated old one) and their sum, the
 peak the program needs. On the CPU this is XLA:CPU's plan, not a GPU's (other fusion, and bf16
-dots may run in f32); ``--devices N`` fakes N CPU devices for FSDP.
+dots may run in f32), compiled at LLVM optimisation level 0 (same buffer assignment, faster);
+``--devices N`` fakes N CPU devices for FSDP.
 
 Settings: ``full`` (everything trains), ``frozen_vision`` (``train.freeze=("^vision/",)``),
 ``lora32`` (frozen vision, LoRA r=32 on every dense of the LLM blocks, the LLM base frozen),
@@ -69,7 +70,10 @@ def measure(config, batch_size: int) -> dict:
   training = train_step.make_training(config, fis.init_params, losses.fis_loss, mesh)
   batch = abstract_batch(config, batch_size, sharding.batch_sharding(mesh))
   t0 = time.perf_counter()
-  compiled = training.step.lower(training.abstract_state, batch).compile()
+  # LLVM's optimisation level changes the machine code, not XLA's buffer assignment (the HLO
+  # passes that decide what is live when): the same memory analysis, a much faster compile.
+  options = {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else {}
+  compiled = training.step.lower(training.abstract_state, batch).compile(compiler_options=options)
   seconds = time.perf_counter() - t0
   m = compiled.memory_analysis()
   gib = 2.0 ** 30
