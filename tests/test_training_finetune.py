@@ -223,3 +223,17 @@ def test_remat_gives_the_same_loss_and_gradients():
     config.train.remat_policy = "some_policy"
   with pytest.raises(ValueError, match="config.train.remat_policy"):
     train_step.model_config_for_training(config)
+
+
+def test_fis7b_finetune_is_the_authors_recipe():
+  """configs/fis7b.py:finetune against the authors' train.sh / conf/vla.py values."""
+  from fisjax.config import load_config  # noqa: PLC0415
+  config = load_config(toy.ROOT + "/configs/fis7b.py:finetune,variant1")
+  t = config.train
+  schedule = train_step.learning_rate_schedule(t)
+  lrs = [float(schedule(s)) for s in (0, 1, t.steps // 2, t.steps)]
+  assert lrs == [float(jnp.float32(2e-5))] * 4  # constant
+  assert (t.weight_decay, t.grad_clip, config.data.batch_size) == (0.0, 1.0, 48)
+  assert t.freeze == () and t.remat == "block" and dict(t.mesh) == {"data": 1, "fsdp": -1}
+  assert config.model.system1_inputs == ("image", "state")  # tiny.py's options still apply
+  assert load_config(toy.ROOT + "/configs/fis7b.py").train.remat == "none"

@@ -157,14 +157,13 @@ def load(config, target: Any, rng: jax.Array) -> tuple[dict, dict]:
                                  if p in present})
     restored = load_lib.flatten(_restore_subset(path, subset))
     flat = {p: restored[p] for p in report.mapped}
+    flat.update(load_lib.init_leaves(config, rng, report.left_at_init))
   else:
-    try:
+    try:  # (its left-at-init leaves are init_params's for ``rng``)
       params, report = load_lib.load_pretrained(config, paths, rng=rng, as_numpy=True)
     except load_lib.CheckpointMismatch as e:
       raise ValueError(f"config.init.weights: {e}") from e
-    flat = {p: v for p, v in load_lib.flatten(params).items() if p not in report.left_at_init}
-  init = load_lib.init_leaves(config, rng, report.left_at_init)
-  flat.update(init)
+    flat = load_lib.flatten(params)
   out = {}
   for p, a in flat_target.items():
     v = flat[p]
