@@ -3,6 +3,7 @@
     python benchmarks/train_memory.py --settings full,frozen_vision,lora32 --remat none,block \
         --batches 1,2,4,8
     python benchmarks/train_memory.py --devices 8 --fsdp 8 --settings full --batches 8
+    python benchmarks/train_memory.py --state-only --remat none --batches 1   # seconds, no compile
 
 For each setting, remat mode and batch size: ``jax.jit(train_step).lower(abstract state,
 abstract batch).compile().memory_analysis()`` of fisjax's real train step (fisjax/training:
@@ -88,6 +89,27 @@ def measure(config, batch_size: int) -> dict:
           "compile_s": round(seconds, 1), "devices": len(mesh.devices.flat)}
 
 
+def state_bytes(config) -> dict:
+  """Per-device bytes of the train state from its abstract shapes and shardings alone (no
+  compile): params, optimizer state, and the largest device's share under FSDP."""
+  import jax  # noqa: PLC0415
+  import numpy as np  # noqa: PLC0415
+
+  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  mesh = sharding.make_mesh(config.train.mesh)
+  training = train_step.make_training(config, fis.init_params, lambda *a: None, mesh)
+
+  def per_device(tree) -> float:
+    return sum(int(np.prod(x.sharding.shard_shape(x.shape))) * x.dtype.itemsize
+               for x in jax.tree.leaves(tree)) / 2.0 ** 30
+
+  st = training.abstract_state
+  return {"params_gib": round(per_device(st["params"]), 2),
+          "opt_state_gib": round(per_device(st["opt_state"]), 2),
+          "devices": len(mesh.devices.flat)}
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--config", default=os.path.join(ROOT, "configs", "fis7b.py"))
@@ -96,6 +118,8 @@ def main(argv=None) -> int:
   parser.add_argument("--batches", default="1,2,4,8")
   parser.add_argument("--devices", type=int, default=1, help="fake CPU devices (before JAX)")
   parser.add_argument("--fsdp", type=int, default=1, help="mesh fsdp size (the rest: data)")
+  parser.add_argument("--state-only", action="store_true",
+                      help="only the train state's per-device size, from shapes (no compile)")
   parser.add_argument("--set", dest="overrides", action="append", default=[],
                       metavar="FIELD=VALUE", help="config override, e.g. model.llm.depth=4")
   args = parser.parse_args(argv)
@@ -123,6 +147,11 @@ def main(argv=None) -> int:
     overrides.update({"train.remat": remat, "data.batch_size": batch,
                       "train.mesh": {"data": -1, "fsdp": args.fsdp}})
     config = fisjax.load_config(args.config, overrides)
+    if args.state_only:
+      r = state_bytes(config)
+      print(f"| {setting} | {remat} | - | {r['devices']} | params {r['params_gib']} + optimizer "
+            f"{r['opt_state_gib']} | | | | | |", flush=True)
+      continue
     r = measure(config, batch)
     print(f"| {setting} | {remat} | {batch} | {r['devices']} | {r['arguments_gib']} | "
           f"{r['temp_gib']} | {r['outputs_not_aliased_gib']} | {r['peak_gib']} | "

@@ -181,6 +181,7 @@ def test_bf16_storage_and_frozen_bf16():
     run(toy.toy_config(param_dtype="float16"), toy.init_fn, toy.loss_fn, [])
 
 
+@pytest.mark.slow  # ~1 min on 2 shared cores: two gradient compiles
 def test_remat_gives_the_same_loss_and_gradients():
   """Per-block remat under two policies vs none: the tiny LLaMA LM and a ViT tower."""
   config = mt.micro_config()

@@ -277,7 +277,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   """Trains ``config`` in ``workdir``, resuming from its latest checkpoint.
 
   Args:
-    config: the full config (``configs/tiny.py``); ``config.train`` drives this loop.
+    config: the full config (``configs/tiny.py``); ``config.train`` drives this loop. A fresh
+      run with ``config.init.weights`` starts from those weights (fisjax/training/init_weights.py).
     workdir: checkpoints, ``metrics.jsonl``, TensorBoard events and the learning curve go here.
     init_fn: ``init_fn(config, rng) -> params``; defaults to ``fisjax.init_params``.
     loss_fn: ``loss_fn(params, model_config, batch, rng) -> (loss, metrics)``; defaults to
