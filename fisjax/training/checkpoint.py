@@ -38,6 +38,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from fisjax.models import lora
 from fisjax.training import guard
 
 _JSON_ITEMS = ("data", "norm_stats", "config")
@@ -306,7 +307,9 @@ def _read_for_inference(manager, directory: str, step: int, ema: bool) -> dict:
                                             target),
           partial_restore=True),
       norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore()))
-  return {"step": step, "params": out["state"][key],
+  # A LoRA run's adapters are folded into the kernels: the policy and an export see plain params.
+  params = lora.merge(out["state"][key], (out["config"].get("model") or {}).get("lora"))
+  return {"step": step, "params": params,
           "norm_stats": from_jsonable(out["norm_stats"]), "config": out["config"]}
 
 
@@ -315,7 +318,9 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
   """Params, normalisation stats and config of a run, for evaluation and serving.
 
   Only the params (or EMA params) are read, not the optimizer state, onto this process's first
-  local device whatever mesh wrote them. Nothing on disk is changed.
+  local device whatever mesh wrote them. Nothing on disk is changed. A LoRA run's adapters
+  come merged into the kernels (:func:`fisjax.models.lora.merge`): the params are the model's
+  plain tree.
 
   Args:
     workdir: the run's directory (holding ``checkpoints/``).
