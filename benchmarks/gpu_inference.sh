@@ -19,7 +19,7 @@ timeout 200 python3 benchmarks/train_memory.py --settings lora32 --remat block,n
   2>&1 | tee "$OUT/train_memory.log"
 timeout 90 python3 benchmarks/train_memory.py --settings full --remat block --batches 1 \
   2>&1 | tee -a "$OUT/train_memory.log"
-timeout 220 python3 benchmarks/gpu_fis7b.py --no-train --no-pieces --chunks 1,8 --iters 20 \
+timeout 290 python3 benchmarks/gpu_fis7b.py --no-train --no-pieces --chunks 1,8 --iters 20 \
   --variants xla+pallas --json "$OUT/inference.json" 2>&1 | tee "$OUT/inference.log"
-timeout 60 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
+timeout 40 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --requests 200 2>&1 | tee "$OUT/serve.log"
