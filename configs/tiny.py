@@ -208,6 +208,9 @@ def get_config(arg: str | None = None):
   # time on 2 cores: docs/benchmarks.md, "Model".
   data.batch_size = 16
   data.shuffle_seed = 0  # seeds shuffling, System 2 offsets j, mixture draws, augmentation
+  # System 2's frame in training is j * stride steps back, j < slow_fast_ratio: "runner" takes
+  # the runner's stride (H open loop, 1 with eval.temporal_ensemble), "steps" always 1.
+  data.latent_age = "runner"
   # Episodes decoded into memory at once per dataset and host: a smaller shard stays in memory
   # for the whole run; a larger one streams through blocks of this many episodes.
   data.cache_episodes = 2000

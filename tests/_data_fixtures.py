@@ -144,6 +144,7 @@ def tiny_config(data_dir, **entry):
   config.model.pointcloud.num_points = POINTS
   config.model.action_chunk = 3
   config.model.slow_fast_ratio = 4
+  config.data.latent_age = "steps"  # j < 4 steps back whatever H (the windows' tests are of it)
   config.data.batch_size = 8
   config.data.prefetch = 2
   fields = dict(name="fisjax_sim", data_dir=str(data_dir), weight=1.0, mapping="fisjax_sim",

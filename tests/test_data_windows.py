@@ -3,7 +3,11 @@
 import numpy as np
 import pytest
 
-from fisjax.data.windows import EpisodeBlock, window_steps
+import ml_collections
+from test_runner import StubPolicy, _run_loop
+
+from fisjax.data.windows import EpisodeBlock, latent_age_stride, sample_offsets, window_steps
+from fisjax.inference.runner import ControlLoop
 
 
 def test_window_steps_by_hand():
@@ -83,3 +87,21 @@ def test_block_windows_without_plan():
   w = _block().windows(np.array([3]), np.array([1]), 3, _fake_prompt, use_plan=False)
   assert "".join(chr(c) for c in w["tokens"][0][:5]) == "go 1|"
   np.testing.assert_array_equal(w["tokens"][0][5:11], [0, 1, 1, 1, 2, 1])
+
+
+@pytest.mark.parametrize("horizon,ensemble", [(3, False), (3, True), (1, False)])
+def test_training_latent_ages_are_the_runners(horizon, ensemble):
+  """``data.latent_age="runner"``: the System 2 offsets training draws are distributed as the
+  latent ages of the control loop's System 1 calls (open loop: multiples of H; with temporal
+  ensembling: every step)."""
+  ratio = 4
+  loop = ControlLoop(StubPolicy(horizon=horizon, ratio=ratio), temporal_ensemble=ensemble)
+  _, infos, _ = _run_loop(loop, ratio * horizon * 6, batch=1)
+  runner = [int(i["latent_age"]) for i in infos if bool(i["system1"])]
+  config = ml_collections.ConfigDict({
+      "model": {"action_chunk": horizon, "slow_fast_ratio": ratio},
+      "data": {"latent_age": "runner"}, "eval": {"temporal_ensemble": ensemble}})
+  j = sample_offsets(np.random.default_rng(0), ratio, 4000, latent_age_stride(config))
+  ages, counts = np.unique(runner, return_counts=True)
+  np.testing.assert_array_equal(np.unique(j), ages)
+  np.testing.assert_allclose(np.bincount(j)[ages] / len(j), counts / counts.sum(), atol=0.03)

@@ -52,7 +52,7 @@ from fisjax.data import normalization
 from fisjax.data import points as points_lib
 from fisjax.data import rlds
 from fisjax.data import validation
-from fisjax.data.windows import EpisodeBlock, PromptFn, sample_offsets
+from fisjax.data.windows import EpisodeBlock, PromptFn, latent_age_stride, sample_offsets
 
 STATE_VERSION = 1
 # Separate random streams for separate purposes (entropy prefixes of np.random.SeedSequence).
@@ -346,6 +346,7 @@ class TrainLoader:
     self.weights = weights / weights.sum()
     self.return_info = return_info
     self._batch_spec = spec.training_batch(config.model, tuple(config.model.system1_inputs))
+    self._latent_stride = latent_age_stride(config)
     self._prompt_fn = prompt_fn or make_prompt_fn(config.model)
     self._augment = dict(_DEFAULT_AUGMENT)
     for key in _DEFAULT_AUGMENT:
@@ -431,7 +432,7 @@ class TrainLoader:
     rng = _rng(self.seed, _BATCH, self.process_index, position["batch"])
     choice = (rng.choice(len(self._datasets), size=b, p=self.weights)
               if len(self._datasets) > 1 else np.zeros(b, np.int64))
-    j = sample_offsets(rng, model.slow_fast_ratio, b)
+    j = sample_offsets(rng, model.slow_fast_ratio, b, self._latent_stride)
     want_cloud = validation.needs_point_cloud(model)
     s2_cloud = "point_cloud" in tuple(model.system2_inputs)
     num_points = int(model.pointcloud.num_points)

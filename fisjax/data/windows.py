@@ -28,11 +28,30 @@ import numpy as np
 PromptFn = Callable[[str, "str | None", np.ndarray], Mapping[str, np.ndarray]]
 
 
-def sample_offsets(rng: np.random.Generator, slow_fast_ratio: int, size: int) -> np.ndarray:
-  """``j`` [size] int64, uniform in ``0 .. slow_fast_ratio-1``."""
+def sample_offsets(rng: np.random.Generator, slow_fast_ratio: int, size: int,
+                   stride: int = 1) -> np.ndarray:
+  """``j`` [size] int64, uniform in ``{0, stride, .., (slow_fast_ratio - 1) stride}``."""
   if slow_fast_ratio < 1:
     raise ValueError(f"slow_fast_ratio must be >= 1; got {slow_fast_ratio}")
-  return rng.integers(0, slow_fast_ratio, size=size)
+  return stride * rng.integers(0, slow_fast_ratio, size=size)
+
+
+def latent_age_stride(config) -> int:
+  """Control steps between two System 1 calls that share a System 2 latent at inference, so
+  that training's latents are as old as the runner's (``config.data.latent_age``).
+
+  The runner refreshes System 2 on every ``slow_fast_ratio``-th System 1 call; System 1 runs
+  every step with temporal ensembling (``eval.temporal_ensemble``) and once per executed chunk
+  of H steps otherwise, so its latent is ``j * stride`` steps old, ``j < slow_fast_ratio``.
+  ``"runner"``: that stride; ``"steps"``: 1 (``j`` steps whatever H).
+  """
+  mode = config.data.get("latent_age", "steps")  # runs saved before the field: steps
+  if mode == "steps":
+    return 1
+  if mode != "runner":
+    raise ValueError(f"config.data.latent_age: expected 'runner' or 'steps', got {mode!r}")
+  ensemble = bool(config.get("eval", {}).get("temporal_ensemble", False))
+  return 1 if ensemble else int(config.model.action_chunk)
 
 
 def window_steps(t: np.ndarray, j: np.ndarray, length: np.ndarray, chunk: int):
