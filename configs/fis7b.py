@@ -55,6 +55,7 @@ def get_config(arg: str | None = None):
   model.s1_blocks = 2  # System 1 = the last 2 of the 32 LLaMA blocks
   model.system2_layout = "openvla"  # [BOS | vision | prompt], the sequence OpenVLA was trained on
   model.latent_norm = True  # System 1 reads the final-RMSNormed latent, as the official code
+  model.system1_layout = "official"  # fresh image + points before the prompt's latents
   model.s1_act = "gelu_tanh"  # the official ActionEmbedder / FinalLayer GELU
   model.action_head_norm = True  # the official FinalLayer: RMSNorm, then D -> D -> A
   model.slow_fast_ratio = 4  # System 2 once per 4 System 1 steps (the paper's 1:4)

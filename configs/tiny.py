@@ -72,6 +72,9 @@ def get_config(arg: str | None = None):
   # System 2's order: "vision_first" [vision | BOS prompt] or "openvla" [BOS | vision | prompt].
   model.system2_layout = "vision_first"
   model.latent_norm = False  # True: the latent System 1 reads is final-RMSNormed (official code)
+  # System 1's order: "appended" [latent | image | points | state] or "official" (the fresh
+  # image and points after the latent's slow image, before its prompt; state last).
+  model.system1_layout = "appended"
   model.s1_act = "gelu"  # System 1's MLPs (state, action, head): "gelu" or "gelu_tanh" (official)
   model.action_head_norm = False  # True: the official FinalLayer's RMSNorm before the action head
   model.dtype = "float32"  # compute dtype ("bfloat16" for mixed precision); params stay float32

@@ -343,6 +343,48 @@ def test_official_action_head_and_embedders_match_timm():
   np.testing.assert_allclose(np.asarray(got_embed), ref_embed.numpy(), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("s2_layout", ["vision_first", "openvla"])
+def test_official_system1_layout_by_hand_and_cache_exact(s2_layout):
+  """``system1_layout="official"``: System 1's prefix is ``[latent's observation tokens (after
+  BOS in the openvla layout) | fresh image | points | latent's prompt .. | state]``, RoPE
+  positions counting only the valid tokens (checked against a hand-built layout), and the
+  prefix-cached denoising equals the one-pass System 1 on it."""
+  config = micro_config(**{"model.system1_layout": "official", "model.system2_layout": s2_layout})
+  c = config.model
+  params = random_params(config)
+  model = FiSVLA(c)
+  obs = random_obs(c, 2, seed=6, lengths=[7, 5], targets=[2, 1])
+  apply = lambda method, *a: fast_jit(lambda p, *a: model.apply({"params": p}, *a,
+                                                                method=method))(params, *a)
+  s2 = apply(FiSVLA.system2, obs)
+  x, valid, positions, start = apply(lambda m, la, lm, o: m._s1_prefix(la, lm, o), s2.latent,
+                                     s2.latent_mask, obs)
+  fresh = apply(lambda m, o: m._observation_tokens(o, ("image", "point_cloud")), obs)
+  state = apply(lambda m, o: m._observation_tokens(o, ("state",)), obs)
+  n_img = len(c.cameras) * (c.image_size // c.vision.patch_size) ** 2  # the slow image
+  split = n_img + (1 if s2_layout == "openvla" else 0)
+  n_fresh = fresh.shape[1]
+  lat, lm = np.asarray(s2.latent), np.asarray(s2.latent_mask)
+  want = np.concatenate([lat[:, :split], np.asarray(fresh), lat[:, split:], np.asarray(state)], 1)
+  np.testing.assert_array_equal(np.asarray(x), want)
+  want_valid = np.concatenate([lm[:, :split], np.ones((2, n_fresh), bool), lm[:, split:],
+                               np.ones((2, 1), bool)], 1)
+  np.testing.assert_array_equal(np.asarray(valid), want_valid)
+  for row in range(2):  # the valid tokens count 0, 1, 2, ... in sequence order
+    np.testing.assert_array_equal(np.asarray(positions)[row][want_valid[row]],
+                                  np.arange(want_valid[row].sum()))
+  np.testing.assert_array_equal(np.asarray(start), want_valid.sum(1))
+  t, xs = _draws(c, 2, 2, seed=9)
+  cached = apply(lambda m, la, lm, o: m.system1_denoise(
+      m.system1_prefix(la, lm, o, 2 * (1 + c.action_chunk)), t, xs), s2.latent, s2.latent_mask,
+      obs)
+  for i in range(2):
+    ref = apply(lambda m, la, lm, o, i=i: m.system1(la, lm, o, t[:, i], xs[:, i]), s2.latent,
+                s2.latent_mask, obs)
+    rel = np.abs(np.asarray(cached)[:, i] - np.asarray(ref)).max() / np.abs(np.asarray(ref)).max()
+    assert rel <= 1e-5, (i, rel)
+
+
 # --- 6. input validation ----------------------------------------------------------------------
 
 def _bad(obs, **changes):

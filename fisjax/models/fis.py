@@ -16,13 +16,13 @@ parameters are small MLPs: ``state_encoder`` (the backbone's; state -> one token
 
 Where System 1's sequence differs from the official code's:
 
-- The official code inserts System 1's tokens right after the prompt, inside the latent
-  sequence; ours appends them after the latent (contract in docs/design.md) and masks the
-  latent's padding and target tokens. With one shared block (k = 1) that is the same attention
-  pattern; with k > 1 the prompt's latents in block L-k+1 do not see the fresh observation
-  tokens, while in the official layout they do. RoPE positions of System 1's tokens continue
-  from the number of valid latent tokens (the prompt's end), so the relative positions are the
-  official ones whatever the padding.
+- The official code inserts the fresh image and point tokens after the latent's slow image,
+  before its prompt (``config.model.system1_layout="official"``, fis7b's), so that in block
+  L-k the prompt's latents attend to the current frame and block L-k+1's action tokens read
+  the updated prompt. ``"appended"`` (the tiny config's) puts them after the whole latent: with
+  one shared block (k = 1) the same attention, with k > 1 not. Either way the latent's padding
+  and target tokens are masked, and RoPE positions count only the valid tokens in sequence
+  order, so the relative positions are the official ones whatever the padding.
 - The action head reads the outputs AT the H action positions, after the shared final norm
   (HF's last ``hidden_states`` entry is normed), and its last layer starts at zero, so an
   untrained model predicts eps = 0. The official ``FinalLayer`` adds its own RMSNorm (eps 1e-6)
@@ -46,7 +46,18 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from fisjax.models import interface, layers, llama, objectives, sampler
-from fisjax.models.vlm import VLM, Obs, S2Output, _ones_bool
+from fisjax.models.vlm import VLM, Obs, S2Output, _ones_bool, num_tokens, system2_layout
+
+SYSTEM1_LAYOUTS = ("appended", "official")
+
+
+def system1_layout(c) -> str:
+  """``config.model.system1_layout``, validated; runs saved before the field: "appended"."""
+  layout = c.get("system1_layout", "appended")
+  if layout not in SYSTEM1_LAYOUTS:
+    raise ValueError(f"config.model.system1_layout: expected one of {SYSTEM1_LAYOUTS}, got "
+                     f"{layout!r}")
+  return layout
 
 
 @flax.struct.dataclass
@@ -77,6 +88,7 @@ class FiSVLA(VLM):
   def setup(self):
     super().setup()
     c = self.config
+    system1_layout(c)  # ValueError naming config.model.system1_layout
     d = c.llm.width
     act = c.get("s1_act", "gelu")  # runs saved before the field: exact GELU
     self.timestep_embed = layers.TimestepEmbed(d, self.dtype)
@@ -86,17 +98,31 @@ class FiSVLA(VLM):
     self.action_head = layers.MLP((d, c.action_dim), act=act, dtype=self.dtype, zero_last=True)
 
   def _s1_prefix(self, latent, latent_mask, obs, encoded=None):
-    """(x, valid, positions, position of the first suffix token) of the S1 prefix."""
-    pre = self._observation_tokens(obs, self.config.system1_inputs, encoded)
-    b, t2 = latent_mask.shape
-    n_pre = pre.shape[1]
-    x = jnp.concatenate([latent.astype(self.dtype), pre], axis=1)
-    valid = jnp.concatenate([latent_mask, _ones_bool(b, n_pre)], axis=1)
-    start = jnp.sum(latent_mask, axis=1).astype(jnp.int32)  # the prompt's end
-    positions = jnp.concatenate([
-        jnp.broadcast_to(jnp.arange(t2, dtype=jnp.int32), (b, t2)),
-        start[:, None] + jnp.arange(n_pre, dtype=jnp.int32)], axis=1)
-    return x, valid, positions, start + n_pre
+    """(x, valid, positions, position of the first suffix token) of the S1 prefix.
+
+    ``system1_layout="appended"``: ``[latent | image | points | state]``. ``"official"``: the
+    fresh image and point tokens inserted after the latent's observation tokens (and BOS, in
+    the "openvla" System 2 layout), before its prompt: ``[.. slow image | image | points |
+    prompt .. | state]``. RoPE positions count the valid tokens in sequence order, so padding
+    and target tokens (masked out) take no position.
+    """
+    c = self.config
+    inputs = tuple(c.system1_inputs)
+    b = latent_mask.shape[0]
+    latent = latent.astype(self.dtype)
+    if system1_layout(c) == "official":
+      fresh = self._observation_tokens(obs, tuple(i for i in inputs if i != "state"), encoded)
+      state = self._observation_tokens(obs, tuple(i for i in inputs if i == "state"), encoded)
+      split = num_tokens(c, c.system2_inputs) + (1 if system2_layout(c) == "openvla" else 0)
+      x = jnp.concatenate([latent[:, :split], fresh, latent[:, split:], state], axis=1)
+      valid = jnp.concatenate([latent_mask[:, :split], _ones_bool(b, fresh.shape[1]),
+                               latent_mask[:, split:], _ones_bool(b, state.shape[1])], axis=1)
+    else:
+      pre = self._observation_tokens(obs, inputs, encoded)
+      x = jnp.concatenate([latent, pre], axis=1)
+      valid = jnp.concatenate([latent_mask, _ones_bool(b, pre.shape[1])], axis=1)
+    count = jnp.cumsum(valid.astype(jnp.int32), axis=1)
+    return x, valid, jnp.maximum(count - 1, 0), count[:, -1]
 
   def _s1_suffix(self, timesteps, noisy_actions):
     """[..., ] timesteps, [..., H, A] actions -> [..., 1 + H, D] (timestep token first)."""
