@@ -30,7 +30,7 @@ metadata, else from ``--config``.
 
 from __future__ import annotations
 
-import fisjax  # noqa: F401  isort: skip  (sets XLA flags before JAX starts)
+import fisjax  # isort: skip  (sets XLA flags before JAX starts)
 
 import os
 import sys

@@ -19,7 +19,7 @@ system. See fisjax/training/distributed.py.
 
 from __future__ import annotations
 
-import fisjax  # noqa: F401  isort: skip  (sets XLA flags before JAX starts)
+import fisjax  # isort: skip  (sets XLA flags before JAX starts)
 
 import sys
 
@@ -46,7 +46,7 @@ def main(argv):
     # The sim dataset is collected first when it is missing (config.data.build_if_missing),
     # after the trainer's config checks.
     trainer.train(_CONFIG.value, _WORKDIR.value, prepare_data=datagen.ensure_sim_dataset)
-  except Exception as e:  # noqa: BLE001  (re-raised below unless the user acts on it)
+  except Exception as e:
     # A damaged dataset folder too (fisjax.data.rlds.DatasetError; imported only by the loader).
     dataset_error = getattr(sys.modules.get("fisjax.data.rlds"), "DatasetError", None)
     user_errors = (trainer.ConfigError, trainer.NonFiniteError, trainer.UnavailableError,

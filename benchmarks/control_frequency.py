@@ -1,4 +1,5 @@
-"""Control frequency of one robot: the synchronous runner at 1:1 against the asynchronous one at 1:n.
+"""Control frequency of one robot: the synchronous runner at 1:1 against the asynchronous one
+at 1:n.
 
     python benchmarks/control_frequency.py --config configs/tiny.py
     python benchmarks/control_frequency.py --config configs/tiny.py --steps 64 --ratio 4
@@ -25,15 +26,15 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+import fisjax  # isort: skip  (XLA flags before JAX starts)
 
-import json  # noqa: E402
-import time  # noqa: E402
+import json
+import time
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import app, flags, logging  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+import jax
+import numpy as np
+from absl import app, flags, logging
+from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _STEPS = flags.DEFINE_integer("steps", 48, "Timed control steps per row (a multiple of ratio).")
@@ -45,9 +46,10 @@ _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions per row; the me
 def synthetic_stats(model) -> dict:
   """BOUNDS_Q99 statistics of plausible ranges (m, rad per step; gripper unnormalised)."""
   mask = [True] * (model.action_dim - 1) + [False]
-  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}  # noqa: E731
+  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}
   return {"action": stat([-0.05] * 3 + [-0.2] * 3 + [0.0], [0.05] * 3 + [0.2] * 3 + [1.0]),
-          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0], [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
+          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0],
+                        [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
 
 
 def robot_obs(model, seed: int = 0) -> dict:
@@ -91,8 +93,8 @@ def time_runner(runner, obs, steps: int, warmup: int, repeats: int) -> dict:
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
-  from fisjax.inference.runner import Runner  # noqa: PLC0415
+  from fisjax.inference import policy as policy_lib
+  from fisjax.inference.runner import Runner
 
   config = _CONFIG.value
   m = config.model
@@ -101,7 +103,7 @@ def main(argv):
   policy_fn = policy_lib.make_policy_fn(config, synthetic_stats(m))
   obs = robot_obs(m)
   rows = {}
-  for name, options in ((f"sync 1:1", dict(slow_fast_ratio=1)),
+  for name, options in (("sync 1:1", dict(slow_fast_ratio=1)),
                         (f"sync 1:{n}", dict(slow_fast_ratio=n)),
                         (f"async 1:{n}", dict(slow_fast_ratio=n, asynchronous=True))):
     with Runner(policy_fn, params, **options) as runner:

@@ -32,9 +32,9 @@ SMALL_VISION = {f"model.vision.{t}.{k}": v for t in ("siglip", "dino")
 
 def generate(directory: str, layers: int, dtype: str, shard_bytes: int) -> int:
   """Writes the checkpoint shard by shard (one shard's tensors in memory at a time)."""
-  import ml_dtypes  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from safetensors.numpy import save_file  # pylint: disable=import-outside-toplevel
+  import ml_dtypes
+  import numpy as np
+  from safetensors.numpy import save_file
 
   np_dtype = {"bfloat16": ml_dtypes.bfloat16, "float32": np.float32}[dtype]
   shapes = {"model.embed_tokens.weight": (VOCAB, WIDTH)}
@@ -79,10 +79,10 @@ def generate(directory: str, layers: int, dtype: str, shard_bytes: int) -> int:
 
 def measure(src: str, out: str, layers: int, dtype: str) -> dict:
   """Runs the convert command here (call in a fresh process) and returns memory figures."""
-  import resource  # pylint: disable=import-outside-toplevel
-  import threading  # pylint: disable=import-outside-toplevel
+  import resource
+  import threading
 
-  import psutil  # pylint: disable=import-outside-toplevel
+  import psutil
 
   proc = psutil.Process()
   peak = {"rss": 0}
@@ -93,9 +93,9 @@ def measure(src: str, out: str, layers: int, dtype: str) -> dict:
       peak["rss"] = max(peak["rss"], proc.memory_info().rss)
       time.sleep(0.01)
 
-  import jax  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+  import jax  # noqa: F401
 
-  from fisjax.weights import convert  # pylint: disable=import-outside-toplevel
+  from fisjax.weights import convert
 
   baseline = proc.memory_info().rss  # after importing jax and fisjax
   thread = threading.Thread(target=sample, daemon=True)
@@ -140,7 +140,7 @@ def main():
                         args.dtype, "--_measure", src, out], capture_output=True, text=True)
   if run.returncode != 0:
     sys.exit(run.stdout[-3000:] + run.stderr[-3000:])
-  line = next(l for l in run.stdout.splitlines() if l.startswith("RESULT "))
+  line = next(ln for ln in run.stdout.splitlines() if ln.startswith("RESULT "))
   r = json.loads(line[len("RESULT "):])
   gib = 1 << 30
   shards = len([f for f in os.listdir(src) if f.endswith(".safetensors")])

@@ -6,8 +6,8 @@
 Rows: a jitted ``jax.grad`` of ``sum(sin(mlp(x)))`` with respect to the params and the input,
 for the LLaMA SwiGLU MLP ``down(silu(gate(x)) * up(x))`` built from flax's ``nn.Dense`` on
 ``[B, T, D]`` and from ``fisjax.models.layers.Dense`` (the leading axes merged into one, a 2-D
-matmul); timed in one process, the two interleaved over repeats, medians of medians. The two outputs are compared
-too, so the ratio is between the same arithmetic.
+matmul); timed in one process, the two interleaved over repeats, medians of medians. The two
+outputs are compared too, so the ratio is between the same arithmetic.
 """
 
 from __future__ import annotations
@@ -18,15 +18,15 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fisjax  # noqa: E402, F401  isort: skip  (XLA flags before JAX starts)
+import fisjax  # noqa: F401  isort: skip  (XLA flags before JAX starts)
 
-import flax.linen as nn  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-from policy_pieces import median_ms  # noqa: E402  (benchmarks/, on the path as the script's dir)
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from policy_pieces import median_ms
 
-from fisjax.models import layers  # noqa: E402
+from fisjax.models import layers
 
 
 def swiglu(dense_cls, hidden: int, width: int):

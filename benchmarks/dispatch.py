@@ -18,7 +18,7 @@ Results in docs/benchmarks.md ("Dispatch").
 
 from __future__ import annotations
 
-import fisjax  # noqa: F401  isort: skip  (sets XLA flags before JAX starts)
+import fisjax  # isort: skip  (sets XLA flags before JAX starts)
 
 import argparse
 import json

@@ -44,7 +44,7 @@ def parse_args(argv=None):
 
 
 def _config(args):
-  import fisjax  # noqa: PLC0415
+  import fisjax
 
   overrides = {}
   if args.batch is not None:
@@ -62,10 +62,10 @@ def _config(args):
 
 
 def stage(args) -> dict:
-  import jax  # noqa: PLC0415
+  import jax
 
-  import fisjax  # noqa: PLC0415
-  from fisjax import compile_cache, utils  # noqa: PLC0415
+  import fisjax
+  from fisjax import compile_cache, utils
 
   compile_cache.use_compilation_cache(os.path.join(args.dir, "xla_cache"))
   utils.compilation_cache_counts()
@@ -73,17 +73,17 @@ def stage(args) -> dict:
   t0 = time.perf_counter()
   prep = {}
   if args.stage == "collect":
-    from fisjax.datagen import collect  # noqa: PLC0415
-    from fisjax.sim import episodes  # noqa: PLC0415
+    from fisjax.datagen import collect
+    from fisjax.sim import episodes
     collect.collect(args.tasks, args.episodes, os.path.join(args.dir, "data"),
                     settings=episodes.settings_from_config(config), progress=False,
                     log=lambda *_: None)
   else:
-    import importlib  # noqa: PLC0415
+    import importlib
     evaluate = importlib.import_module("fisjax.eval.evaluate")
     jax.block_until_ready(fisjax.init_params(config, jax.random.PRNGKey(0)))
     for task in args.tasks.split(","):
-      prepared = evaluate._prepare_env(task, config, int(config.eval.episodes))  # noqa: SLF001
+      prepared = evaluate._prepare_env(task, config, int(config.eval.episodes))
       prep[task] = prepared["compile_s"]
   return {"stage": args.stage, "seconds": time.perf_counter() - t0, "prepare_s": prep,
           "cache": utils.compilation_cache_counts()}

@@ -1,4 +1,5 @@
-"""FiS-VLA 7B on one GPU: control frequency of fisjax beside a PyTorch reference, and the train step.
+"""FiS-VLA 7B on one GPU: control frequency of fisjax beside a PyTorch reference, and the train
+step.
 
     python benchmarks/gpu_fis7b.py                 # on an H100: everything, table last
     python benchmarks/gpu_fis7b.py --tiny          # on the CPU: tiny shapes, checks the script
@@ -81,7 +82,8 @@ def parse_args(argv=None):
   p.add_argument("--no-train", action="store_true", help="skip the training benchmark")
   p.add_argument("--no-inference", action="store_true", help="skip fisjax inference")
   p.add_argument("--no-pieces", action="store_true",
-                 help="skip timing System 1's and System 2's pieces alone (saves ~1 min of compiles)")
+                 help="skip timing System 1's and System 2's pieces alone (saves ~1 min of "
+                      "compiles)")
   p.add_argument("--variants", default="xla",
                  help="fisjax inference variants, comma-separated, each '+'-joined options: "
                       "attention 'xla' or 'cudnn' (jax.nn.dot_product_attention), 'pallas' "
@@ -125,7 +127,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fisjax import diffusion, models, sampling  # noqa: E402
-from fisjax.models import fis, init_rng, layers, pointcloud  # noqa: E402
+from fisjax.models import init_rng, layers, pointcloud  # noqa: E402
 from fisjax.models.fis import FiSVLA  # noqa: E402
 
 RESULTS: dict = {}
@@ -335,7 +337,7 @@ def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
   """The parts of System 1 and System 2, each jitted and timed alone."""
   c = mc
   r = {}
-  apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)  # noqa: E731
+  apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)
   vision = jax.jit(lambda p, im: apply(p, im, method=FiSVLA.encode_images))
   r["vision"] = jax_timed("  vision towers + projector (1 image)", vision, params,
                           obs[1]["images"])
@@ -363,7 +365,7 @@ def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
   schedule = sampling.sampling_schedule(c)
 
   def sample(p, pre, k):
-    eps_fn = lambda x, mt: apply(p, pre, mt, x, method=FiSVLA.system1_denoise)  # noqa: E731
+    eps_fn = lambda x, mt: apply(p, pre, mt, x, method=FiSVLA.system1_denoise)
     return diffusion.sample(schedule, eps_fn, k, (1, chunk, c.action_dim), sampler="ddim",
                             unroll=True)
 
@@ -410,8 +412,8 @@ def dispatch_cost(params) -> dict:
 def trace_kernels(log_dir: str) -> dict:
   """GPU kernels of the newest perfetto trace under ``log_dir`` (:func:`jax.profiler.trace`
   with ``create_perfetto_trace=True``): ``{name: [total ms, calls]}``."""
-  import glob  # noqa: PLC0415
-  import gzip  # noqa: PLC0415
+  import glob
+  import gzip
 
   files = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
   if not files:
@@ -488,7 +490,7 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
 
   fns = (s1, s2, both)
   sizes = [f._cache_size() for f in fns]
-  per = lambda lr: {k: (v / steps if k != "n" else v) for k, v in lr.items()}  # noqa: E731
+  per = lambda lr: {k: (v / steps if k != "n" else v) for k, v in lr.items()}
   r["loop_step"] = per(timed(lambda: loop(True), jax.block_until_ready, 1,
                              max(3, ARGS.iters // 10)))
   r["loop_step_separate"] = per(timed(lambda: loop(False), jax.block_until_ready, 1,
@@ -528,10 +530,10 @@ def _torch_imports():
   module = importlib.util.module_from_spec(spec)
   sys.modules[spec.name] = module  # kept alive: its finder and schemas live in its globals
   spec.loader.exec_module(module)
-  import timm  # noqa: PLC0415
-  import torch  # noqa: PLC0415
-  import transformers  # noqa: PLC0415
-  from transformers.models.llama import modeling_llama  # noqa: PLC0415
+  import timm
+  import torch
+  import transformers
+  from transformers.models.llama import modeling_llama
   return torch, timm, transformers, modeling_llama
 
 
@@ -567,7 +569,7 @@ def build_reference(mc, device):
               else "vit_so400m_patch14_siglip_224")
       kw = {"img_size": 224} if kind == "dino" else {}
       return timm.create_model(name, pretrained=False, num_classes=0, **kw)
-    from timm.models.vision_transformer import VisionTransformer  # noqa: PLC0415
+    from timm.models.vision_transformer import VisionTransformer
     extra = (dict(reg_tokens=v.num_registers, no_embed_class=True, init_values=1.0)
              if kind == "dino" else dict(class_token=False, global_pool="avg"))
     return VisionTransformer(img_size=mc.image_size, patch_size=mc.vision.patch_size,
@@ -592,11 +594,11 @@ def build_reference(mc, device):
     final_norm = ml.LlamaRMSNorm(d, eps=cfg.rms_norm_eps).to(dtype)
     # FiS-VLA's small System 1 modules (official: proprio_embedder, t_embedder, x_embedder,
     # final_layer), as two-layer MLPs at LLM width.
-    mlp = lambda i, o: nn.Sequential(nn.Linear(i, d), nn.GELU(), nn.Linear(d, o)).to(dtype)  # noqa: E731
+    mlp = lambda i, o: nn.Sequential(nn.Linear(i, d), nn.GELU(), nn.Linear(d, o)).to(dtype)
     state_enc, t_mlp = mlp(mc.state_dim, d), mlp(256, d)
     x_embed, head = mlp(mc.action_dim, d), mlp(d, mc.action_dim)
 
-  import inspect  # noqa: PLC0415
+  import inspect
   cache_kw = next(n for n in ("past_key_values", "past_key_value", "cache")
                   if n in inspect.signature(ml.LlamaDecoderLayer.forward).parameters)
   k = mc.s1_blocks
@@ -673,7 +675,7 @@ def build_reference(mc, device):
 
 def reference_inference(chunks) -> dict:
   mc = model_config(1).model
-  import torch  # noqa: PLC0415
+  import torch
   device = "cuda" if (torch.cuda.is_available() and not ARGS.tiny) else "cpu"
   log(f"\nPyTorch reference (eager, bf16, {device})")
   ref = build_reference(mc, device)
@@ -708,13 +710,14 @@ def reference_inference(chunks) -> dict:
   for chunk in chunks:
     rc = {}
     rc["system1"] = t(f"System 1 call, chunk {chunk}",
-                      lambda: ref["system1"](latent, pixels[1], pts_d, pts_s, state, chunk))
+                      lambda chunk=chunk: ref["system1"](latent, pixels[1], pts_d, pts_s, state,
+                                                         chunk))
     out = ref["system1"](latent, pixels[1], pts_d, pts_s, state, chunk)
     if not bool(torch.isfinite(out).all()):
       raise RuntimeError("reference System 1 gave non-finite actions")
     steps = max(n, ARGS.loop_steps - ARGS.loop_steps % n)
 
-    def loop():
+    def loop(steps=steps, chunk=chunk):
       lat = None
       for i in range(steps):
         if i % n == 0:
@@ -730,7 +733,7 @@ def reference_inference(chunks) -> dict:
     log(f"  control step, measured loop (1:{n}), chunk {chunk}     {rc['loop_step']['ms']:8.3f} ms "
         f"= {rc['hz']:.1f} Hz, {rc['actions_per_s']:.0f} actions/s")
     r[f"chunk{chunk}"] = rc
-  del ref
+  ref = None  # the reference's GPU memory goes before fisjax's measurements
   if device == "cuda":
     torch.cuda.synchronize()
     torch.cuda.empty_cache()
@@ -758,7 +761,7 @@ def train_model_flops(mc, text_len: int) -> float:
   patches = num_vision_tokens(mc)
   g = mc.pointcloud.num_groups[-1]
   nb = lambda v: v.depth + mc.vision.feature_layer + 1 if mc.vision.feature_layer < 0 else \
-      mc.vision.feature_layer  # noqa: E731  blocks built up to the feature layer
+      mc.vision.feature_layer
   dino, sig = mc.vision.dino, mc.vision.siglip
 
   def towers(n_img):  # n_img images; DINO adds cls + registers
@@ -770,7 +773,7 @@ def train_model_flops(mc, text_len: int) -> float:
 
   vis = dino.width + sig.width
   d = mc.llm.width
-  proj = lambda t: 2 * t * (vis * 4 * vis + 4 * vis * d + d * d)  # noqa: E731
+  proj = lambda t: 2 * t * (vis * 4 * vis + 4 * vis * d + d * d)
   fwd = 0.0
   s2_img = "image" in mc.system2_inputs
   s1_img = "image" in mc.system1_inputs
@@ -790,9 +793,9 @@ def train_model_flops(mc, text_len: int) -> float:
 
 
 def fisjax_training() -> dict:
-  from benchmarks.train_throughput import sequence_lengths, synthetic_batch  # noqa: PLC0415
-  from fisjax import losses  # noqa: PLC0415
-  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  from benchmarks.train_throughput import sequence_lengths, synthetic_batch
+  from fisjax import losses
+  from fisjax.training import sharding, train_step
 
   batches = [int(b) for b in ARGS.train_batches.split(",")]
   if ARGS.tiny:
@@ -823,7 +826,7 @@ def fisjax_training() -> dict:
         state, metrics = compiled(state, batch)
         jax.block_until_ready((state, metrics))
         ts.append(time.perf_counter() - t0)
-    except Exception as e:  # noqa: BLE001  out of memory: try the next, smaller batch
+    except Exception as e:
       msg = str(e).split("\n")[0][:200]
       log(f"  batch {b}: failed ({type(e).__name__}: {msg})")
       out["tried"].append({"batch": b, "error": msg})
@@ -834,7 +837,7 @@ def fisjax_training() -> dict:
     flops = train_model_flops(mc, mc.text.max_len) * b
     try:
       xla_flops = float(compiled.cost_analysis()["flops"])
-    except Exception:  # noqa: BLE001  cost analysis is not offered on every backend
+    except Exception:
       xla_flops = float("nan")
     stats = device.memory_stats() or {}
     tokens = sequence_lengths(mc)
@@ -890,7 +893,7 @@ def main():
             params, chunk, variant, pieces=vi == 0 and i == 0 and not ARGS.no_pieces,
             profile=vi == 0 and i == 0)
         save()
-      except Exception as e:  # noqa: BLE001  e.g. cuDNN refusing a shape: report, go on
+      except Exception as e:
         if vi == 0:
           raise
         log(f"  variant {variant['name']} failed: {type(e).__name__}: {str(e)[:400]}")

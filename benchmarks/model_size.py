@@ -14,13 +14,13 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+import fisjax  # isort: skip  (XLA flags before JAX starts)
 
-import jax  # noqa: E402
-from absl import app, flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+import jax
+from absl import app, flags
+from ml_collections import config_flags
 
-from fisjax.utils import param_breakdown  # noqa: E402
+from fisjax.utils import param_breakdown
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _DEPTH = flags.DEFINE_integer("depth", 2, "Path levels of the breakdown.")

@@ -16,12 +16,10 @@ import os
 import sys
 import time
 
-import numpy as np
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 
-import fisjax  # noqa: E402,F401  isort: skip  (XLA flags before JAX starts)
+import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
 from _model_testing import overfit_history  # noqa: E402
 
 

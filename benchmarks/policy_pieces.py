@@ -32,16 +32,16 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+import fisjax  # isort: skip  (XLA flags before JAX starts)
 
-import copy  # noqa: E402
-import time  # noqa: E402
+import copy
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import app, flags, logging  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags, logging
+from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _BATCH = flags.DEFINE_integer("batch", 20, "Envs per call (the evaluation's episodes per seed).")
@@ -76,8 +76,8 @@ def median_ms(fn, *args, iters: int) -> float:
 
 
 def time_variant(config, variant: str, batch: int, iters: int) -> dict:
-  from fisjax import models, sampling  # noqa: PLC0415
-  from fisjax.models import fis  # noqa: PLC0415
+  from fisjax import models, sampling
+  from fisjax.models import fis
 
   config = copy.deepcopy(config)
   config.model.variant = variant
@@ -106,12 +106,12 @@ def time_variant(config, variant: str, batch: int, iters: int) -> dict:
   for name, inputs in (("vision", ("image",)), ("point tokens", ("point_cloud",)),
                        ("vision + point tokens", tuple(m.system1_inputs))):
     enc = jax.jit(lambda p, o, inputs=inputs: model.apply(
-        {"params": p}, o, inputs, method=fis.FiSVLA._observation_tokens))  # pylint: disable=protected-access
+        {"params": p}, o, inputs, method=fis.FiSVLA._observation_tokens))
     rows[name] = median_ms(enc, params, obs, iters=iters)
   # The evaluation hands the policy the camera's depth: PolicyFn.model_obs turns it into the
   # cloud (and stacks the images, normalises the state) at every step.
-  from fisjax.data import normalization  # noqa: PLC0415
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.data import normalization
+  from fisjax.inference import policy as policy_lib
   rng = np.random.default_rng(2)
   stats = {name: normalization.compute_stats(rng.uniform(-1, 1, (64, dim)), [True] * dim)
            for name, dim in (("action", m.action_dim), ("state", m.state_dim))}

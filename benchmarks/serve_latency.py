@@ -29,16 +29,16 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+import fisjax  # isort: skip  (XLA flags before JAX starts)
 
-import json  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
+import json
+import threading
+import time
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import app, flags, logging  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+import jax
+import numpy as np
+from absl import app, flags, logging
+from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _REQUESTS = flags.DEFINE_integer("requests", 400, "Timed requests per path.")
@@ -51,9 +51,10 @@ _PAUSE = flags.DEFINE_float("pause_ms", 20.0, "Idle time before each timed call 
 def synthetic_stats(model) -> dict:
   """BOUNDS_Q99 statistics of plausible ranges (as benchmarks/control_frequency.py)."""
   mask = [True] * (model.action_dim - 1) + [False]
-  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}  # noqa: E731
+  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}
   return {"action": stat([-0.05] * 3 + [-0.2] * 3 + [0.0], [0.05] * 3 + [0.2] * 3 + [1.0]),
-          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0], [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
+          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0],
+                        [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
 
 
 def wire_obs(model, seed: int = 0) -> dict:
@@ -75,8 +76,8 @@ def _stats(ms) -> dict:
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  from fisjax import protocol, serve  # noqa: PLC0415
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax import protocol, serve
+  from fisjax.inference import policy as policy_lib
 
   config = _CONFIG.value
   m = config.model
@@ -94,7 +95,7 @@ def main(argv):
       raise SystemExit("the server did not start")
     time.sleep(0.2)
   try:
-    from openpi_client import websocket_client_policy  # noqa: PLC0415
+    from openpi_client import websocket_client_policy
     client = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=box["port"])
     client_name = "openpi_client.WebsocketClientPolicy"
   except ImportError:

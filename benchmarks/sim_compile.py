@@ -43,7 +43,8 @@ def main():
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--task", default="close_box")
   p.add_argument("--batch", type=int, default=20)
-  p.add_argument("--levels", default="default,0", help="'default' or xla_backend_optimization_level")
+  p.add_argument("--levels", default="default,0",
+                 help="'default' or xla_backend_optimization_level")
   p.add_argument("--options", default=None,
                  help="';'-separated sets of 'name=value,...' XLA options ('default': none), "
                       "compiled from one lowering (replaces --levels)")
@@ -130,9 +131,10 @@ def _mjx_ik(ctl, model, data, pos_target, rot_target):
   """The controller's IK as it was until 2026-12-17: the TCP pose and Jacobian from
   ``mjx.kinematics`` + ``mjx.com_pos`` + ``mjx.jac`` of the whole scene at the servo targets
   (today's ``Controller.ik`` composes the arm's chain alone)."""
-  from mujoco import mjx  # noqa: PLC0415
-  from fisjax.sim import panda  # noqa: PLC0415
-  from fisjax.sim.controller import rotation_error  # noqa: PLC0415
+  from mujoco import mjx
+
+  from fisjax.sim import panda
+  from fisjax.sim.controller import rotation_error
 
   jnp = jax.numpy
   q = data.ctrl[:7]
@@ -157,7 +159,7 @@ def compare_parts(args) -> None:
   """Each part in a fresh process (a second compile in one process is not timed like the first:
   of two equal-sized programs, the first compiled was the faster in three runs out of three),
   then the two IKs' results side by side in one more."""
-  import subprocess  # noqa: PLC0415
+  import subprocess
 
   base = [sys.executable, os.path.abspath(__file__), "--task", args.task, "--batch",
           str(args.batch)] + (["--no-camera"] if args.no_camera else [])
@@ -168,7 +170,7 @@ def compare_parts(args) -> None:
 
 
 def _parts(env, batch: int):
-  from mujoco import mjx  # noqa: PLC0415
+  from mujoco import mjx
 
   ctl = env.controller
 
@@ -220,7 +222,7 @@ def run_part(env, batch: int, name: str) -> None:
 
 def _ik_target(ctl, state, action):
   """The TCP pose target of a keyframe action [7] from ``state``: (pos [3], rot [3, 3])."""
-  from fisjax.sim.controller import euler_to_mat  # noqa: PLC0415
+  from fisjax.sim.controller import euler_to_mat
   pos, rot = ctl.ee_pose(state.data)
   return pos + action[:3], euler_to_mat(action[3:6]) @ rot
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import time
 
-import fisjax  # noqa: F401  (the MJX XLA flag, before JAX starts)
+import fisjax  # isort: skip  (the MJX XLA flag, before JAX starts)  # noqa: F401
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,8 +70,8 @@ def main():
         f"per env step; devices {jax.devices()}")
   for batch in args.batch:
     seconds = _time_steps(env, batch, args.repeats)
-    print(f"batch {batch:4d}: {seconds * 1e3:9.1f} ms per call, {batch / seconds:10.1f} env-steps/s, "
-          f"{batch * physics / seconds:10.0f} physics steps/s")
+    print(f"batch {batch:4d}: {seconds * 1e3:9.1f} ms per call, "
+          f"{batch / seconds:10.1f} env-steps/s, {batch * physics / seconds:10.0f} physics steps/s")
   if args.expert:
     rate, seconds = _expert_success(env, args.expert, args.seed)
     print(f"expert success {rate:.3f} over {args.expert} episodes (seed {args.seed}), "

@@ -23,20 +23,20 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import fisjax  # noqa: E402  sets the MJX CPU XLA flag before JAX starts
+import fisjax  # isort: skip  (sets the MJX CPU XLA flag before JAX starts)  # noqa: F401
 
-import argparse  # noqa: E402
-import datetime  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import argparse
+import datetime
+import platform
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-from mujoco import mjx  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
 
-from fisjax.sim.camera import Camera  # noqa: E402
+from fisjax.sim.camera import Camera
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -103,7 +103,7 @@ class TaskScene:
   camera = "front"
 
   def __init__(self, name: str):
-    import fisjax.sim  # pylint: disable=import-outside-toplevel
+    import fisjax.sim
 
     self.name = name
     self.make = fisjax.sim.make
@@ -312,18 +312,19 @@ def main():
 
   name = args.scene
   if name is None:
-    import fisjax.sim  # pylint: disable=import-outside-toplevel
+    import fisjax.sim
     name = "close_box" if hasattr(fisjax.sim, "make") else "panda_like"
   scene = PandaLikeScene(args.substeps) if name == "panda_like" else TaskScene(name)
   batches = [int(b) for b in args.batches.split(",")]
 
   m = scene.mj_model
   visible = int(np.sum(m.geom_group < 3))
-  print(f"# sim_throughput  {datetime.date.today()}  {platform.node()}  {platform.processor() or platform.machine()}"
+  processor = platform.processor() or platform.machine()
+  print(f"# sim_throughput  {datetime.date.today()}  {platform.node()}  {processor}"
         f"  cpus={os.cpu_count()}  jax {jax.__version__}  mujoco {mujoco.__version__}")
   print(f"# scene={name} ngeom={m.ngeom} (visible {visible}) substeps={scene.substeps} "
-        f"timestep={m.opt.timestep} res={args.res}x{args.res}  XLA_FLAGS={os.environ.get('XLA_FLAGS')}"
-        f"  MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+        f"timestep={m.opt.timestep} res={args.res}x{args.res}"
+        f"  XLA_FLAGS={os.environ.get('XLA_FLAGS')}  MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
 
   if not args.skip_sim:
     c = time_c(scene, args.res, args.seconds, args.repeats)
@@ -335,7 +336,7 @@ def main():
       phys = time_mjx(setup, batch, "physics", args.seconds, args.repeats)
       full = time_mjx(setup, batch, "step", args.seconds, args.repeats)
       mjx_rgbd[batch] = full
-      rows.append([f"MJX + ray-cast (vmap)", str(batch), f"{phys:.0f}", "-", f"{full:.1f}",
+      rows.append(["MJX + ray-cast (vmap)", str(batch), f"{phys:.0f}", "-", f"{full:.1f}",
                    f"{full / c['rgbd']:.2f}"])
       print(f"  ... batch {batch}: physics {phys:.0f}/s, with RGB-D {full:.1f}/s", flush=True)
     print()

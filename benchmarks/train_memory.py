@@ -41,8 +41,8 @@ SETTINGS = {
 
 def abstract_batch(config, batch_size: int, sharding):
   """ShapeDtypeStructs of the docs/design.md training batch."""
-  import jax  # noqa: PLC0415
-  import jax.numpy as jnp  # noqa: PLC0415
+  import jax
+  import jax.numpy as jnp
   m = config.model
   views, size, length = len(m.cameras), m.image_size, m.text.max_len
 
@@ -62,11 +62,11 @@ def abstract_batch(config, batch_size: int, sharding):
 
 
 def measure(config, batch_size: int) -> dict:
-  import jax  # noqa: PLC0415
+  import jax
 
-  from fisjax import losses  # noqa: PLC0415
-  from fisjax.models import fis  # noqa: PLC0415
-  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  from fisjax import losses
+  from fisjax.models import fis
+  from fisjax.training import sharding, train_step
   mesh = sharding.make_mesh(config.train.mesh)
   training = train_step.make_training(config, fis.init_params, losses.fis_loss, mesh)
   batch = abstract_batch(config, batch_size, sharding.batch_sharding(mesh))
@@ -92,11 +92,11 @@ def measure(config, batch_size: int) -> dict:
 def state_bytes(config) -> dict:
   """Per-device bytes of the train state from its abstract shapes and shardings alone (no
   compile): params, optimizer state, and the largest device's share under FSDP."""
-  import jax  # noqa: PLC0415
-  import numpy as np  # noqa: PLC0415
+  import jax
+  import numpy as np
 
-  from fisjax.models import fis  # noqa: PLC0415
-  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  from fisjax.models import fis
+  from fisjax.training import sharding, train_step
   mesh = sharding.make_mesh(config.train.mesh)
   training = train_step.make_training(config, fis.init_params, lambda *a: None, mesh)
 
@@ -126,9 +126,10 @@ def main(argv=None) -> int:
   if args.devices > 1:  # before JAX starts
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
                                f"device_count={args.devices}").strip()
-  import fisjax  # noqa: PLC0415  (sets the project's XLA flags)
-  import jax  # noqa: PLC0415
-  from tqdm.auto import tqdm  # noqa: PLC0415
+  import jax
+  from tqdm.auto import tqdm
+
+  import fisjax  # sets the project's XLA flags
 
   runs = [(s, r, int(b)) for s in args.settings.split(",") for r in args.remat.split(",")
           for b in args.batches.split(",")]

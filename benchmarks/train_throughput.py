@@ -23,15 +23,15 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import fisjax  # noqa: E402  isort: skip  (XLA flags before JAX starts)
+import fisjax  # isort: skip  (XLA flags before JAX starts)
 
-import json  # noqa: E402
-import time  # noqa: E402
+import json
+import time
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import app, flags, logging  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+import jax
+import numpy as np
+from absl import app, flags, logging
+from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _STEPS = flags.DEFINE_integer("steps", 10, "Timed steps.")
@@ -59,7 +59,7 @@ def synthetic_batch(config, batch_size: int, seed: int = 0) -> dict:
   m = config.model
   rng = np.random.default_rng(seed)
   views, size, length = len(m.cameras), m.image_size, m.text.max_len
-  images = lambda: rng.integers(0, 256, (batch_size, views, size, size, 3), dtype=np.uint8)  # noqa: E731
+  images = lambda: rng.integers(0, 256, (batch_size, views, size, size, 3), dtype=np.uint8)
   token_mask = np.arange(length)[None] < rng.integers(length // 2, length + 1, (batch_size, 1))
   target_mask = token_mask & (np.arange(length)[None] >= length // 3)
   return {
@@ -84,8 +84,8 @@ def synthetic_batch(config, batch_size: int, seed: int = 0) -> dict:
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  from fisjax import losses, models  # noqa: PLC0415
-  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  from fisjax import losses, models
+  from fisjax.training import sharding, train_step
 
   config = _CONFIG.value
   mesh = sharding.make_mesh(config.train.mesh)

@@ -11,7 +11,8 @@ from __future__ import annotations
 import ast
 import importlib.util
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import ml_collections
 
@@ -137,7 +138,7 @@ def explain_config_flag_error(argv: list[str], default_config: str | None = None
     return None
   try:
     config = load_config(path)
-  except Exception:  # noqa: BLE001  (the config file's own error is reported elsewhere)
+  except Exception:
     return None
   for arg in argv:
     if not arg.startswith("--config."):
@@ -170,7 +171,7 @@ def flags_parser(prog: str, default_config: str | None = None):
       return flags.FLAGS(argv)
     except flags.Error as e:  # absl's own (an unknown flag, a bad integer): also one line
       message = str(e)
-    except Exception as e:  # noqa: BLE001  (ml_collections raises KeyError, AttributeError, ...)
+    except Exception as e:
       message = (explain_config_flag_error(list(argv), default_config)
                  or f"{type(e).__name__}: {str(e).strip()}")
     print(f"{prog}: {message}", file=sys.stderr, flush=True)

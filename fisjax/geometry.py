@@ -32,7 +32,7 @@ def sim_obs_key(kind: str, index: int, camera: str) -> str:
 
 
 def intrinsics_from_fovy(fovy_deg: float, width: int, height: int) -> np.ndarray:
-  """K for a camera with vertical field of view ``fovy_deg`` (MuJoCo's ``fovy``) and square pixels."""
+  """K for a camera with vertical field of view ``fovy_deg`` (MuJoCo's ``fovy``), square pixels."""
   fy = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2)
   return np.array([[fy, 0.0, width / 2], [0.0, fy, height / 2], [0.0, 0.0, 1.0]], np.float32)
 

@@ -15,7 +15,8 @@ evaluation's remote controller (``fisjax.eval.remote``) import it; it imports ne
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -83,7 +84,7 @@ def unpackb(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_decode, strict_map_key=False)
   except ProtocolError:
     raise
-  except Exception as e:  # noqa: BLE001  (msgpack raises several types for garbage)
+  except Exception as e:
     raise ProtocolError(f"the message ({len(data)} bytes) is not msgpack: "
                         f"{type(e).__name__}: {e}") from e
 

@@ -131,7 +131,7 @@ class SentencePieceTokenizer:
   """
 
   def __init__(self, model_path: str, pad_id: int | None = None):
-    import sentencepiece  # pylint: disable=import-outside-toplevel
+    import sentencepiece  # noqa: PLC0415
 
     if not os.path.isfile(model_path):
       raise FileNotFoundError(f"sentencepiece model not found: {model_path!r}")
@@ -147,7 +147,7 @@ class SentencePieceTokenizer:
   MODEL_FILE = "tokenizer.model"
 
   @classmethod
-  def from_pretrained(cls, path: str, pad_id: int | None = None) -> "SentencePieceTokenizer":
+  def from_pretrained(cls, path: str, pad_id: int | None = None) -> SentencePieceTokenizer:
     """From a model file, or a checkpoint directory holding ``tokenizer.model``."""
     path = os.path.expanduser(os.fspath(path))
     if os.path.isdir(path):

@@ -150,6 +150,6 @@ def tiny_config(data_dir, **entry):
   fields = dict(name="fisjax_sim", data_dir=str(data_dir), weight=1.0, mapping="fisjax_sim",
                 version="", split="train", image_size=None)
   fields.update(entry)
-  import ml_collections  # pylint: disable=g-import-not-at-top
+  import ml_collections
   config.data.datasets = (ml_collections.ConfigDict(fields),)
   return config

@@ -120,10 +120,9 @@ def overfit_history(draws: int, steps: int, lr: float = 3e-3,
   step and ``draws`` of them per sample (``repeated_diffusion_steps``). ``stop(history)`` ends
   the run early when it returns True. Used by tests/test_overfit.py and benchmarks/overfit.py.
   """
-  from fisjax import losses  # noqa: PLC0415
-  from fisjax import models  # noqa: PLC0415
-  from fisjax.training import optimizer as optimizer_lib  # noqa: PLC0415
-  from fisjax.training import sharding, train_step  # noqa: PLC0415
+  from fisjax import losses, models
+  from fisjax.training import optimizer as optimizer_lib
+  from fisjax.training import sharding, train_step
 
   # eps-prediction, the paper's objective, whatever configs/tiny.py predicts: the 10x criterion
   # (issue 2) and the numbers in tests/test_overfit.py are about it.

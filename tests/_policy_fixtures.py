@@ -8,11 +8,10 @@ import os
 from unittest import mock
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from _model_testing import micro_config
 
 import fisjax
-from _model_testing import micro_config
 from fisjax.data import normalization
 
 #: ``jax.jit`` at XLA's CPU optimisation level 0: the micro model's policy compiles several
@@ -98,7 +97,7 @@ def _fast_jit_train_step(step, state_shardings, mesh):
   """``fisjax.training.train_step.jit_train_step`` at XLA's CPU optimisation level 0: the micro
   model's real train step compiles in about a minute instead of several (same ops, same
   numerics up to float32 rounding)."""
-  from fisjax.training import sharding  # noqa: PLC0415
+  from fisjax.training import sharding
   return jax.jit(step, in_shardings=(state_shardings, sharding.batch_sharding(mesh)),
                  out_shardings=(state_shardings, sharding.replicated(mesh)), donate_argnums=(0,),
                  compiler_options={"xla_backend_optimization_level": 0})
@@ -111,10 +110,11 @@ def real_run(root: str, steps: int = 2) -> dict:
   Returns ``{"workdir", "config_file", "config", "params"}`` (``params`` the trainer's final
   in-memory params, on the host).
   """
-  import _data_fixtures as dfx  # noqa: PLC0415
-  import training_toy  # noqa: PLC0415
-  from fisjax.data import rlds_writer  # noqa: PLC0415
-  from fisjax.training import train_step, trainer  # noqa: PLC0415
+  import _data_fixtures as dfx
+  import training_toy
+
+  from fisjax.data import rlds_writer
+  from fisjax.training import train_step, trainer
 
   c = policy_config().model
   image, points = c.image_size, c.pointcloud.num_points

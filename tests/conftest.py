@@ -33,10 +33,10 @@ class _TorchvisionSchemas(importlib.abc.MetaPathFinder):
     spec = importlib.util.find_spec("torchvision")
     if spec is None or not spec.submodule_search_locations:
       return None
-    import glob  # pylint: disable=import-outside-toplevel
-    import os  # pylint: disable=import-outside-toplevel
+    import glob
+    import os
 
-    import torch  # pylint: disable=import-outside-toplevel
+    import torch
 
     libs = glob.glob(os.path.join(spec.submodule_search_locations[0], "_C*.so"))
     try:
@@ -46,7 +46,7 @@ class _TorchvisionSchemas(importlib.abc.MetaPathFinder):
     except OSError:
       loaded = False
     if not loaded and not hasattr(torch.ops.torchvision, "nms"):
-      global _SCHEMAS  # pylint: disable=global-statement
+      global _SCHEMAS
       _SCHEMAS = torch.library.Library("torchvision", "DEF")  # kept alive for the session
       _SCHEMAS.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
       _SCHEMAS.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
@@ -66,5 +66,5 @@ def trained_run(tmp_path_factory):
   """A real 2-step training run of the micro policy model (tests/_policy_fixtures.py), made once
   per session for the tests that need a trained workdir: ``{"workdir", "config_file", "config",
   "params"}``."""
-  import _policy_fixtures  # noqa: PLC0415  (imports JAX: only when a test asks for the run)
+  import _policy_fixtures  # imports JAX: only when a test asks for the run
   return _policy_fixtures.real_run(str(tmp_path_factory.mktemp("trained_run")))

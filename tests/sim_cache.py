@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 
-import fisjax  # noqa: F401  (sets the MJX XLA flag before JAX starts)
+import fisjax  # isort: skip  (sets the MJX XLA flag before JAX starts)  # noqa: F401
 import jax
 import numpy as np
 
@@ -23,7 +23,7 @@ def env(task: str, mode: str = "keyframe", control: str = "ee") -> sim.Env:
   return _env(task, mode, control)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _env(task: str, mode: str, control: str) -> sim.Env:
   return sim.make(task, mode=mode, control=control, cameras=())
 
@@ -38,7 +38,7 @@ def batched(task: str, mode: str = "keyframe"):
   return _batched(task, mode)  # one cache entry per (task, mode), however the call spells it
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batched(task: str, mode: str):
   fns = sim.batched(env(task, mode))
 

@@ -1,11 +1,11 @@
 """Absolute translation targets (``config.model.action_translation``): the conversions against
 loops written out by hand, and the training loader's targets against the stored episodes."""
 
+import _data_fixtures as fx
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import _data_fixtures as fx
 from fisjax import actions
 from fisjax.data.pipeline import make_train_loader
 
@@ -64,7 +64,7 @@ def test_loader_gives_each_steps_target_position(tmp_path):
   loader = make_train_loader(config, return_info=True, log=lambda _: None)
   np.testing.assert_allclose(loader.norm_stats["fisjax_sim"]["action"]["q99"], hi, rtol=1e-5)
   # Which stored episode each dataset index is (plain tfds; the writer may shuffle them).
-  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  import tensorflow_datasets as tfds
   source = tfds.builder_from_directory(str(tmp_path / "fisjax_sim" / "1.0.0")).as_data_source(
       "train")
   original = [int(source[k]["steps"][0]["action"][1]) for k in range(len(source))]

@@ -6,14 +6,14 @@ own ray caster ``mujoco.mj_multiRay`` (distances, hit geoms and surface normals)
 
 from __future__ import annotations
 
-import fisjax  # noqa: F401  sets the MJX CPU XLA flag before JAX starts
+import fisjax  # isort: skip  (sets the MJX CPU XLA flag before JAX starts)  # noqa: F401
 
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from fisjax import geometry
 from fisjax.sim.camera import Camera
@@ -358,7 +358,7 @@ def test_bad_inputs(scene):
 
 def test_capsule_hit_along_its_axis_and_from_the_side():
   """Rays parallel to a capsule's axis enter through the cap; rays square to it, the side."""
-  from fisjax.sim import raycast  # pylint: disable=import-outside-toplevel
+  from fisjax.sim import raycast
 
   radius, half = 0.1, 0.2
   groups = ((raycast.CAPSULE, np.array([0], np.int32)),)

@@ -17,14 +17,14 @@ import warnings
 import jax
 import numpy as np
 import pytest
+import sim_cache
 
 import fisjax
-import sim_cache
+from fisjax import sim
 from fisjax.data import rlds
 from fisjax.datagen import collect as collect_lib
 from fisjax.datagen import sim_dataset
 from fisjax.eval import rollout as rollout_lib
-from fisjax import sim
 from fisjax.sim import episodes as episodes_lib
 from fisjax.sim import tasks as tasks_lib
 
@@ -65,7 +65,7 @@ def _replay(keys, max_steps):
     phases.append(np.asarray(phase))
     done_before.append(np.asarray(state.done) > 0)
     state = step(state, action)
-  stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731  [B, T, ...]
+  stack = lambda xs: np.stack(xs, axis=1)
   return (stack(states), stack(actions), stack(phases), stack(done_before),
           np.asarray(state.metrics["success"]) > 0)
 
@@ -312,7 +312,7 @@ def test_dagger_collection_counts_rollouts_and_records_its_driver(collected, tmp
 
   # train.py (configs/tiny.py:dagger) checks the round's settings as the demonstrations'; a
   # missing round is an error that names the command making it (never collected silently).
-  from fisjax.training import trainer  # noqa: PLC0415
+  from fisjax.training import trainer
   config = fisjax.load_config("tiny:dagger", {
       "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
       "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
@@ -405,7 +405,7 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   """train.py's ensure_sim_dataset reads the collector's metadata.json: a config that matches the
   collection passes; each changed collection setting (which would not rebuild the dataset) is
   an error naming the config key, both values and the train.py flag that matches the dataset."""
-  from fisjax.training import trainer  # noqa: PLC0415
+  from fisjax.training import trainer
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
       "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
@@ -440,8 +440,8 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
     assert f"--config.{flag}" in msg
   # The flags, split as a shell splits them and parsed by train.py's own parser (ml_collections'
   # config_flags), give the dataset's values.
-  from absl import flags as absl_flags  # noqa: PLC0415
-  from ml_collections import config_flags  # noqa: PLC0415
+  from absl import flags as absl_flags
+  from ml_collections import config_flags
   given = shlex.split(msg.split("matching the config (train.py ")[1].removesuffix(")."))
   config_path = os.path.join(root, "configs", "tiny.py")
   argv = ["train.py", f"--config={config_path}", *given]
@@ -460,7 +460,7 @@ def test_dagger_cli_loads_the_run_and_rejects_bad_arguments(trained_run, tmp_pat
   """``python -m fisjax.datagen.dagger``'s path up to the first env: the run's policy loads and
   becomes a driver named by its checkpoint; a bad task is an error naming the valid ones, and a
   rollout count below 1 is refused by the parser (the rollouts: the driver tests above)."""
-  from fisjax.datagen import dagger  # noqa: PLC0415
+  from fisjax.datagen import dagger
 
   with pytest.raises(ValueError, match=r"unknown task 'closebox'"):
     dagger.main(["--workdir", trained_run["workdir"], "--tasks", "closebox",

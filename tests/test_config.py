@@ -32,8 +32,8 @@ def test_unknown_override_names_the_key():
 def test_train_flags_reach_one_dataset_of_the_tuple():
   # config.data.datasets is a tuple of ConfigDicts: train.py's parser (ml_collections'
   # config_flags) indexes it, as configs/tiny.py's data_dir comment tells users.
-  from absl import flags as absl_flags  # noqa: PLC0415
-  from ml_collections import config_flags  # noqa: PLC0415
+  from absl import flags as absl_flags
+  from ml_collections import config_flags
 
   path = os.path.join(ROOT, "configs", "tiny.py")
   argv = ["train.py", f"--config={path}", "--config.data.datasets[0].data_dir=/elsewhere",
@@ -79,7 +79,7 @@ def test_import_sets_flag_in_a_fresh_process():
 
 
 def test_fps_field():
-  from fisjax.models import check_config  # noqa: PLC0415
+  from fisjax.models import check_config
   assert fisjax.load_config("tiny").model.pointcloud.fps == "xla"
   assert fisjax.load_config("fis7b").model.pointcloud.fps == "auto"  # Pallas on the GPU
   config = fisjax.load_config("tiny", {"model.pointcloud.fps": "cuda"})

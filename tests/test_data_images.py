@@ -2,8 +2,7 @@
 
 import numpy as np
 
-from fisjax.data import images
-from fisjax.data import points
+from fisjax.data import images, points
 
 
 def _gradient(b=2, v=2, h=6, w=5):

@@ -3,14 +3,13 @@
 import dataclasses
 import json
 
+import _data_fixtures as fx
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-import _data_fixtures as fx
 from fisjax import tokenizers
-from fisjax.data import mappings
-from fisjax.data import normalization
+from fisjax.data import mappings, normalization
 from fisjax.data.pipeline import make_train_loader
 
 SIM_EPISODES = 12
@@ -213,7 +212,7 @@ def test_resume_reproduces_the_uninterrupted_sequence(sim_dir, cache_episodes, a
 
 
 def _bridge_config(data_dir, **entry):
-  import ml_collections  # pylint: disable=g-import-not-at-top
+  import ml_collections
   config = fx.tiny_config(data_dir)
   config.model.system1_inputs = ("image", "state")  # bridge has no depth
   fields = dict(name="bridge", data_dir=str(data_dir), weight=1.0, mapping="bridge",
@@ -270,7 +269,7 @@ def test_two_processes_read_disjoint_shards_that_cover_the_data(sim_dir):
 def test_mixture_weights_respected(mix_dir):
   config = fx.tiny_config(mix_dir)
   entries = [dict(config.data.datasets[0]) for _ in range(2)]
-  import ml_collections  # pylint: disable=g-import-not-at-top
+  import ml_collections
   entries[0].update(name="sim_a", weight=3.0)
   entries[1].update(name="sim_b", weight=1.0)
   config.data.datasets = tuple(ml_collections.ConfigDict(e) for e in entries)
@@ -285,8 +284,9 @@ def test_stats_from_normalises_with_another_datasets_statistics(sim_dir, tmp_pat
   """A dataset with ``stats_from`` (a DAgger round beside its demonstrations) is normalised with
   the named dataset's statistics, not its own: its actions against a float64 reference of the
   other's quantiles; the checkpointed stats agree; a name not listed before it is an error."""
-  import ml_collections  # pylint: disable=g-import-not-at-top
-  from fisjax.data import rlds_writer  # pylint: disable=g-import-not-at-top
+  import ml_collections
+
+  from fisjax.data import rlds_writer
   far = [fx.sim_episode(i) for i in range(40, 46)]  # action[1] = i: far outside sim_dir's 0..11
   for e in far:
     e["steps"]["action"][:, 0] *= 3.0
@@ -322,7 +322,7 @@ def test_stats_from_normalises_with_another_datasets_statistics(sim_dir, tmp_pat
 
 
 def test_tfrecord_bridge_mixed_with_array_record_sim(mix_dir):
-  import ml_collections  # pylint: disable=g-import-not-at-top
+  import ml_collections
   config = _bridge_config(mix_dir)
   sim = dict(fx.tiny_config(mix_dir).data.datasets[0], name="sim_a")
   config.data.datasets = (ml_collections.ConfigDict(sim), config.data.datasets[0])
@@ -461,7 +461,7 @@ def test_two_views_from_a_collection_with_the_wrist_camera(tmp_path):
   fx.write_sim(tmp_path, num_episodes=n, cameras=("front", "wrist"))
   config = fx.tiny_config(tmp_path)
   config.model.cameras = ("front", "wrist")
-  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  import tensorflow_datasets as tfds
   source = tfds.builder_from_directory(str(tmp_path / "fisjax_sim" / "1.0.0")).as_data_source(
       "train")
   original = [int(source[k]["steps"][0]["action"][1]) for k in range(len(source))]

@@ -5,13 +5,12 @@ import os
 import subprocess
 import sys
 
+import _data_fixtures as fx
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-import _data_fixtures as fx
-from fisjax.data import rlds
-from fisjax.data import rlds_writer
+from fisjax.data import rlds, rlds_writer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIM_PATHS = ["steps/observation/image", "steps/observation/state", "steps/action",

@@ -1,9 +1,8 @@
 """FiS windows at episode starts and ends, against a hand computation."""
 
+import ml_collections
 import numpy as np
 import pytest
-
-import ml_collections
 from test_runner import StubPolicy, _run_loop
 
 from fisjax.data.windows import EpisodeBlock, latent_age_stride, sample_offsets, window_steps

@@ -274,12 +274,12 @@ def test_policy_sampler_takes_clip_x0_from_the_config(clip):
   the DDIM x0 estimate is ``x_t / sqrt(abar_t)``, so an unclipped chain from ``x_T ~ N(0, I)``
   ends on values beyond 0.5 and a clipped one stays inside [-clip, clip] (its last step
   returns the clipped estimate)."""
-  import fisjax  # noqa: PLC0415
-  from fisjax import sampling  # noqa: PLC0415
+  import fisjax
+  from fisjax import sampling
 
   c = fisjax.load_config("tiny", {"model.diffusion.clip_x0": clip,
                                   "model.diffusion.prediction": "epsilon"}).model
-  zero_eps = lambda x_t, t: jnp.zeros_like(x_t)  # noqa: E731
+  zero_eps = lambda x_t, t: jnp.zeros_like(x_t)
   out = np.asarray(sampling.sample_chunk(c, zero_eps, jax.random.key(0), 64))
   assert out.shape == (64, c.action_chunk, c.action_dim)
   if clip:

@@ -31,7 +31,7 @@ class _ScriptedEnv:
   ``fisjax.sim.Env`` does (docs/design.md), so the predicate may turn false again after a
   success without the episode noticing."""
 
-  class task:  # noqa: N801  (the attribute the rollout reads)
+  class task:
     name = "scripted"
     instructions = ("do it",)
 
@@ -128,7 +128,7 @@ def test_success_counting_matches_the_sim_predicate():
   """close_box with hand-made action sequences: the expert's (succeeds), "hold still" (fails)
   and the expert's first decisions then hold (fails). The rollout's count equals the task's
   own ``success(data)`` predicate evaluated on states we step ourselves."""
-  import sim_cache  # noqa: PLC0415
+  import sim_cache
 
   env = sim_cache.env("close_box")
   reset, step, expert = sim_cache.batched("close_box")
@@ -158,7 +158,7 @@ def test_success_counting_matches_the_sim_predicate():
 
 def test_action_gap_against_hand_computed_errors():
   """Two episodes, the second with one valid decision: errors over the three valid ones."""
-  from fisjax.eval import imitation  # noqa: PLC0415
+  from fisjax.eval import imitation
 
   expert = np.zeros((2, 2, 7))
   expert[..., 0] = 0.1  # every expert decision moves 100 mm along x
@@ -195,10 +195,11 @@ def test_paired_rollout_follows_its_driver_and_compares_each_decision():
   0.1 rad is 5 mm / 5.73 degrees off at every decision, over exactly the decisions a plain
   expert rollout takes before it is done. With the policy driving, the states are the shifted
   actions' and the expert is asked at each of them."""
-  import types  # noqa: PLC0415
+  import types
 
-  import sim_cache  # noqa: PLC0415
-  from fisjax.eval import imitation  # noqa: PLC0415
+  import sim_cache
+
+  from fisjax.eval import imitation
 
   env = sim_cache.env("close_box")
   reset, step, expert = sim_cache.batched("close_box")
@@ -242,7 +243,7 @@ def test_paired_rollout_follows_its_driver_and_compares_each_decision():
 def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
   """The CLI's path up to the first env: the run's policy and config load, and a bad task name
   is an error naming the valid ones (the rollouts themselves: the teacher-forcing test above)."""
-  from fisjax.eval import imitation  # noqa: PLC0415
+  from fisjax.eval import imitation
 
   with pytest.raises(ValueError, match=r"unknown \['closebox'\]; valid tasks: close_box"):
     imitation.main(["--workdir", trained_run["workdir"], "--tasks", "closebox"])
@@ -253,7 +254,7 @@ def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
 def test_policy_tools_name_a_missing_run_without_a_traceback(tool, tmp_path):
   """A --workdir with no checkpoints: the tool exits with one line naming the folder (as
   eval.py does), not a traceback."""
-  import importlib  # noqa: PLC0415
+  import importlib
 
   missing = tmp_path / "no_run"
   with pytest.raises(SystemExit) as exit_info:
@@ -308,7 +309,7 @@ def test_tolerance_perturbation_statistics_and_errors():
   """The perturbed expert's noise has the requested std per axis (closed form), the withheld
   rotation components are 0, the gripper is untouched; the mean distance matches a float64
   Monte Carlo estimate; bad input is refused with the argument's name."""
-  from fisjax.eval import tolerance  # noqa: PLC0415
+  from fisjax.eval import tolerance
 
   rng = np.random.default_rng(0)
   sample = rng.normal(size=(400_000, 3))
@@ -358,8 +359,9 @@ def test_tolerance_perturbation_statistics_and_errors():
 def test_tolerance_expert_rates_on_close_box():
   """close_box's expert through the tolerance rollout: unperturbed it succeeds in every episode
   (its expert's rate, tests/test_tasks_*), and 30 cm of noise at every decision breaks it."""
-  import sim_cache  # noqa: PLC0415
-  from fisjax.eval import tolerance  # noqa: PLC0415
+  import sim_cache
+
+  from fisjax.eval import tolerance
 
   env = sim_cache.env("close_box")
   reset, step, _ = sim_cache.batched("close_box")
@@ -372,11 +374,10 @@ def test_tolerance_expert_rates_on_close_box():
 def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
   """eval.py's layout (fisjax/eval/report.py): a 2-episode check after a 600-episode evaluation
   of the same step gets a folder of its own; the index lists both, ``latest`` names the newer."""
-  import json  # noqa: PLC0415
-  import os  # noqa: PLC0415
+  import json
+  import os
 
-  from fisjax.eval import cli  # noqa: PLC0415
-  from fisjax.eval import evaluate_lib  # noqa: PLC0415
+  from fisjax.eval import cli, evaluate_lib
 
   root = str(tmp_path / "eval")
 
@@ -423,7 +424,7 @@ def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
   assert name != report.evaluation_name(5, many[:9] + ["other"], 20, 3)
 
   # The compilation cache: per user unless the workdir's own is asked for explicitly.
-  import ml_collections  # noqa: PLC0415
+  import ml_collections
   config = ml_collections.ConfigDict({"train": {"compilation_cache_dir": "{workdir}/xla_cache"}})
   monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
   assert cli.compilation_cache_dir(config, "/runs/a") == str(tmp_path / "cache" / "fisjax" / "xla")

@@ -22,7 +22,7 @@ def test_dense_matches_flax_dense(shape):
   bias = np.asarray(params["params"]["bias"], np.float64)
   np.testing.assert_allclose(y, x64 @ kernel + bias, rtol=1e-5, atol=1e-6)
   # Same gradients as flax's Dense (the reshape only changes which matmul XLA is given).
-  loss = lambda m: lambda p: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
+  loss = lambda m: lambda p: jnp.sum(jnp.sin(m.apply(p, x)))
   for a, b in zip(jax.tree.leaves(jax.grad(loss(ours))(params)),
                   jax.tree.leaves(jax.grad(loss(theirs))(params))):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

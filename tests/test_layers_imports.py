@@ -37,7 +37,7 @@ def test_the_package_imports_only_downward_without_cycles():
   # The crossings issue 25 named, by the checker's own reading of every import.
   sys.path.insert(0, os.path.dirname(TOOL))
   try:
-    import check_layers  # noqa: PLC0415
+    import check_layers
   finally:
     sys.path.remove(os.path.dirname(TOOL))
   errors, edges = check_layers.check(ROOT)

@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-
 from _model_testing import fast_jit
 
 from fisjax.models import init_rng, layers, llama

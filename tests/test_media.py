@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from PIL import Image
 import pytest
+from PIL import Image
 
 from fisjax.sim import media
 
@@ -68,10 +68,9 @@ def test_gif_snapshots_follow_the_motion_of_env_step():
   """The snapshots a GIF shows are of env.step's own motion: the last is the step's end state
   (env.step compiled by tests/sim_cache.py, shared with the env tests), and the gripper closes
   in on the keyframe along the way."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-
-  import sim_cache  # pylint: disable=import-outside-toplevel
+  import jax
+  import jax.numpy as jnp
+  import sim_cache
 
   env = sim_cache.env("close_box")
   reset, step, expert = sim_cache.batched("close_box")

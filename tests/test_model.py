@@ -8,13 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _model_testing import fast_jit, micro_config, random_batch, random_obs, random_params
 
 import fisjax
-from fisjax import losses
-from fisjax import models
+from fisjax import losses, models
 from fisjax.models.fis import FiSVLA
 from fisjax.utils import param_breakdown
-from _model_testing import micro_config, random_batch, random_obs, random_params, fast_jit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -200,7 +199,7 @@ def test_point_tokens_packed_beside_the_image_equal_separate_passes(micro):
   that the HF/timm parity tests check, with two views so that every segment boundary counts."""
   c, params, obs = micro["c"], micro["params"], micro["obs"]
   model = FiSVLA(c)
-  apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)  # noqa: E731
+  apply = lambda p, *a, method: model.apply({"params": p}, *a, method=method)
   images = jnp.concatenate([obs["images"], obs["images"][:, :, ::-1]], axis=1)  # [B, 2, S, S, 3]
   packed = jax.jit(lambda p, im, x: apply(p, im, x, method=FiSVLA.encode_images_and_points))
   img, pts = packed(params, images, obs["point_cloud"])
@@ -503,7 +502,7 @@ def test_greedy_action_tokens_write_the_plan_first_then_the_actions():
   decoding collects the actions after it. A row that never writes actions is restricted to
   the action ids once its remaining steps equal its missing tokens. Without a plan budget
   every step is restricted to the action ids (the old behaviour)."""
-  from fisjax.sampling import greedy_action_tokens  # noqa: PLC0415
+  from fisjax.sampling import greedy_action_tokens
 
   vocab, first, n = 40, 30, 3
   sequences = [[5, 6, 7, 32, 31, 39, 1],  # a 3-token plan, then 3 actions, then eos

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _model_testing import overfit_history
 
 MAX_STEPS = 300

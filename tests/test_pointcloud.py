@@ -82,7 +82,7 @@ def test_fps_with_masks_matches_brute_force(masked_clouds, impl):
   # benchmarks/gpu_fis7b.py --variants xla+pallas against the XLA loop).
   points, valid = masked_clouds
   if impl == "pallas":
-    from fisjax.models import fps_pallas  # noqa: PLC0415
+    from fisjax.models import fps_pallas
     fn = functools.partial(fps_pallas.farthest_point_sample, interpret=True)
   else:
     fn = pc.farthest_point_sample
@@ -208,7 +208,7 @@ def test_tokenizer_fps_flag_routes(tokenizer):
   """fps="pallas" runs the kernel (interpret mode on the CPU) and gives the "xla" tokens."""
   _, params, apply, points = tokenizer
   model = pc.PointTokenizer(GROUPS, SIZES, WIDTH, fps="pallas")
-  run = lambda prm, x: model.apply({"params": prm}, x)  # noqa: E731
+  run = lambda prm, x: model.apply({"params": prm}, x)
   assert "pallas_call" in str(jax.make_jaxpr(run)(params, points))
   assert "pallas_call" not in str(jax.make_jaxpr(apply)(params, points))  # the default: "xla"
   tokens, centres = jax.jit(run)(params, points)

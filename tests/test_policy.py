@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+import _policy_fixtures as pfx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import _policy_fixtures as pfx
 from _model_testing import random_params
-from fisjax import geometry
+
 from fisjax.data import normalization
 from fisjax.inference import policy as policy_lib
 from fisjax.inference.runner import Runner
@@ -118,7 +117,7 @@ def test_depth_becomes_a_world_cloud(setup):
 def test_load_policy_gives_the_in_memory_actions(trained_run):
   """A real run's workdir (real loss, RLDS loader, orbax) restores to the trainer's own params,
   config and the data's statistics, so its policy acts exactly as the in-memory one."""
-  import _data_fixtures as dfx  # noqa: PLC0415
+  import _data_fixtures as dfx
   restored = policy_lib.load_policy(trained_run["workdir"])
   params, config, stats = restored  # unpacks as (params, config, norm_stats)
   assert restored.step == 2 and restored.path.endswith("checkpoints/2")

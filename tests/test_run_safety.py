@@ -19,9 +19,9 @@ import sys
 import jax
 import numpy as np
 import pytest
-
-import fisjax  # noqa: F401  (XLA flags)
 import training_toy as toy
+
+import fisjax
 from fisjax.inference import policy as policy_lib
 from fisjax.training import checkpoint, guard, logger, trainer
 
@@ -225,8 +225,9 @@ def test_unknown_config_key_is_one_line(tmp_path):
 
 
 def test_damaged_dataset_folders_are_named(tmp_path):
-  import _data_fixtures as dfx  # noqa: PLC0415
-  from fisjax.data import rlds  # noqa: PLC0415
+  import _data_fixtures as dfx
+
+  from fisjax.data import rlds
   dfx.write_sim(str(tmp_path / "data"), num_episodes=2)
   (version_dir,) = glob.glob(str(tmp_path / "data" / "fisjax_sim" / "*"))
   (record,) = glob.glob(os.path.join(version_dir, "*.array_record*"))

@@ -14,12 +14,12 @@ import struct
 import threading
 import time
 
+import _policy_fixtures as pfx
 import flax.struct
 import jax
 import numpy as np
 import pytest
 
-import _policy_fixtures as pfx
 from fisjax import protocol
 from fisjax.eval import remote, rollout
 from fisjax.inference import policy as policy_lib
@@ -33,7 +33,7 @@ PROMPT = "close the box"
 def served(trained_run):
   policy = policy_lib.load_policy(trained_run["workdir"])
   policy_fn = policy.policy_fn()
-  from fisjax import serve  # noqa: PLC0415
+  from fisjax import serve
 
   box, stop = {}, threading.Event()
   thread = threading.Thread(target=serve.serve, args=(policy,), kwargs=dict(
@@ -143,7 +143,7 @@ def test_bad_messages_are_answered_and_the_connection_stays_usable(served):
     assert want in str(e.value), (want, str(e.value))
     assert client.infer(good)["actions"].shape == (mc.action_chunk, mc.action_dim)
   # Not msgpack, not a map, a text frame: the same on a plain websocket.
-  from websockets.sync import client as ws_client  # noqa: PLC0415
+  from websockets.sync import client as ws_client
 
   with ws_client.connect(served["url"], max_size=None) as ws:
     protocol.unpackb(ws.recv())
@@ -249,7 +249,7 @@ def test_huge_message_refused_unread_and_disconnect_mid_request(served):
   assert time.perf_counter() - t0 < 10
   sock.close()
   # A client that sends a request and leaves before the answer.
-  from websockets.sync import client as ws_client  # noqa: PLC0415
+  from websockets.sync import client as ws_client
 
   ws = ws_client.connect(served["url"], max_size=None)
   ws.recv()
@@ -262,7 +262,7 @@ def test_huge_message_refused_unread_and_disconnect_mid_request(served):
 
 
 def test_asynchronous_system2_never_blocks_a_request(served):
-  from fisjax.serve import server as server_lib  # noqa: PLC0415
+  from fisjax.serve import server as server_lib
 
   srv0 = served["server"]
   mc = served["policy_fn"].model_config
@@ -332,7 +332,7 @@ class _ObsEnv:
   """A hand-made env with the policy's observations (images, cloud, state from a seeded
   generator per step) whose state follows the actions; never done before its horizon."""
 
-  class task:  # noqa: N801  (the attributes the rollout reads)
+  class task:
     name = "scripted"
     instructions = (PROMPT,)
 
@@ -369,7 +369,7 @@ class _EnvState:
 
 
 def test_wire_format_is_openpi_clients_both_ways():
-  from openpi_client import msgpack_numpy  # noqa: PLC0415
+  from openpi_client import msgpack_numpy
 
   rng = np.random.default_rng(0)
   tree = {"images": {"front": rng.integers(0, 256, (4, 5, 3), np.uint8)},
@@ -396,8 +396,8 @@ def test_wire_format_is_openpi_clients_both_ways():
 
 
 def test_serve_and_eval_clis_name_a_missing_run_or_server(tmp_path):
-  import subprocess  # noqa: PLC0415
-  import sys  # noqa: PLC0415
+  import subprocess
+  import sys
 
   out = subprocess.run([sys.executable, "-m", "fisjax.serve", "--workdir", str(tmp_path / "no")],
                        capture_output=True, text=True, timeout=300, cwd=pfx.root(),

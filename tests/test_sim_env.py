@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 import sim_cache
+
 from fisjax import sim
 
 BATCH = 4
@@ -70,9 +70,9 @@ def test_reset_and_step_shapes_dtypes_under_jit_and_vmap(close_box):
 def test_reset_poses_equal_host_mujoco_forward(close_box):
   """reset computes positions only (not a full ``mjx.forward``): bodies, geoms, sites and
   cameras must still be where MuJoCo's C ``mj_forward`` puts them for the episode's layout."""
-  import copy  # noqa: PLC0415
+  import copy
 
-  import mujoco  # noqa: PLC0415
+  import mujoco
 
   env, *_, state = close_box
   model = copy.deepcopy(env.mj_model)  # the env's own model stays as it is

@@ -6,15 +6,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
 import pytest
+import sim_cache
+from mujoco import mjx
 from scipy.spatial.transform import Rotation, Slerp
 
-import sim_cache
 from fisjax.sim import controller as C
 from fisjax.sim import panda
-
 
 # ------------------------------------------------------------------------------------------------
 # Kinematics against an independent float64 product of Franka's modified DH transforms.
@@ -196,7 +195,8 @@ def test_keyframe_ik_reaches_target_poses():
   state = step(state, jnp.asarray(action, jnp.float32))
   pos, rot = jax.vmap(env.controller.ee_pose)(state.data)
   np.testing.assert_array_less(np.linalg.norm(pos - targets, axis=1), 0.005)
-  angle = (Rotation.from_matrix(rot_target) * Rotation.from_matrix(np.asarray(rot)).inv()).magnitude()
+  rot_now = Rotation.from_matrix(np.asarray(rot))
+  angle = (Rotation.from_matrix(rot_target) * rot_now.inv()).magnitude()
   np.testing.assert_array_less(np.rad2deg(angle), 3.0)
   # The state reports the orientation relative to the top-down grasp frame.
   np.testing.assert_allclose(state.obs["state"][:, 3:6], target_rpy, atol=0.05)

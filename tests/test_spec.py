@@ -3,11 +3,11 @@ the loss and the policy's own model observations all satisfy."""
 
 from __future__ import annotations
 
+import _policy_fixtures as pfx
 import numpy as np
 import pytest
-
-import _policy_fixtures as pfx
 from _model_testing import micro_config, random_batch
+
 from fisjax import spec
 from fisjax.inference import policy as policy_lib
 

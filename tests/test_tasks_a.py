@@ -9,11 +9,11 @@ import itertools
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
 import pytest
-
 import sim_cache
+from mujoco import mjx
+
 from fisjax import sim
 from fisjax.sim import panda
 from fisjax.sim.tasks import base, pushing

@@ -11,11 +11,11 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 import numpy as np
 import pytest
-
 import sim_cache
+from mujoco import mjx
+
 from fisjax import sim
 from fisjax.sim.tasks import base, get_task, implemented, water_plants
 
@@ -23,7 +23,7 @@ TASKS = ("wine_at_rack", "take_umbrella_out", "frame_off_hanger", "water_plants"
 BATCH = 16
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def rollout(task: str):
   """(env, first states, last states) of one expert batch, shared by the tests of a task."""
   first, last = sim_cache.expert_rollout(task, jax.random.key(11), BATCH)
@@ -34,7 +34,7 @@ def one(state, i):
   return jax.tree.map(lambda x: x[i], state)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _success_after(task: str):
   """jit (info, data, qpos) -> success of the scene with ``qpos`` (one environment)."""
   env = sim_cache.env(task)

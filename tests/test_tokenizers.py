@@ -147,7 +147,7 @@ def sp_model(tmp_path_factory):
 
 
 def test_sentencepiece_matches_processor(sp_model):
-  import sentencepiece  # pylint: disable=import-outside-toplevel
+  import sentencepiece
 
   sp = sentencepiece.SentencePieceProcessor(model_file=sp_model)
   config = ml_collections.ConfigDict(dict(text=dict(tokenizer="sentencepiece",

@@ -11,9 +11,9 @@ import sys
 import jax
 import numpy as np
 import pytest
+import training_toy as toy
 
 import fisjax  # noqa: F401  (XLA flags)
-import training_toy as toy
 from fisjax.training import checkpoint, trainer
 
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "training_toy.py")

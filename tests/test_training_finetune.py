@@ -4,15 +4,15 @@ and per-block rematerialisation (same loss and gradients as without)."""
 
 import re
 
+import _model_testing as mt
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
 import pytest
-
-import _model_testing as mt
 import training_toy as toy
+
 from fisjax.models import llama, lora, vit
 from fisjax.training import sharding, train_step, trainer
 
@@ -228,7 +228,7 @@ def test_remat_gives_the_same_loss_and_gradients():
 
 def test_fis7b_finetune_is_the_authors_recipe():
   """configs/fis7b.py:finetune against the authors' train.sh / conf/vla.py values."""
-  from fisjax.config import load_config  # noqa: PLC0415
+  from fisjax.config import load_config
   config = load_config(toy.ROOT + "/configs/fis7b.py:finetune,variant1")
   t = config.train
   schedule = train_step.learning_rate_schedule(t)

@@ -12,9 +12,9 @@ import sys
 import jax
 import numpy as np
 import pytest
+import training_toy as toy
 
 import fisjax  # noqa: F401  (XLA flags)
-import training_toy as toy
 from fisjax.training import trainer
 
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "training_toy.py")

@@ -10,17 +10,16 @@ import subprocess
 import sys
 from unittest import mock
 
+import _data_fixtures as dfx
+import _policy_fixtures as pfx
 import jax
 import ml_collections
 import numpy as np
 import pytest
+import training_toy as toy
 
 import fisjax
-import _data_fixtures as dfx
-import _policy_fixtures as pfx
-import training_toy as toy
-from fisjax import losses
-from fisjax import weights
+from fisjax import losses, weights
 from fisjax.training import checkpoint, init_weights, train_step, trainer
 
 torch = pytest.importorskip("torch")
@@ -67,8 +66,8 @@ def run_config(root, conv):
 
 @pytest.mark.slow
 def test_run_starts_from_converted_weights_trains_resumes_and_merges(tmp_path, capsys):
-  from fisjax.data import rlds_writer  # noqa: PLC0415
-  from fisjax.inference import policy as policy_lib  # noqa: PLC0415
+  from fisjax.data import rlds_writer
+  from fisjax.inference import policy as policy_lib
   mc = model_config().model
   srcs = write_sources(str(tmp_path / "ref"), mc)
   params, report = weights.load_pretrained(model_config(), srcs)
@@ -80,7 +79,7 @@ def test_run_starts_from_converted_weights_trains_resumes_and_merges(tmp_path, c
       rlds_writer.sim_features(image_size=mc.image_size, num_points=mc.pointcloud.num_points))
   config = run_config(str(tmp_path), conv)
   workdir = str(tmp_path / "run")
-  with mock.patch.object(train_step, "jit_train_step", pfx._fast_jit_train_step):  # noqa: SLF001
+  with mock.patch.object(train_step, "jit_train_step", pfx._fast_jit_train_step):
     first = trainer.train(config, workdir, until_step=1, progress=False)
     printed = capsys.readouterr().out
     resumed = trainer.train(config, workdir, progress=False)

@@ -7,12 +7,12 @@ import os
 import subprocess
 import sys
 
+import _data_fixtures as fx
 import jax
 import numpy as np
 import pytest
-
-import _data_fixtures as fx
 import training_toy as toy
+
 from fisjax.training import checkpoint, logger, trainer
 
 # One config file for the in-process runs and for `train.py`: configs/tiny.py, shrunk so that
@@ -53,7 +53,7 @@ def config_file(tmp_path_factory):
 
 @pytest.mark.slow
 def test_real_model_resume_through_train_py_is_exact(config_file, tmp_path):
-  import fisjax  # noqa: PLC0415
+  import fisjax
   config = fisjax.load_config(config_file)
   straight = trainer.train(config, str(tmp_path / "straight"), progress=False)
   first = trainer.train(config, str(tmp_path / "resumed"), until_step=2, progress=False)

@@ -7,9 +7,9 @@ import os
 import jax
 import numpy as np
 import pytest
+import training_toy as toy
 
 import fisjax  # noqa: F401  (XLA flags)
-import training_toy as toy
 from fisjax.training import checkpoint, logger, trainer
 
 

@@ -9,7 +9,6 @@ import subprocess
 import sys
 
 import pytest
-
 import training_toy as toy
 
 CHILD = r"""
@@ -121,7 +120,7 @@ def test_sharded_step_equals_single_device(tmp_path):
   proc = subprocess.run([sys.executable, "-c", CHILD, toy.ROOT, str(tmp_path / "run")],
                         env=env, capture_output=True, text=True, timeout=400)
   assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-  out = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1][7:])
+  out = json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:])
 
   assert out["xla_flags"].split() == ["--xla_force_host_platform_device_count=8",
                                       "--xla_cpu_use_fusion_emitters=false"]

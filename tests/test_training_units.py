@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import training_toy
 from jax.sharding import PartitionSpec as P
 
-import fisjax  # noqa: F401  (XLA flags)
+import fisjax
 from fisjax.training import checkpoint, optimizer, sharding, trainer
-import training_toy
 
 
 def test_mesh_shape_resolves_minus_one_and_rejects_bad_sizes():
@@ -108,14 +108,15 @@ def test_optimizer_matches_numpy_adamw_with_clipping_and_mask():
     grads = {"w": {"kernel": rng.normal(size=(3, 4))}, "b": {"bias": rng.normal(size=(4,))}}
     # float64 reference: clip by global norm, Adam moments with bias correction, decoupled decay.
     gnorm = math.sqrt(sum(float(np.sum(g ** 2)) for g in jax.tree.leaves(grads)))
-    g64 = jax.tree.map(lambda g: g * min(1.0, 0.5 / gnorm), grads)
+    g64 = jax.tree.map(lambda g, gnorm=gnorm: g * min(1.0, 0.5 / gnorm), grads)
     lr = 1e-2 * (t - 1) / 2 if t - 1 < 2 else \
         0.5 * 1e-2 * (1 + math.cos(math.pi * (t - 1 - 2) / 8))
     m = jax.tree.map(lambda a, g: 0.9 * a + 0.1 * g, m, g64)
     v = jax.tree.map(lambda a, g: 0.999 * a + 0.001 * g * g, v, g64)
     ref = jax.tree.map(
-        lambda p, a, b, d: p - lr * (a / (1 - 0.9 ** t) / (np.sqrt(b / (1 - 0.999 ** t)) + 1e-8)
-                                     + (0.1 * p if d else 0.0)),
+        lambda p, a, b, d, lr=lr, t=t: p - lr * (a / (1 - 0.9 ** t)
+                                                 / (np.sqrt(b / (1 - 0.999 ** t)) + 1e-8)
+                                                 + (0.1 * p if d else 0.0)),
         ref, m, v, decay)
     updates, state = opt.update(jax.tree.map(lambda g: jnp.asarray(g, jnp.float32), grads),
                                 state, params)
@@ -129,7 +130,8 @@ def test_json_encoding_round_trips_arrays():
                                      "mask": np.array([True] * 6 + [False])},
                           "num_transitions": np.int64(12), "name": "x"}}
   back = checkpoint.from_jsonable(checkpoint.to_jsonable(stats))
-  np.testing.assert_array_equal(back["fisjax_sim"]["action"]["q01"], stats["fisjax_sim"]["action"]["q01"])
+  np.testing.assert_array_equal(back["fisjax_sim"]["action"]["q01"],
+                                stats["fisjax_sim"]["action"]["q01"])
   assert back["fisjax_sim"]["action"]["q01"].dtype == np.float32
   assert back["fisjax_sim"]["action"]["mask"].dtype == np.bool_
   assert back["fisjax_sim"]["num_transitions"] == 12 and back["fisjax_sim"]["name"] == "x"
@@ -144,10 +146,10 @@ def test_global_batch_error_names_the_key():
 
 
 def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
-  from fisjax.datagen import collect as collect_lib  # noqa: PLC0415
-  from fisjax.datagen import sim_dataset  # noqa: PLC0415
-  from fisjax.sim import episodes as episodes_lib  # noqa: PLC0415
-  from fisjax.training import trainer  # noqa: PLC0415
+  from fisjax.datagen import collect as collect_lib
+  from fisjax.datagen import sim_dataset
+  from fisjax.sim import episodes as episodes_lib
+  from fisjax.training import trainer
   config = training_toy.toy_config()
   config.data.datasets[0].data_dir = str(tmp_path / "nowhere")
   config.data.build_if_missing = False
@@ -182,7 +184,7 @@ def test_missing_sim_dataset_is_reported_or_collected(tmp_path, monkeypatch):
 
 
 def test_distributed_needs_all_three_settings(monkeypatch):
-  from fisjax.training import distributed  # noqa: PLC0415
+  from fisjax.training import distributed
   for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "SLURM_NTASKS",
               "OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "FISJAX_DISTRIBUTED"):
     monkeypatch.delenv(var, raising=False)
@@ -197,13 +199,13 @@ def test_compilation_cache_hits_from_another_directory(tmp_path):
   depend on the cache's path (it did with JAX's default XLA-side autotune cache, whose path
   enters the compile options; every eval in a workdir other than the collection's then
   compiled all its env programs again)."""
-  import shutil  # noqa: PLC0415
+  import shutil
 
-  from fisjax import compile_cache, utils  # noqa: PLC0415
+  from fisjax import compile_cache, utils
 
   old_dir = jax.config.jax_compilation_cache_dir
   old_min = jax.config.jax_persistent_cache_min_compile_time_secs
-  fn = lambda x: jnp.tanh(x) @ x.T + 3.0  # noqa: E731
+  fn = lambda x: jnp.tanh(x) @ x.T + 3.0
   x = np.ones((8, 8), np.float32)  # a host array: nothing but fn is compiled
   try:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
@@ -233,7 +235,7 @@ def test_train_reports_a_bad_config_before_it_collects_the_dataset(tmp_path):
   """A config error (the schedule's warmup, the model's System 1 share) is a ConfigError from
   ``trainer.train`` before the loader runs: the missing sim dataset is not collected first (by
   the prepare_data that train.py passes)."""
-  from fisjax.datagen import sim_dataset  # noqa: PLC0415
+  from fisjax.datagen import sim_dataset
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   data_dir = tmp_path / "data"
   for override, match in (({"train.steps": 4}, r"warmup_steps must be in \[0, train.steps=4\)"),

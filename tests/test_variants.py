@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import os
 
+import _policy_fixtures as pfx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import _policy_fixtures as pfx
-import fisjax
 from _model_testing import random_obs, random_params
+
+import fisjax
 from fisjax import losses
 from fisjax.inference import policy as policy_lib
 from fisjax.inference.runner import ControlLoop

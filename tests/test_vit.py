@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-
 from _model_testing import fast_jit
 
 from fisjax.models import init_rng, vit
@@ -165,7 +164,7 @@ def _hf_pixels(images, mean, std):
 
 
 def _t(a):
-  import torch  # pylint: disable=g-import-not-at-top
+  import torch
   return torch.from_numpy(np.asarray(a, np.float32).copy())
 
 
@@ -284,7 +283,7 @@ def test_sincos_pos_embed_init_matches_the_mae_formula():
     bad.init(jax.random.key(0), images)
   with pytest.raises(ValueError, match="multiple of 4"):
     vit.sincos_2d(grid, 6)
-  import fisjax  # noqa: PLC0415
+  import fisjax
   c = fisjax.load_config("tiny", {"model.vision.pos_embed_init": "sincos2d"}).model
   assert vit.siglip_tower(c, jnp.float32).pos_embed_init == "sincos2d"
   assert vit.dino_tower(c, jnp.float32).pos_embed_init == "sincos2d"

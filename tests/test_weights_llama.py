@@ -98,7 +98,7 @@ def test_bfloat16_checkpoint_reads_exactly(tmp_path):
 
 def _resave(src_dir, dst_dir, edit):
   """Copies a single-file HF checkpoint through ``edit(state_dict)`` (safetensors.torch)."""
-  from safetensors.torch import load_file, save_file  # pylint: disable=import-outside-toplevel
+  from safetensors.torch import load_file, save_file
   os.makedirs(dst_dir)
   state = load_file(os.path.join(src_dir, "model.safetensors"))
   edit(state)

@@ -141,7 +141,8 @@ def test_report_lists_system1_mlps_at_init(openvla):
     assert (p in report.mapped) == (p.split("/")[0] in ("llm", "vision", "projector")), p
   assert set(report.mapped.values()) | set(report.skipped) == set(keys)
   last = config.model.vision.dino.depth - 1  # feature_layer -2: the last block is not built
-  assert "vision block" in report.skipped[f"vision_backbone.featurizer.blocks.{last}.attn.qkv.weight"]
+  qkv = f"vision_backbone.featurizer.blocks.{last}.attn.qkv.weight"
+  assert "vision block" in report.skipped[qkv]
   assert "attn_pool" in " ".join(report.skipped)
   assert sorted(report.resized) == [f"llm/embed/embedding: [{PADDED_VOCAB}, 192] -> [515, 192]",
                                     f"llm/lm_head/kernel: [{PADDED_VOCAB}, 192] -> [192, 515]"]
@@ -204,7 +205,7 @@ def test_mismatches_are_named_before_any_read(openvla, tmp_path):
 
 
 def test_convert_command_writes_orbax_params(openvla, tmp_path, capsys):
-  from fisjax.weights import convert  # pylint: disable=import-outside-toplevel
+  from fisjax.weights import convert
   config, _, path, _, _, params, _ = openvla
   out = tmp_path / "out"
   rc = convert.main(["--config", TINY, "--from", str(path), "--out", str(out),
@@ -238,11 +239,12 @@ def test_convert_command_writes_orbax_params(openvla, tmp_path, capsys):
 def test_prismatic_native_key_names_give_the_same_params(openvla, tmp_path):
   """Prismatic's own training checkpoints (flattened with "."): dino_/siglip_featurizer,
   projector.projector.{0,2,4}, llm_backbone.llm, LayerScale ``gamma``."""
-  from fisjax.weights.readers import open_checkpoint  # pylint: disable=import-outside-toplevel
+  from fisjax.weights.readers import open_checkpoint
   config, _, path, _, rng, params, _ = openvla
   renames = [("vision_backbone.featurizer.", "vision_backbone.dino_featurizer."),
              ("vision_backbone.fused_featurizer.", "vision_backbone.siglip_featurizer."),
-             ("projector.fc1.", "projector.projector.0."), ("projector.fc2.", "projector.projector.2."),
+             ("projector.fc1.", "projector.projector.0."),
+             ("projector.fc2.", "projector.projector.2."),
              ("projector.fc3.", "projector.projector.4."), ("language_model.", "llm_backbone.llm.")]
   state = {}
   with open_checkpoint(path) as ckpt:

@@ -36,7 +36,8 @@ def llama_like_dir(tmp_path_factory):
   sentencepiece.SentencePieceTrainer.train(
       sentence_iterator=iter(lines), model_prefix=str(path / "tokenizer"), vocab_size=400,
       model_type="bpe", normalization_rule_name="identity", remove_extra_whitespaces=False,
-      add_dummy_prefix=True, byte_fallback=True, split_digits=True, allow_whitespace_only_pieces=True,
+      add_dummy_prefix=True, byte_fallback=True, split_digits=True,
+      allow_whitespace_only_pieces=True,
       unk_id=0, bos_id=1, eos_id=2, pad_id=-1, character_coverage=1.0, minloglevel=2)
   return path
 

@@ -73,7 +73,7 @@ def compare(ref_hidden, tower, params, imgs, label):
   assert len(ref_hidden) == tower.depth + 1
   errs = [max_rel_err(o, r.detach().numpy()) for o, r in zip(ours, ref_hidden[1:])]
   np.testing.assert_allclose(np.asarray(feats), ours[-1][:, tower.num_prefix:], rtol=0, atol=0)
-  print(f"{label}: max rel err per block {['%.1e' % e for e in errs]}")
+  print(f"{label}: max rel err per block {[f'{e:.1e}' for e in errs]}")
   assert max(errs) <= 1e-4, errs
   return max(errs)
 
@@ -209,7 +209,7 @@ def test_hf_pos_embed_resized_like_interpolate_pos_encoding(which, tmp_path):
 @pytest.mark.parametrize("sizes", [(4, 6), (6, 4), (16, 9), (3, 11)])
 def test_bicubic_matrix_equals_torch_interpolate(method, sizes):
   """Bicubic without antialias (a = -0.75) and with it (PIL's a = -0.5)."""
-  import torch.nn.functional as F  # pylint: disable=import-outside-toplevel
+  import torch.nn.functional as F
   g_in, g_out = sizes
   x = np.random.default_rng(0).normal(size=(1, 5, g_in, g_in))
   ref = F.interpolate(torch.as_tensor(x), size=(g_out, g_out), mode="bicubic",

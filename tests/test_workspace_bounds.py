@@ -9,13 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from _policy_fixtures import DATASET, norm_stats, policy_config, robot_obs
+
 from fisjax import geometry
 from fisjax.data import points, validation
 from fisjax.data.mappings import get_mapping
-from fisjax.inference.policy import PolicyFn
 from fisjax.datagen import collect as collect_lib
+from fisjax.inference.policy import PolicyFn
 from fisjax.sim import episodes as episodes_lib
 
 BOX = ((-0.1, -0.2, 0.05), (0.3, 0.2, 0.5))
@@ -177,8 +177,8 @@ def test_collect_settings_take_the_models_box_and_resume_with_it(tmp_path):
 
 
 def test_eval_envs_crop_their_clouds_to_the_models_box():
-  from fisjax import sim  # noqa: PLC0415
-  from fisjax.eval import rollout  # noqa: PLC0415
+  from fisjax import sim
+  from fisjax.eval import rollout
 
   configs = [policy_config(**{"pointcloud.bounds": BOX}), policy_config()]
   for config in configs:

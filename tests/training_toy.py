@@ -23,7 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
   sys.path.insert(0, ROOT)
 
-import fisjax  # noqa: E402  (sets XLA flags before jax starts)
+import fisjax  # isort: skip  (sets XLA flags before jax starts)  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -126,17 +126,18 @@ class ConcatLoader(ToyLoader):
 
 
 def params_of(workdir, step=None):
-  from fisjax.training import checkpoint  # noqa: PLC0415
+  from fisjax.training import checkpoint
   return checkpoint.load_for_inference(workdir, step)["params"]
 
 
 def _kill_during_save(step):
   """SIGKILLs this process while orbax writes checkpoint ``step``: right after the JSON item
   ``data`` is written into the step's temporary directory, before the rename that commits it."""
-  import inspect  # noqa: PLC0415
-  import signal  # noqa: PLC0415
-  from orbax.checkpoint import handlers  # noqa: PLC0415
-  original = handlers.JsonCheckpointHandler._save_fn  # noqa: SLF001
+  import inspect
+  import signal
+
+  from orbax.checkpoint import handlers
+  original = handlers.JsonCheckpointHandler._save_fn
   assert callable(original), "orbax changed: JsonCheckpointHandler._save_fn is gone"
 
   # orbax 0.12's _save_fn is a coroutine function: calling it only makes the coroutine, and the
@@ -153,11 +154,11 @@ def _kill_during_save(step):
       os.kill(os.getpid(), signal.SIGKILL)
     return result
 
-  handlers.JsonCheckpointHandler._save_fn = save_fn  # noqa: SLF001
+  handlers.JsonCheckpointHandler._save_fn = save_fn
 
 
 def main(argv=None):
-  import argparse  # noqa: PLC0415
+  import argparse
   parser = argparse.ArgumentParser()
   parser.add_argument("--workdir", required=True)
   parser.add_argument("--steps", type=int, default=4)
@@ -171,7 +172,7 @@ def main(argv=None):
   parser.add_argument("--save_params", default=None)
   args = parser.parse_args(argv)
 
-  from fisjax.training import distributed, trainer  # noqa: PLC0415
+  from fisjax.training import distributed, trainer
   distributed.maybe_initialize(args.coordinator, args.num_processes, args.process_id)
   if args.kill_in_save is not None:
     _kill_during_save(args.kill_in_save)
@@ -181,7 +182,7 @@ def main(argv=None):
   out = trainer.train(config, args.workdir, init_fn=init_fn, loss_fn=loss_fn, loader=loader,
                       until_step=args.until_step, progress=False)
   if args.save_params:
-    from jax.experimental import multihost_utils  # noqa: PLC0415
+    from jax.experimental import multihost_utils
     flat = {jax.tree_util.keystr(k): np.asarray(multihost_utils.process_allgather(v, tiled=True))
             for k, v in jax.tree_util.tree_flatten_with_path(out["state"]["params"])[0]}
     np.savez(args.save_params, **flat)

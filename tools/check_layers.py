@@ -32,7 +32,8 @@ import argparse
 import ast
 import os
 import sys
-from typing import Iterator, NamedTuple
+from collections.abc import Iterator
+from typing import NamedTuple
 
 PACKAGE = "fisjax"
 

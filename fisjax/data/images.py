@@ -14,11 +14,10 @@ sample, so the stale and the fresh view of a camera stay consistent.
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 from PIL import Image
-
 
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 

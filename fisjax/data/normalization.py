@@ -26,7 +26,8 @@ import json
 import os
 import tempfile
 import warnings
-from typing import Any, Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -206,7 +207,7 @@ def load_or_compute_stats(
     if cached is not None:
       return {"action": cached["action"], "state": cached["state"]}
 
-  from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
+  from tqdm.auto import tqdm  # noqa: PLC0415
   log(f"fisjax.data: computing normalisation statistics of dataset {dataset!r} "
       f"({num_episodes} episodes), once; cached in {primary}")
   actions, states = [], []

@@ -7,7 +7,7 @@ points drawn uniformly from the valid ones, without replacement while there are 
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

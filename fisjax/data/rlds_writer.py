@@ -32,7 +32,8 @@ import io
 import re
 import shutil
 import uuid
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import tensorflow_datasets as tfds
@@ -227,7 +228,7 @@ class _EpisodeBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   def __init__(self, *, name: str, version: str, features, examples, split: str,
                description: str, metadata: Mapping[str, Any] | None, **kwargs):
     self.name = name
-    self.VERSION = tfds.core.Version(version)  # pylint: disable=invalid-name
+    self.VERSION = tfds.core.Version(version)
     self._features = features
     self._examples = examples
     self._split = split

@@ -42,7 +42,7 @@ import os
 import shutil
 import sys
 import time
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -220,12 +220,12 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
       attempts = sum(int(s["attempts"]) for s in shards)
       successes = sum(int(s["successes"]) for s in shards)
       # What ``episodes`` counts: the rollouts with a driver, the successes without.
-      counted = (lambda: attempts) if driver else (lambda: successes)
+      counted = attempts if driver else successes
       if bar is not None:
         bar.set_description(task)
-        bar.update(min(counted(), episodes))
+        bar.update(min(counted, episodes))
       act = driver.act_for(task, episodes_lib.make_env(task, settings)) if driver else None
-      while counted() < episodes:
+      while counted < episodes:
         if driver is None and attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
           raise RuntimeError(
               f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
@@ -236,11 +236,12 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
         shard = episodes_lib.successful_episodes(out_k)
         write_shard(_shard_path(stage, task, len(shards)), shard)
         shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
-        before = counted()
+        before = counted
         attempts += int(shard["attempts"])
         successes += int(shard["successes"])
+        counted = attempts if driver else successes
         if bar is not None:
-          bar.update(min(counted(), episodes) - before)
+          bar.update(min(counted, episodes) - before)
           bar.set_postfix(success=f"{successes / attempts:.2f}", refresh=False)
       stats[task] = {"attempts": attempts, "successes": successes,
                      "rate": successes / max(attempts, 1),

@@ -23,7 +23,7 @@ import platform
 import sys
 import threading
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
 
 import jax
 import numpy as np

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -230,7 +230,7 @@ def decision_table(gaps: Sequence[Gap]) -> str:
   rows = ["Translation error (mm) at each decision t, train / unseen:", "",
           "| task | " + " | ".join(f"t={t}" for t in range(width)) + " |",
           "|---|" + "---|" * width]
-  cell = lambda v, t: f"{v[t]:.1f}" if t < len(v) else "-"  # noqa: E731
+  cell = lambda v, t: f"{v[t]:.1f}" if t < len(v) else "-"
   for task, s in _by_task(gaps).items():
     tr, un = s["train"].by_decision_mm, s["unseen"].by_decision_mm
     rows.append(f"| {task} | " + " | ".join(f"{cell(tr, t)} / {cell(un, t)}"

@@ -114,7 +114,7 @@ class RemoteController:
     for c in getattr(self, "_clients", ()):
       try:
         c.close()
-      except Exception:  # noqa: BLE001, S110  (a connection already gone)
+      except Exception:
         pass
     self._clients = []
 

@@ -40,7 +40,8 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import flax.struct
 import jax
@@ -295,7 +296,7 @@ class _System2Worker:
           model_obs = jax.device_put(model_obs, self._device)
           rng = jax.device_put(rng, self._device)
         aux = jax.block_until_ready(self._fn(self._params, model_obs, rng))
-      except BaseException as e:  # noqa: BLE001  (re-raised in the control thread)
+      except BaseException as e:
         with self._cond:
           self._error = e
           self._cond.notify_all()

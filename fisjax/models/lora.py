@@ -21,7 +21,8 @@ or its ``group/name`` form (``attn/q``); see :mod:`fisjax.models.llama`.
 from __future__ import annotations
 
 import re
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp

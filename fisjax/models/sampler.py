@@ -8,7 +8,7 @@ inside the loop unless ``diffusion.clip_x0`` asks (the official code samples wit
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 from jaxtyping import Array, Float

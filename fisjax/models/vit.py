@@ -187,7 +187,7 @@ class ViT(nn.Module):
       table = sincos_2d(self.image_size // p, self.width)
       if self.class_token:
         table = np.concatenate([np.zeros((1, self.width), np.float32), table])
-      pos_init = lambda _rng, shape, dtype: jnp.asarray(table, dtype).reshape(shape)  # noqa: E731
+      pos_init = lambda _rng, shape, dtype: jnp.asarray(table, dtype).reshape(shape)
     else:
       raise ValueError(f"model.vision.pos_embed_init: expected 'normal' or 'sincos2d', got "
                        f"{self.pos_embed_init!r}")

@@ -36,7 +36,8 @@ import sys
 import threading
 import time
 import traceback
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -202,7 +203,7 @@ class PolicyServer:
         except (ValueError, TypeError) as e:  # the client's mistake: say so, keep serving
           ws.send(f"fisjax server: {e}")
           continue
-        except Exception as e:  # noqa: BLE001  (a bug: report it and keep the connection)
+        except Exception as e:
           self.errors.append(traceback.format_exc())
           ws.send(f"fisjax server: internal error {type(e).__name__}: {e}")
           continue

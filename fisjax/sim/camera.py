@@ -33,13 +33,13 @@ Cost grows with pixels x visible geoms: measured numbers are in ``docs/benchmark
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
+from mujoco import mjx
 
 from fisjax import geometry
 from fisjax.sim import raycast
@@ -98,7 +98,8 @@ class Camera:
     if int(width) <= 0 or int(height) <= 0:
       raise ValueError(f"width, height: expected positive pixel counts, got {width}x{height}")
     if np.any(mj_model.cam_sensorsize[cam_id] > 0):
-      raise ValueError(f"camera {camera!r}: sensorsize/focal intrinsics are not supported, use fovy")
+      raise ValueError(f"camera {camera!r}: sensorsize/focal intrinsics are not supported, use "
+                       "fovy")
     if caster not in ("fisjax", "mjx"):
       raise ValueError(f"caster: expected 'fisjax' or 'mjx', got {caster!r}")
     geomgroup = tuple(int(bool(g)) for g in geomgroup)

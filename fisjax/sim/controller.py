@@ -31,8 +31,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
+from mujoco import mjx
 
 from fisjax.sim import panda
 
@@ -54,7 +54,8 @@ def euler_to_mat(rpy: jax.Array) -> jax.Array:
 
 
 def mat_to_euler(mat: jax.Array) -> jax.Array:
-  """[..., 3, 3] rotation -> [..., 3] extrinsic-xyz roll, pitch, yaw (rad); pitch in [-pi/2, pi/2]."""
+  """[..., 3, 3] rotation -> [..., 3] extrinsic-xyz roll, pitch, yaw (rad), pitch in
+  [-pi/2, pi/2]."""
   roll = jnp.arctan2(mat[..., 2, 1], mat[..., 2, 2])
   pitch = jnp.arcsin(jnp.clip(-mat[..., 2, 0], -1.0, 1.0))
   yaw = jnp.arctan2(mat[..., 1, 0], mat[..., 0, 0])

@@ -13,20 +13,26 @@ batch of episodes can run for a fixed number of steps.
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
+from mujoco import mjx
 
 from fisjax import geometry
 from fisjax.sim import panda
 from fisjax.sim.camera import Camera  # the ray-cast renderer (fisjax/sim/camera.py)
-from fisjax.sim.controller import Controller, euler_to_mat, mat_to_euler, rotation_error
-from fisjax.sim.controller import rotvec_to_mat
+from fisjax.sim.controller import (
+  Controller,
+  euler_to_mat,
+  mat_to_euler,
+  rotation_error,
+  rotvec_to_mat,
+)
 from fisjax.sim.tasks import base, get_task
 
 MODES = ("keyframe", "dense")

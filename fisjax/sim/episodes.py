@@ -40,7 +40,8 @@ import math
 import types
 import warnings
 import zlib
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -210,7 +211,7 @@ def make_env(task: str, settings: Settings) -> env_lib.Env:
   return _make_env(task, _env_settings(settings))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _make_env(task: str, settings: Settings) -> env_lib.Env:
   return env_lib.Env(task, mode=settings.mode, image_size=settings.image_size,
                      num_points=settings.num_points, point_bounds=settings.point_bounds,
@@ -223,7 +224,7 @@ def _batched(task: str, settings: Settings) -> env_lib.Batched:
   return _batched_env(task, _env_settings(settings))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batched_env(task: str, settings: Settings) -> env_lib.Batched:
   fns = env_lib.batched(make_env(task, settings))
   env_lib.warm_up(fns, settings.batch)  # in evaluation's order (see warm_up)

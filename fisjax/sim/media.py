@@ -22,7 +22,7 @@ crisp. Parent folders are created.
 from __future__ import annotations
 
 import os
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -55,7 +55,7 @@ def depth_to_rgb(depth, vmin: float | None = None, vmax: float | None = None,
   Near is dark, far is bright (``viridis``); pixels without a surface are black. ``vmin``/``vmax``
   default to the range of the valid depths (pass fixed values to compare frames of a video).
   """
-  from matplotlib import colormaps  # pylint: disable=import-outside-toplevel
+  from matplotlib import colormaps  # noqa: PLC0415
 
   depth = np.asarray(depth, np.float32)
   if depth.ndim != 2:
@@ -78,7 +78,7 @@ def rgbd_strip(rgb, depth, **depth_kwargs) -> np.ndarray:
 
 def save_png(rgb, path, scale: int = 1) -> None:
   """Writes a uint8 [H, W, 3] image as a PNG."""
-  from PIL import Image  # pylint: disable=import-outside-toplevel
+  from PIL import Image  # noqa: PLC0415
 
   _parent(path)
   Image.fromarray(_scaled(_rgb(rgb), scale)).save(path)
@@ -92,7 +92,7 @@ def save_depth_png(depth, path, scale: int = 1, vmin: float | None = None,
 
 def save_gif(frames: Iterable, path, fps: float = 10.0, scale: int = 1) -> None:
   """Writes uint8 [H, W, 3] frames (a list, or an array [T, H, W, 3]) as a looping GIF."""
-  from PIL import Image  # pylint: disable=import-outside-toplevel
+  from PIL import Image  # noqa: PLC0415
 
   frames = [_scaled(_rgb(f, "frames"), scale) for f in frames]
   if not frames:
@@ -109,9 +109,9 @@ def keyframe_snapshots(env, state, action, num_frames: int):
   """``num_frames`` ``mjx.Data`` snapshots (stacked) along the motion that
   ``env.step(state, action)`` makes in keyframe mode with ``control="ee"``: the same controller
   call as the env's, on the same sanitised action; the last one is the step's end state."""
-  from fisjax.sim.controller import euler_to_mat  # pylint: disable=import-outside-toplevel
+  from fisjax.sim.controller import euler_to_mat  # noqa: PLC0415
 
-  action, _, _ = env._sanitise(state.data, action)  # pylint: disable=protected-access
+  action, _, _ = env._sanitise(state.data, action)
   pos, rot = env.controller.ee_pose(state.data)
   _, snapshots = env.controller.move_to_pose_frames(
       env.model_for(state.info), state.data, pos + action[:3], euler_to_mat(action[3:6]) @ rot,
@@ -136,8 +136,8 @@ def expert_frames(env, rng, frames_per_keyframe: int = 4, hold_last: int = 4,
   Returns:
     uint8 [1 + K * frames_per_keyframe + hold_last, H, W, 3] for an episode of K keyframes.
   """
-  import jax  # pylint: disable=import-outside-toplevel
-  from mujoco import mjx  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
+  from mujoco import mjx  # noqa: PLC0415
 
   if env.mode != "keyframe" or env.control != "ee" or not env.cameras:
     raise ValueError(f"env: expected a keyframe-mode, control='ee' env with a camera, got "
@@ -169,7 +169,7 @@ def expert_frames(env, rng, frames_per_keyframe: int = 4, hold_last: int = 4,
 def main(argv=None):
   """``python -m fisjax.sim.media --task close_box --out docs``: a task's front RGB | depth PNG;
   with ``--gif``, a GIF of its scripted expert's episode (``<out>/<task>.gif``)."""
-  import argparse  # pylint: disable=import-outside-toplevel
+  import argparse  # noqa: PLC0415
 
   parser = argparse.ArgumentParser(description=main.__doc__)
   parser.add_argument("--task", required=True,
@@ -188,10 +188,11 @@ def main(argv=None):
   parser.add_argument("--seed", type=int, default=0, help="reset rng seed")
   args = parser.parse_args(argv)
 
-  import fisjax  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
-  import jax  # pylint: disable=import-outside-toplevel
-  from fisjax import sim  # pylint: disable=import-outside-toplevel
-  from fisjax.sim import tasks  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
+
+  import fisjax  # noqa: F401, PLC0415
+  from fisjax import sim  # noqa: PLC0415
+  from fisjax.sim import tasks  # noqa: PLC0415
 
   names = tasks.implemented() if args.task == "all" else (args.task,)
   for name in names:

@@ -31,7 +31,8 @@ import os
 import shutil
 import time
 import warnings
-from typing import Any, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -186,7 +187,8 @@ class Checkpointer:
 
     Args:
       abstract_state: pytree of ``jax.ShapeDtypeStruct`` carrying the target ``sharding`` of every
-        leaf (``jax.eval_shape`` of the init, with :func:`fisjax.training.sharding.state_shardings`):
+        leaf (``jax.eval_shape`` of the init, with
+        :func:`fisjax.training.sharding.state_shardings`):
         arrays are read straight into those shardings, on every process.
 
     Returns:
@@ -250,7 +252,7 @@ class Checkpointer:
       error, saved, tree = None, None, None
       try:
         saved, tree = self.read_config(step), self.state_metadata(step)
-      except Exception as e:  # noqa: BLE001  (orbax/tensorstore raise many kinds)
+      except Exception as e:
         error = e
       if not _all_processes_ok(error is None):
         self._set_aside(step, error)
@@ -262,7 +264,7 @@ class Checkpointer:
         raise NotResumableError(f"cannot resume from {self.step_dir(step)}: {mismatch}")
       try:
         restored = self.restore(step, abstract_state)
-      except Exception as e:  # noqa: BLE001
+      except Exception as e:
         error = e
       if _all_processes_ok(error is None):
         return restored
@@ -354,7 +356,7 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
         return _read_for_inference(manager, directory, int(step), ema)
       except KeyError:
         raise
-      except Exception as e:  # noqa: BLE001  (orbax/tensorstore raise many kinds)
+      except Exception as e:
         raise UnreadableCheckpointError(
             f"checkpoint step {step} ({directory}/{step}) cannot be read: {type(e).__name__}: "
             f"{str(e)[:300]}; the run's other steps: {[s for s in steps if s != int(step)]}"
@@ -365,7 +367,7 @@ def load_for_inference(workdir: str | os.PathLike, step: int | None = None,
         restored = _read_for_inference(manager, directory, candidate, ema)
       except KeyError:
         raise
-      except Exception as e:  # noqa: BLE001
+      except Exception as e:
         errors.append(f"{candidate}: {type(e).__name__}: {str(e)[:200]}")
         continue
       for skipped in errors:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import datetime
 import json
 import os
-from typing import Mapping
+from collections.abc import Mapping
 
 METRICS_FILE = "metrics.jsonl"
 CURVE_FILE = "learning_curve.png"
@@ -95,9 +95,9 @@ def plot_learning_curve(workdir: str) -> str | None:
   records = read_metrics(workdir)
   if not records:
     return None
-  import matplotlib
+  import matplotlib  # noqa: PLC0415  (matplotlib only when a curve is drawn)
   matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  import matplotlib.pyplot as plt  # noqa: PLC0415
 
   by_step = {r["step"]: r for r in records}  # the last record of a step wins
   steps = sorted(by_step)

@@ -18,12 +18,14 @@ replicated. Changing the parallelism is a change of ``config.train.mesh``, not o
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import numpy as np
 from jax.experimental import mesh_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 MESH_AXES = ("data", "fsdp")
 #: The mesh axes that split a batch's leading axis.
@@ -72,7 +74,7 @@ def make_mesh(mesh_config: Mapping[str, int], devices: Sequence[jax.Device] | No
     # Orders devices so that the fsdp axis (the one with the most traffic) stays within a host /
     # fast interconnect where the topology allows.
     device_array = mesh_utils.create_device_mesh(shape, devices)
-  except Exception:  # noqa: BLE001  (CPU and unusual topologies: fall back to the plain order)
+  except Exception:
     device_array = np.asarray(devices, dtype=object).reshape(shape)
   return Mesh(device_array, MESH_AXES)
 

@@ -27,13 +27,15 @@ import copy
 import dataclasses
 import functools
 import re
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from fisjax.models import layers, lora
 from fisjax.training import sharding as sharding_lib
@@ -187,7 +189,8 @@ def _microbatches(batch: Any, accum: int, mesh: Mesh) -> Any:
 
 def make_train_step(config: ml_collections.ConfigDict, loss_fn: LossFn,
                     optimizer: optax.GradientTransformation, mesh: Mesh) -> Callable:
-  """The pure train step ``(state, batch) -> (state, metrics)`` (not jitted; see :func:`jit_train_step`).
+  """The pure train step ``(state, batch) -> (state, metrics)`` (not jitted; see
+  :func:`jit_train_step`).
 
   ``metrics`` holds float32 scalars: ``loss`` and every metric of ``loss_fn`` (``l_fast``,
   ``l_slow``, ...), averaged over micro-batches; ``grad_norm`` (global norm before clipping);

@@ -14,8 +14,7 @@ command line, writing an orbax checkpoint), ``checkpoint.py`` (that checkpoint's
 
 from fisjax.weights.checkpoint import restore_params, save_params
 from fisjax.weights.hf_llama import llama_from_hf, llm_config_from_hf
-from fisjax.weights.load import (CheckpointMismatch, LoadReport, convert_checkpoint,
-                                 load_pretrained)
+from fisjax.weights.load import CheckpointMismatch, LoadReport, convert_checkpoint, load_pretrained
 from fisjax.weights.mappings import LAYOUTS
 from fisjax.weights.openvla_stats import read_dataset_statistics
 from fisjax.weights.readers import Checkpoint, open_checkpoint

@@ -32,9 +32,9 @@ def save_params(out_dir: str | os.PathLike, params: Any, report: Any = None,
   Returns:
     The params directory. Refuses to overwrite an existing one (``FileExistsError``).
   """
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
-  import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
+  import jax.numpy as jnp  # noqa: PLC0415
+  import orbax.checkpoint as ocp  # noqa: PLC0415
 
   out_dir = os.path.abspath(os.fspath(out_dir))
   path = os.path.join(out_dir, PARAMS_DIR)
@@ -69,8 +69,8 @@ def restore_params(out_dir: str | os.PathLike, abstract: Any = None) -> Any:
   Returns:
     The params tree.
   """
-  import jax  # pylint: disable=import-outside-toplevel
-  import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
+  import orbax.checkpoint as ocp  # noqa: PLC0415
 
   path = os.path.join(os.path.abspath(os.fspath(out_dir)), PARAMS_DIR)
   if not os.path.isdir(path):

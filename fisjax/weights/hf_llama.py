@@ -67,11 +67,11 @@ def llama_from_hf(directory: str | os.PathLike, dtype: str = "float32",
     ``(model, params)``: a ``fisjax.models.llama.Llama`` and its params (JAX arrays), so that
     ``model.apply({"params": params}, tokens)`` gives ``[B, L, V]`` float32 logits.
   """
-  import jax  # pylint: disable=import-outside-toplevel
-  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
+  import jax.numpy as jnp  # noqa: PLC0415
 
-  from fisjax.models import layers, llama  # pylint: disable=import-outside-toplevel
-  from fisjax.weights.load import convert_checkpoint, unflatten  # pylint: disable=import-outside-toplevel
+  from fisjax.models import layers, llama  # noqa: PLC0415
+  from fisjax.weights.load import convert_checkpoint, unflatten  # noqa: PLC0415
 
   directory = os.fspath(directory)
   config_path = os.path.join(directory, "config.json")

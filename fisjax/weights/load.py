@@ -92,7 +92,7 @@ class LoadReport:
   missing: list[str] = dataclasses.field(default_factory=list)
   resized: list[str] = dataclasses.field(default_factory=list)
 
-  def merge(self, other: "LoadReport") -> None:
+  def merge(self, other: LoadReport) -> None:
     self.layout += other.layout
     self.sources += other.sources
     self.mapped.update(other.mapped)
@@ -356,9 +356,9 @@ _INIT_FNS: dict = {}  # (config json, paths) -> jitted init: a second load reuse
 def init_leaves(config, rng, paths: Sequence[str]) -> dict[str, Any]:
   """``fisjax.init_params`` for ``paths`` only: the outer jit drops the unused initialisers, so
   a 7B model's LLM and vision weights are never drawn (nor held) just to be overwritten."""
-  import jax  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
 
-  import fisjax  # pylint: disable=import-outside-toplevel
+  import fisjax  # noqa: PLC0415
 
   paths = tuple(paths)
   if not paths:
@@ -379,9 +379,9 @@ def init_leaves(config, rng, paths: Sequence[str]) -> dict[str, Any]:
 
 def abstract_params(config) -> dict:
   """``jax.eval_shape`` of ``fisjax.init_params``: the target tree, no memory."""
-  import jax  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
 
-  import fisjax  # pylint: disable=import-outside-toplevel
+  import fisjax  # noqa: PLC0415
 
   return jax.eval_shape(lambda k: fisjax.init_params(config, k), jax.random.key(0))
 
@@ -416,7 +416,7 @@ def load_pretrained(config, path: str | os.PathLike | Sequence[str | os.PathLike
     CheckpointMismatch: a missing, mis-shaped or (unless allowed) unexpected key, named with
       both shapes; or a config field the checkpoint's config.json contradicts.
   """
-  import jax  # pylint: disable=import-outside-toplevel
+  import jax  # noqa: PLC0415
 
   mc = _model_config(config)
   paths = [path] if isinstance(path, (str, os.PathLike)) else list(path)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -407,7 +407,7 @@ def components_for(keys: list[str], tied_embeddings: bool = False,
     ``(layout name, components)``.
   """
   keyset = set(keys)
-  has = lambda prefix: any(k.startswith(prefix) for k in keys)  # noqa: E731
+  has = lambda prefix: any(k.startswith(prefix) for k in keys)
   if layout is None:
     if has("vision_backbone.") or has("language_model.") or has("llm_backbone."):
       layout = "prismatic"

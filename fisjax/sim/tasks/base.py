@@ -31,8 +31,8 @@ from typing import ClassVar, NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 import numpy as np
+from mujoco import mjx
 
 from fisjax.sim.controller import GRASP_ROT
 
