@@ -41,7 +41,7 @@ TINY_WIDTHS = {
     "model.llm.mlp_dim": 16, "model.llm.vocab_size": 515, "model.llm.max_seq_len": 256,
     "model.pointcloud.num_points": 64, "model.pointcloud.num_groups": (16, 8, 4),
     "model.pointcloud.group_size": (4, 4, 4), "model.pointcloud.fps": "xla",
-    "model.text.tokenizer": "byte", "model.text.max_len": 32, "model.dtype": "float32",
+    "model.text.tokenizer": "byte", "model.text.max_len": 80, "model.dtype": "float32",
 }
 
 
