@@ -1,4 +1,4 @@
-"""The training loader: a weighted mixture of RLDS datasets -> FiS training batches.
+"""The training loader: a weighted mixture of RLDS / LeRobot datasets -> FiS training batches.
 
     loader = make_train_loader(config, jax.process_index(), jax.process_count())
     batch = next(loader)          # host-local NumPy, docs/design.md "Training batch"
@@ -46,6 +46,7 @@ import numpy as np
 
 from fisjax import actions as actions_lib
 from fisjax.data import images as image_ops
+from fisjax.data import lerobot
 from fisjax.data import mappings as mappings_lib
 from fisjax.data import normalization
 from fisjax.data import points as points_lib
@@ -77,13 +78,36 @@ def _rng(*entropy: int) -> np.random.Generator:
   return np.random.default_rng(np.random.SeedSequence([int(e) for e in entropy]))
 
 
-def _per_step(value, num_steps: int, path: str, kind: str = "array"):
+def _per_step(value, num_steps: int, per_step: bool, kind: str = "array"):
   """A per-episode value repeated over the steps, or a per-step value as it is."""
-  if path.startswith("steps/"):
+  if per_step:
     return value
   if kind == "text":
     return [value] * num_steps
   return np.broadcast_to(value, (num_steps, *np.shape(value)))
+
+
+def open_source(entry, model_config):
+  """``(source, FeatureMapping, mapping name)`` of a ``config.data.datasets`` entry.
+
+  ``entry.format``: ``"rlds"`` (default; a tfds folder under ``data_dir``, mapping by name) or
+  ``"lerobot"`` (fisjax/data/lerobot.py; the mapping from the entry's fields, or a registered
+  one where ``mapping`` names it).
+  """
+  kind = entry.get("format", "") or "rlds"
+  name = entry["name"]
+  if kind == "rlds":
+    mapping_name = entry.get("mapping", "") or name
+    source = rlds.RldsSource(name, entry["data_dir"], entry.get("version", None) or None,
+                             entry.get("split", "train"))
+    return source, mappings_lib.get_mapping(mapping_name), mapping_name
+  if kind == "lerobot":
+    source = lerobot.LeRobotSource(name, lerobot.dataset_root(entry),
+                                   entry.get("tolerance_s", None) or lerobot.DEFAULT_TOLERANCE_S)
+    if entry.get("mapping", ""):
+      return source, mappings_lib.get_mapping(entry["mapping"]), entry["mapping"]
+    return source, lerobot.make_mapping(entry, tuple(model_config.cameras)), "lerobot"
+  raise ValueError(f"dataset {name!r}: format {kind!r}; expected 'rlds' or 'lerobot'")
 
 
 class _Dataset:
@@ -96,10 +120,7 @@ class _Dataset:
     self.entry = entry
     self.name = entry["name"]
     self.model_config = config.model
-    self.mapping_name = entry.get("mapping", self.name)
-    self.mapping = mappings_lib.get_mapping(self.mapping_name)
-    self.source = rlds.RldsSource(self.name, entry["data_dir"], entry.get("version", None) or None,
-                                  entry.get("split", "train"))
+    self.source, self.mapping, self.mapping_name = open_source(entry, config.model)
     self.use_plan = bool(config.model.loss.plan_tokens)
     self.absolute = actions_lib.translation(config.model) == "absolute"
     self.repeats_per_metre = float(config.data.get("repeats_per_metre", 0.0))
@@ -208,10 +229,10 @@ class _Dataset:
       cols["state"].append(state)
       cols["action"].append(action)
       cols["instructions"] += _per_step(raw[self.roles["language"]], num_steps,
-                                        self.roles["language"], "text")
+                                        self.source.per_step(self.roles["language"]), "text")
       if "plan" in self.roles:
-        cols["plans"] += _per_step(raw[self.roles["plan"]], num_steps, self.roles["plan"],
-                                   "text")
+        cols["plans"] += _per_step(raw[self.roles["plan"]], num_steps,
+                                   self.source.per_step(self.roles["plan"]), "text")
       if self.cloud_kind == "point_cloud":
         cols["point_cloud"].append(np.asarray(raw[self.roles["point_cloud"]], np.float32))
       elif self.cloud_kind == "depth":
@@ -219,10 +240,12 @@ class _Dataset:
           d = np.asarray(raw[self.roles[f"depth/{cam}"]], np.float32) * self.mapping.depth_scale
           depth.setdefault(cam, []).append(d)
           k_path = self.roles[f"intrinsics/{cam}"]
-          intrinsics.setdefault(cam, []).append(_per_step(raw[k_path], num_steps, k_path))
+          intrinsics.setdefault(cam, []).append(
+              _per_step(raw[k_path], num_steps, self.source.per_step(k_path)))
           e_path = self.roles.get(f"extrinsics/{cam}")
           if e_path:
-            extrinsics.setdefault(cam, []).append(_per_step(raw[e_path], num_steps, e_path))
+            extrinsics.setdefault(cam, []).append(
+                _per_step(raw[e_path], num_steps, self.source.per_step(e_path)))
       ids.append(index)
       lengths.append(num_steps)
     lengths_arr = np.asarray(lengths, np.int64)

@@ -159,6 +159,10 @@ class RldsSource:
     walk(self.features, "")
     return sorted(out)
 
+  def per_step(self, path: str) -> bool:
+    """True for a ``steps/...`` feature (one value per step), False for an episode's."""
+    return path.startswith("steps/")
+
   def _skip_decoders(self, paths: Sequence[str]) -> dict:
     needed = set(paths)
     return _nest([p for p in _image_paths(self.features) if p not in needed],

@@ -120,7 +120,7 @@ def validate_features(source, mapping: FeatureMapping, entry: Mapping[str, Any],
     if source.feature(path) is None:
       raise ValueError(
           f"dataset {name!r}: feature {path!r} (the {role} of mapping "
-          f"{entry['mapping']!r}) is missing; expected a feature at {path!r}, got only: "
+          f"{entry.get('mapping', '') or entry.get('format', '') or entry['name']!r}) is missing; expected a feature at {path!r}, got only: "
           f"{source.feature_paths()}")
   height, width = expected_image_size(entry, model_config)
   for camera in model_config.cameras:
