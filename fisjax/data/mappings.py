@@ -19,12 +19,31 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Callable, Mapping
+from typing import Any, Callable, Mapping, Tuple, Union
 
 import numpy as np
 
 # A function of a per-step array [T, D_raw] that gives the array fisjax uses [T, D].
 ArrayTransform = Callable[[np.ndarray], np.ndarray]
+# One feature path, or several whose per-step values are concatenated ([T] scalars as [T, 1]).
+Paths = Union[str, Tuple[str, ...]]
+
+
+def path_parts(value: Paths) -> tuple[str, ...]:
+  """The feature paths of a role: ``"a"`` -> ``("a",)``, ``("a", "b")`` as it is."""
+  return (value,) if isinstance(value, str) else tuple(value)
+
+
+def gather(raw: Mapping[str, Any], value: Paths) -> np.ndarray:
+  """[T, D]: the per-step arrays at ``value``'s paths of an episode, concatenated (float32)."""
+  parts = [np.asarray(raw[p], np.float32) for p in path_parts(value)]
+  parts = [x[:, None] if x.ndim == 1 else x for x in parts]
+  return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+
+
+def flat_paths(roles: Mapping[str, Paths]) -> list[str]:
+  """Every feature path of a ``{role: path or paths}`` dict, sorted, once each."""
+  return sorted({p for value in roles.values() for p in path_parts(value)})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,8 +52,9 @@ class FeatureMapping:
 
   Attributes:
     images: camera name (as in ``config.model.cameras``) -> path of a uint8 [H, W, 3] image.
-    state: path of the robot state, float [S_raw].
-    action: path of the action, float [A_raw].
+    state: path of the robot state, float [S_raw]; or a tuple of paths, concatenated.
+    action: path of the action, float [A_raw]; or a tuple of paths, concatenated (e.g. Open
+      X-Embodiment's ``world_vector``, ``rotation_delta``, ``gripper_closedness_action``).
     language: path of the instruction text (per step or per episode).
     state_indices: optional indices into the raw state (e.g. ``(0, 1, 2, 6)``); applied before
       ``state_transform``.
@@ -51,11 +71,13 @@ class FeatureMapping:
     action_norm_mask: per action dimension, True where BOUNDS_Q99 normalisation applies.
       None: every dimension but the last (the gripper, OpenVLA's convention).
     state_norm_mask: the same for the state. None: every dimension but the last (the gripper).
+    language_transform: optional function of the stored instruction (per step: a list of ``T``
+      values) -> ``T`` strings (e.g. language_table's unicode code points).
   """
 
   images: Mapping[str, str]
-  state: str
-  action: str
+  state: Paths
+  action: Paths
   language: str
   state_indices: tuple[int, ...] | None = None
   state_transform: ArrayTransform | None = None
@@ -68,6 +90,7 @@ class FeatureMapping:
   depth_scale: float = 1.0
   action_norm_mask: tuple[bool, ...] | None = None
   state_norm_mask: tuple[bool, ...] | None = None
+  language_transform: Callable[[Any], Any] | None = None
 
   def paths(self) -> dict[str, str]:
     """Every feature path this mapping reads, as ``{role: path}`` (roles like ``images/front``)."""

@@ -49,6 +49,7 @@ from fisjax.data import images as image_ops
 from fisjax.data import lerobot
 from fisjax.data import mappings as mappings_lib
 from fisjax.data import normalization
+from fisjax.data import oxe
 from fisjax.data import points as points_lib
 from fisjax.data import rlds
 from fisjax.data import validation
@@ -152,7 +153,7 @@ class _Dataset:
           dataset=self.name, version_dir=self.source.version_dir,
           mapping_name=self.mapping_name,
           fingerprint=self.mapping.fingerprint() + ("|absolute" if self.absolute else ""),
-          num_episodes=self.source.num_episodes, read_action_state=self._read_action_state,
+          num_episodes=self.source.num_episodes, read_action_state=self.read_action_state,
           action_mask=action_mask, state_mask=state_mask, log=log)
 
     n = self.source.num_episodes
@@ -174,12 +175,12 @@ class _Dataset:
 
   def _mapped_vectors(self, raw, index: int) -> tuple[np.ndarray, np.ndarray]:
     m = self.mapping
-    state = np.asarray(raw[self.roles["state"]], np.float32)
+    state = mappings_lib.gather(raw, self.roles["state"])
     if m.state_indices is not None:
       state = state[:, list(m.state_indices)]
     if m.state_transform is not None:
       state = np.asarray(m.state_transform(state), np.float32)
-    action = np.asarray(raw[self.roles["action"]], np.float32)
+    action = mappings_lib.gather(raw, self.roles["action"])
     if m.action_transform is not None:
       action = np.asarray(m.action_transform(action), np.float32)
     if self.absolute:  # target positions from each step's own state (fisjax.actions)
@@ -190,8 +191,9 @@ class _Dataset:
                          f"values; expected finite numbers")
     return action, state
 
-  def _read_action_state(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    paths = [self.roles["state"], self.roles["action"]]
+  def read_action_state(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    paths = mappings_lib.flat_paths({"state": self.roles["state"],
+                                     "action": self.roles["action"]})
     for i, raw in enumerate(self.source.read(0, self.source.num_episodes, paths)):
       action, state = self._mapped_vectors(raw, i)
       validation.validate_episode(self.name, self.entry, self.model_config, self.roles, {},
@@ -201,7 +203,7 @@ class _Dataset:
   def _load(self, key: tuple[int, int], progress: bool = False) -> EpisodeBlock:
     episodes = self.block_episodes(key)
     size = int(self.model_config.image_size)
-    paths = sorted(set(self.roles.values()))
+    paths = mappings_lib.flat_paths(self.roles)
     ids, lengths = [], []
     cols: dict[str, list] = {"state": [], "action": [], "instructions": [], "plans": [],
                              "point_cloud": []}
@@ -228,7 +230,10 @@ class _Dataset:
         images[cam].append(image_ops.resize(array, size))
       cols["state"].append(state)
       cols["action"].append(action)
-      cols["instructions"] += _per_step(raw[self.roles["language"]], num_steps,
+      language = raw[self.roles["language"]]
+      if self.mapping.language_transform is not None:
+        language = self.mapping.language_transform(language)
+      cols["instructions"] += _per_step(language, num_steps,
                                         self.source.per_step(self.roles["language"]), "text")
       if "plan" in self.roles:
         cols["plans"] += _per_step(raw[self.roles["plan"]], num_steps,
@@ -333,6 +338,40 @@ class _Dataset:
     return order
 
 
+def dataset_entries(data) -> list:
+  """The datasets of ``config.data``: its named ``mixture`` (fisjax/data/oxe.py) where set,
+  else ``datasets``; checked (non-empty, unique names, positive weights)."""
+  entries = oxe.mixture_entries(data) if data.get("mixture", "") else list(data.datasets)
+  if not entries:
+    raise ValueError("config.data.datasets is empty; expected at least one dataset")
+  names = [e["name"] for e in entries]
+  if len(set(names)) != len(names):
+    raise ValueError(f"config.data.datasets: dataset names must be unique; got {names}")
+  weights = np.asarray([float(e.get("weight", 1.0)) for e in entries])
+  if np.any(weights <= 0) or not np.all(np.isfinite(weights)):
+    raise ValueError(f"config.data.datasets: weights must be positive; got "
+                     f"{dict(zip(names, weights.tolist()))}")
+  return entries
+
+
+def open_datasets(config, entries: Sequence, process_index: int = 0, process_count: int = 1,
+                  log: Callable[[str], None] = print) -> list[_Dataset]:
+  """The mixture's datasets, validated, with their statistics (computed once and cached)."""
+  names = [e["name"] for e in entries]
+  seed = int(config.data.shuffle_seed)
+  datasets: list[_Dataset] = []
+  for i, e in enumerate(entries):
+    # stats_from: normalised with an earlier dataset's statistics (e.g. DAgger data beside the
+    # demonstrations it corrects), so one set of statistics un-normalises the policy's actions.
+    source = e.get("stats_from", "") or None
+    if source is not None and source not in names[:i]:
+      raise ValueError(f"config.data.datasets[{i}] ({names[i]!r}): stats_from={source!r} "
+                       f"must name a dataset listed before it, one of {names[:i]}")
+    stats = None if source is None else datasets[names.index(source)].stats
+    datasets.append(_Dataset(i, e, config, seed, process_index, process_count, log, stats))
+  return datasets
+
+
 class TrainLoader:
   """Iterator of host-local training batches; see the module docstring.
 
@@ -346,16 +385,8 @@ class TrainLoader:
                prompt_fn: PromptFn | None = None, return_info: bool = False,
                log: Callable[[str], None] = print):
     data = config.data
-    entries = list(data.datasets)
-    if not entries:
-      raise ValueError("config.data.datasets is empty; expected at least one dataset")
-    names = [e["name"] for e in entries]
-    if len(set(names)) != len(names):
-      raise ValueError(f"config.data.datasets: dataset names must be unique; got {names}")
+    entries = dataset_entries(data)
     weights = np.asarray([float(e.get("weight", 1.0)) for e in entries])
-    if np.any(weights <= 0) or not np.all(np.isfinite(weights)):
-      raise ValueError(f"config.data.datasets: weights must be positive; got "
-                       f"{dict(zip(names, weights.tolist()))}")
     if not 0 <= process_index < process_count:
       raise ValueError(f"process_index {process_index} outside [0, {process_count})")
     if data.batch_size % process_count:
@@ -372,17 +403,7 @@ class TrainLoader:
     for key in _DEFAULT_AUGMENT:
       if f"augment_{key}" in data:
         self._augment[key] = data[f"augment_{key}"]
-    self._datasets: list[_Dataset] = []
-    for i, e in enumerate(entries):
-      # stats_from: normalised with an earlier dataset's statistics (e.g. DAgger data beside the
-      # demonstrations it corrects), so one set of statistics un-normalises the policy's actions.
-      source = e.get("stats_from", "") or None
-      if source is not None and source not in names[:i]:
-        raise ValueError(f"config.data.datasets[{i}] ({names[i]!r}): stats_from={source!r} "
-                         f"must name a dataset listed before it, one of {names[:i]}")
-      stats = None if source is None else self._datasets[names.index(source)].stats
-      self._datasets.append(_Dataset(i, e, config, self.seed, process_index, process_count,
-                                     log, stats))
+    self._datasets = open_datasets(config, entries, process_index, process_count, log)
     self.norm_stats = {d.name: copy.deepcopy(d.stats) for d in self._datasets}
     self._position = self._initial_position()
     self._prefetch = max(0, int(data.get("prefetch", 2)))

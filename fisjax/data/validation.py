@@ -22,12 +22,16 @@ from typing import Any, Mapping
 import numpy as np
 
 from fisjax import geometry
-from fisjax.data.mappings import FeatureMapping
+from fisjax.data.mappings import FeatureMapping, path_parts
 
 
-def expected_image_size(entry: Mapping[str, Any], model_config) -> tuple[int, int]:
-  """(H, W) of the images stored in the dataset of ``entry`` (see the module docstring)."""
+def expected_image_size(entry: Mapping[str, Any], model_config) -> tuple[int, int] | None:
+  """(H, W) of the images stored in the dataset of ``entry`` (see the module docstring); None
+  for ``image_size="any"`` (every camera resized, whatever its size: the named OXE mixtures,
+  whose cameras differ in size within a dataset)."""
   size = entry.get("image_size", None)
+  if isinstance(size, str) and size == "any":
+    return None
   if size is None:
     return (int(model_config.image_size), int(model_config.image_size))
   if isinstance(size, int):
@@ -116,29 +120,42 @@ def validate_features(source, mapping: FeatureMapping, entry: Mapping[str, Any],
                       roles: Mapping[str, str]) -> None:
   """Checks the dataset's declared features (no data read). See the module docstring."""
   name = source.name
-  for role, path in roles.items():
+  for role, path in ((r, p) for r, value in roles.items() for p in path_parts(value)):
     if source.feature(path) is None:
       raise ValueError(
           f"dataset {name!r}: feature {path!r} (the {role} of mapping "
           f"{entry.get('mapping', '') or entry.get('format', '') or entry['name']!r}) is missing; expected a feature at {path!r}, got only: "
           f"{source.feature_paths()}")
-  height, width = expected_image_size(entry, model_config)
+  size = expected_image_size(entry, model_config)
   for camera in model_config.cameras:
     path = roles[f"images/{camera}"]
     shape = _shape(source.feature(path))
     if len(shape) != 3 or shape[-1] != 3:
       raise ValueError(f"dataset {name!r}: {path!r} has shape {shape}; expected RGB images "
                        f"(H, W, 3)")
-    for got, want in zip(shape[:2], (height, width)):
+    for got, want in zip(shape[:2], size or shape[:2]):
       if got is not None and got != want:
         raise ValueError(f"dataset {name!r}: images {path!r} are {shape}; expected "
-                         f"{(height, width, 3)}; {_size_hint(entry, model_config)}")
-  _check_vector(name, roles["action"], _shape(source.feature(roles["action"])),
+                         f"{(*size, 3)}; {_size_hint(entry, model_config)}")
+  _check_vector(name, roles["action"], _vector_shape(source, roles["action"]),
                 mapping.action_transform, None, model_config.action_dim,
                 "config.model.action_dim")
-  _check_vector(name, roles["state"], _shape(source.feature(roles["state"])),
+  _check_vector(name, roles["state"], _vector_shape(source, roles["state"]),
                 mapping.state_transform, mapping.state_indices, model_config.state_dim,
                 "config.model.state_dim")
+
+
+def _vector_shape(source, value) -> tuple:
+  """The per-step shape of a role's concatenated paths (a scalar counts as one dimension)."""
+  parts = path_parts(value)
+  shapes = [_shape(source.feature(p)) for p in parts]
+  if len(parts) == 1:
+    return shapes[0]
+  dims = [1 if s == () else (s[0] if len(s) == 1 else -1) for s in shapes]
+  if -1 in dims:
+    raise ValueError(f"dataset {source.name!r}: {parts} have shapes {shapes}; expected "
+                     f"vectors or scalars per step to concatenate")
+  return (None if None in dims else sum(dims),)
 
 
 def _check_vector(name, path, shape, transform, indices, dim, field) -> None:
@@ -161,12 +178,12 @@ def validate_episode(name: str, entry: Mapping[str, Any], model_config,
                      roles: Mapping[str, str], images: Mapping[str, np.ndarray],
                      state: np.ndarray, action: np.ndarray, episode_index: int) -> None:
   """Checks one decoded, mapped episode (shapes only decoded data shows)."""
-  height, width = expected_image_size(entry, model_config)
+  size = expected_image_size(entry, model_config)
   for camera, array in images.items():
-    if array.shape[1:] != (height, width, 3):
+    if array.shape[1:] != (*(size or array.shape[1:3]), 3):
       raise ValueError(f"dataset {name!r}, episode {episode_index}: images "
                        f"{roles[f'images/{camera}']!r} are {tuple(array.shape[1:])}; expected "
-                       f"{(height, width, 3)}; {_size_hint(entry, model_config)}")
+                       f"{(*size, 3)}; {_size_hint(entry, model_config)}")
   for key, array, dim, field in ((roles["action"], action, model_config.action_dim,
                                   "config.model.action_dim"),
                                  (roles["state"], state, model_config.state_dim,
