@@ -98,6 +98,11 @@ def bridge_oxe_action(action: np.ndarray) -> np.ndarray:
   return _cat(action[:, :6], action[:, 6:7])
 
 
+def bridge_orig_action(action: np.ndarray) -> np.ndarray:
+  """[T, 7] EE delta + continuous gripper opening -> gripper binarised (1 open)."""
+  return _cat(action[:, :6], binarize_gripper(action[:, 6]))
+
+
 def taco_play_state(robot_obs: np.ndarray) -> np.ndarray:
   """[T, 15] robot_obs (EE xyz, rpy, gripper width, joints 7, gripper action) -> POS_EULER."""
   return _cat(robot_obs[:, :6], _zeros(robot_obs, 1), robot_obs[:, 7:8])
@@ -171,12 +176,18 @@ OXE_MAPPINGS: dict[str, FeatureMapping] = {
         action=(_ACT + "world_vector", _ACT + "rotation_delta",
                 _ACT + "gripper_closedness_action"),
         action_transform=rt1_action, language=_NLI),
-    # BridgeData V2 as in the Open X-Embodiment bucket (the project's own release: "bridge").
+    # BridgeData V2 as in the Open X-Embodiment bucket (the project's own release: bridge_orig).
     "bridge_oxe": FeatureMapping(
         images={"front": _OBS + "image"}, state=_OBS + "state",
         state_transform=euler_pad_gripper,
         action=(_ACT + "world_vector", _ACT + "rotation_delta", _ACT + "open_gripper"),
         action_transform=bridge_oxe_action, language=_NLI),
+    # BridgeData V2, the project's own release (OpenVLA's "bridge_orig"): 4 cameras, 256x256.
+    "bridge_orig": FeatureMapping(
+        images={"front": _OBS + "image_0", "secondary": _OBS + "image_1"},
+        state=_OBS + "state", state_transform=euler_pad_gripper,
+        action="steps/action", action_transform=bridge_orig_action,
+        language="steps/language_instruction"),
     "taco_play": FeatureMapping(
         images={"front": _OBS + "rgb_static", "wrist": _OBS + "rgb_gripper"},
         state=_OBS + "robot_obs", state_transform=taco_play_state,
@@ -206,7 +217,7 @@ for _name, _mapping in OXE_MAPPINGS.items():
 
 # The issue's names -> the OXE folder names.
 ALIASES = {
-    "fractal": "fractal20220817_data", "bridge": "bridge_oxe",
+    "fractal": "fractal20220817_data", "bridge": "bridge_orig",
     "stanford_hydra": "stanford_hydra_dataset_converted_externally_to_rlds",
     "austin_buds": "austin_buds_dataset_converted_externally_to_rlds",
     "furniture_bench": "furniture_bench_dataset_converted_externally_to_rlds",
@@ -220,10 +231,9 @@ ALIASES = {
 
 # -- mixtures: (OXE folder name, sampling weight) ------------------------------------------------
 
-# OpenVLA's "Open X Magic Soup" (prismatic/vla/datasets/rlds/oxe/mixtures.py), bridge as in the
-# OXE bucket (OpenVLA read the project's own release, mapping "bridge", with weight 1.0).
+# OpenVLA's "Open X Magic Soup" (prismatic/vla/datasets/rlds/oxe/mixtures.py).
 OXE_MAGIC_SOUP = (
-    ("fractal20220817_data", 0.54087122203), ("kuka", 0.8341046294), ("bridge_oxe", 1.0),
+    ("fractal20220817_data", 0.54087122203), ("kuka", 0.8341046294), ("bridge_orig", 1.0),
     ("taco_play", 2.0), ("jaco_play", 1.0), ("berkeley_cable_routing", 1.0),
     ("roboturk", 2.0), ("viola", 2.0), ("berkeley_autolab_ur5", 2.0), ("toto", 1.0),
     ("language_table", 0.1), ("stanford_hydra_dataset_converted_externally_to_rlds", 2.0),
@@ -264,13 +274,14 @@ FIS_PRETRAIN = (
     ("ucsd_pick_and_place_dataset_converted_externally_to_rlds", 0.8),
     ("maniskill_dataset_converted_externally_to_rlds", 7.5),
     ("berkeley_rpt_converted_externally_to_rlds", 0.05), ("roboset", 5.2),
+    ("bridge_orig", 9.3),  # the table's "BridgeData V2" beside its OXE "Bridge"
 )
 
 MIXTURES: dict[str, tuple[tuple[str, float], ...]] = {
     "oxe_magic_soup": OXE_MAGIC_SOUP,
     "oxe_magic_soup_plus": OXE_MAGIC_SOUP_PLUS,
     "fis_pretrain": FIS_PRETRAIN,
-    "bridge": (("bridge_oxe", 1.0),),
+    "bridge": (("bridge_orig", 1.0),),
     "droid": (("droid", 1.0),),
 }
 
