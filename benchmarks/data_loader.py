@@ -1,7 +1,15 @@
-"""Throughput of the training loader on sim-like data (the tiny config's default dataset).
+"""Throughput of the training loader: sim-like data, and RLDS / LeRobot at 224 px.
 
     PYTHONPATH=$PWD python benchmarks/data_loader.py --episodes 1000 --steps 8
+    PYTHONPATH=$PWD python benchmarks/data_loader.py --format all --size 224
 
+``--format array_record|tfrecord|lerobot|all``: windows/s of the whole loader (decoding PNG
+frames from RLDS, or mp4 video written by LeRobot's own writer, resizing nothing: stored at
+``--size``), over whole epochs of a dataset larger than one block (``cache_episodes``), so the
+next block decodes on a background thread while the caller builds batches; no prefetch thread.
+One camera, System 1 on image + state (no point clouds, which LeRobot data has not).
+
+The default (no ``--format``):
 Writes a sim-layout dataset (64x64 images, 256-point clouds, 7-D state/action, plans) with
 fisjax.data.write_rlds_dataset into a temporary folder (or --data-dir), then times
 `make_train_loader` (statistics + decoding the whole dataset into memory) and the batches it
@@ -13,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 
@@ -47,6 +56,105 @@ def sim_like_episode(i: int, steps: int, size: int, num_points: int) -> dict:
   }
 
 
+def _write_rlds(data_dir, file_format, episodes, steps, size):
+  from fisjax.data import rlds_writer  # noqa: PLC0415
+  features = rlds_writer.sim_features(size, 8)
+  write_rlds_dataset(data_dir, "fisjax_sim", (sim_like_episode(i, steps, size, 8)
+                                             for i in range(episodes)), features,
+                     file_format=file_format)
+
+
+def _write_lerobot(root, episodes, steps, size):
+  sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+  import conftest  # noqa: F401, PLC0415  (torchvision beside the CPU torch, for lerobot)
+  from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: PLC0415
+  features = {"observation.images.front": {"dtype": "video", "shape": (size, size, 3),
+                                           "names": ["height", "width", "channels"]},
+              "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
+              "action": {"dtype": "float32", "shape": (7,), "names": None}}
+  ds = LeRobotDataset.create("bench/sim_like", fps=10, features=features, root=root,
+                             use_videos=True)
+  for i in range(episodes):
+    ep = sim_like_episode(i, steps, size, 8)["steps"]
+    for t in range(steps):
+      ds.add_frame({"observation.images.front": ep["observation"]["image"][t],
+                    "observation.state": ep["observation"]["state"][t],
+                    "action": ep["action"][t], "task": ep["language_instruction"]})
+    ds.save_episode()
+  ds.finalize()
+
+
+def windows_per_second(args) -> None:
+  """The 224-px benchmark of the module docstring."""
+  formats = ["array_record", "tfrecord", "lerobot"] if args.format == "all" else [args.format]
+  root = args.data_dir or tempfile.mkdtemp(prefix="fisjax_bench_")
+  for fmt in formats:
+    config = fisjax.load_config("tiny")
+    config.model.image_size = args.size
+    config.model.system1_inputs = ("image", "state")
+    config.data.prefetch = 0
+    config.data.cache_episodes = args.cache_episodes
+    folder = os.path.join(root, fmt)
+    t0 = time.perf_counter()
+    if fmt == "lerobot":
+      if not os.path.exists(folder):
+        _write_lerobot(folder, args.episodes, args.steps, args.size)
+      entry = dict(name="sim_like", format="lerobot", root=folder, mapping="", weight=1.0,
+                   image_size=None)
+    else:
+      if not os.path.exists(folder):
+        _write_rlds(folder, fmt, args.episodes, args.steps, args.size)
+      entry = dict(name="fisjax_sim", data_dir=folder, mapping="fisjax_sim", version="",
+                   split="train", weight=1.0, image_size=None)
+    write = time.perf_counter() - t0
+    import ml_collections  # noqa: PLC0415
+    config.data.datasets = (ml_collections.ConfigDict(entry),)
+    loader = make_train_loader(config, log=lambda _: None)
+    total = args.episodes * args.steps
+    batches = max(1, args.epochs * total // config.data.batch_size)
+    t0 = time.perf_counter()
+    for _ in range(batches):
+      next(loader)
+    dt = time.perf_counter() - t0
+    loader.close()
+    rate = batches * config.data.batch_size / dt
+    print(f"{fmt:12}: {rate:7.0f} windows/s ({rate / (os.cpu_count() or 1):5.0f} per core, "
+          f"{os.cpu_count()} cores), {args.size} px, {args.episodes} episodes x {args.steps} "
+          f"steps, blocks of {args.cache_episodes} episodes, {batches} batches of "
+          f"{config.data.batch_size}; written in {write:.0f} s")
+
+
+def decode_speed(args) -> None:
+  """``--format decode``: frames/s of PyAV decoding one camera's mp4, as LeRobot writes it
+  (AV1 through libsvtav1, crf 30, a keyframe every 2 frames, yuv420p; and H.264), whole
+  episodes in order (the loader's access) with FFmpeg's threads on and off."""
+  import av  # noqa: PLC0415
+  root = args.data_dir or tempfile.mkdtemp(prefix="fisjax_bench_")
+  frames = sim_like_episode(0, 200, args.size, 8)["steps"]["observation"]["image"]
+  for codec, options in (("libsvtav1", {"g": "2", "crf": "30", "preset": "12"}),
+                         ("h264", {"g": "2", "crf": "30"})):
+    path = os.path.join(root, f"{codec}.mp4")
+    with av.open(path, "w") as out:
+      stream = out.add_stream(codec, 10, options=options)
+      stream.pix_fmt, stream.width, stream.height = "yuv420p", args.size, args.size
+      for image in frames:
+        for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+          out.mux(packet)
+      for packet in stream.encode():
+        out.mux(packet)
+    for threads in ("AUTO", "SLICE", None):
+      with av.open(path) as container:
+        stream = container.streams.video[0]
+        if threads:
+          stream.thread_type = threads
+        t0 = time.perf_counter()
+        n = sum(1 for frame in container.decode(stream) if frame.to_ndarray(format="rgb24")
+                is not None)
+        dt = time.perf_counter() - t0
+      print(f"{codec:9} threads={threads!s:5}: {n / dt:6.0f} frames/s ({args.size} px, "
+            f"{os.path.getsize(path) / n / 1e3:.1f} kB/frame)")
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--episodes", type=int, default=1000)
@@ -55,7 +163,16 @@ def main():
   parser.add_argument("--data-dir", default="")
   parser.add_argument("--step-ms", type=float, default=100.0,
                       help="simulated train step (the tiny config: a few steps/s)")
+  parser.add_argument("--format", default="",
+                      choices=["", "array_record", "tfrecord", "lerobot", "all", "decode"])
+  parser.add_argument("--size", type=int, default=224)
+  parser.add_argument("--epochs", type=int, default=2)
+  parser.add_argument("--cache-episodes", type=int, default=20)
   args = parser.parse_args()
+  if args.format == "decode":
+    return decode_speed(args)
+  if args.format:
+    return windows_per_second(args)
   config = fisjax.load_config("tiny")
   size, num_points = config.model.image_size, config.model.pointcloud.num_points
   data_dir = args.data_dir or tempfile.mkdtemp(prefix="fisjax_bench_")

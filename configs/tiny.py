@@ -188,6 +188,12 @@ def get_config(arg: str | None = None):
   )
   if dagger:
     data.datasets += (ml_collections.ConfigDict(DAGGER_DATASET),)
+  # A named Open X-Embodiment mixture (fisjax/data/oxe.py: oxe_magic_soup, fis_pretrain, ...)
+  # read from mixture_data_dir; when set it replaces data.datasets. mixture_skip leaves members
+  # out (those not downloaded, or without a mapping yet).
+  data.mixture = ""
+  data.mixture_data_dir = ""
+  data.mixture_skip = ()
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   data.episodes_per_task = 100
   # DART-style collection: std (m, per axis) of the noise on the executed translation at every

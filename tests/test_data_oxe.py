@@ -308,9 +308,9 @@ def test_gripper_conventions_by_hand():
 
 
 def test_named_mixtures():
-  import ml_collections  # noqa: PLC0415
-  data = ml_collections.ConfigDict({"mixture": "oxe_magic_sop", "data_dir": "/oxe",
-                                    "datasets": ()})
+  import fisjax  # noqa: PLC0415
+  data = fisjax.load_config("tiny", {"data.mixture": "oxe_magic_sop",
+                                     "data.mixture_data_dir": "/oxe"}).data
   with pytest.raises(ValueError, match=r"unknown mixture 'oxe_magic_sop'.*Did you mean "
                                        r"'oxe_magic_soup'"):
     dataset_entries(data)

@@ -14,7 +14,7 @@ here in NumPy from the datasets' published feature specs:
 
 Use one by its name (``mapping="fractal20220817_data"``), or a whole mixture::
 
-    --config.data.mixture=oxe_magic_soup --config.data.data_dir=/path/to/oxe
+    --config.data.mixture=oxe_magic_soup --config.data.mixture_data_dir=/path/to/oxe
 
 which expands to one ``config.data.datasets`` entry per member, with the mixture's weight,
 each under ``data_dir/<name>/<version>`` (the folders ``gsutil`` copies from
@@ -292,7 +292,8 @@ def canonical(name: str) -> str:
 
 
 def mixture_entries(data) -> list[dict]:
-  """``config.data.datasets`` entries of ``config.data.mixture`` under ``config.data.data_dir``.
+  """``config.data.datasets`` entries of ``config.data.mixture``, read from
+  ``config.data.mixture_data_dir``.
 
   Raises:
     ValueError: for an unknown mixture (the nearest names suggested), or one whose members
@@ -304,10 +305,10 @@ def mixture_entries(data) -> list[dict]:
     hint = f" Did you mean {' or '.join(map(repr, near))}?" if near else ""
     raise ValueError(f"config.data.mixture: unknown mixture {name!r}; expected one of "
                      f"{sorted(MIXTURES)}.{hint}")
-  data_dir = data.get("data_dir", "") or ""
+  data_dir = data.get("mixture_data_dir", "") or ""
   if not data_dir:
-    raise ValueError(f"config.data.mixture={name!r} needs config.data.data_dir: the folder "
-                     "holding the datasets' <name>/<version> folders")
+    raise ValueError(f"config.data.mixture={name!r} needs config.data.mixture_data_dir: the "
+                     "folder holding the datasets' <name>/<version> folders")
   members = MIXTURES[name]
   skip = set(data.get("mixture_skip", ()) or ())
   unmapped = [m for m, _ in members if m not in MAPPINGS and m not in skip]

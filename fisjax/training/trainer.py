@@ -139,7 +139,8 @@ def ensure_dataset(config: ml_collections.ConfigDict, log=print) -> None:
   config's settings (:func:`sim_dataset_mismatches`), and a DAgger round's the same way (one
   missing is an error naming the command that makes it). Other datasets are the user's; the
   loader reports them."""
-  for ds in config.data.datasets:
+  # A named mixture (config.data.mixture) replaces config.data.datasets: none is built here.
+  for ds in (() if config.data.get("mixture", "") else config.data.datasets):
     if ds.name not in (SIM_DATASET, DAGGER_DATASET):
       continue
     if _dataset_present(ds):
