@@ -56,10 +56,29 @@ def sim_like_episode(i: int, steps: int, size: int, num_points: int) -> dict:
   }
 
 
+def camera_like_frames(i: int, steps: int, size: int) -> np.ndarray:
+  """[steps, size, size, 3] uint8 that code like a camera's: a smooth random scene panning
+  2 px a step, plus sensor noise (std 3 levels), so that PNG and video sizes are realistic."""
+  from PIL import Image  # noqa: PLC0415
+  rng = np.random.default_rng(i)
+  coarse = rng.integers(0, 256, (size // 8, size // 8 + steps, 3), dtype=np.uint8)
+  scene = np.asarray(Image.fromarray(coarse).resize((size + steps * 2, size), Image.BILINEAR))
+  noise = rng.normal(0, 3, (steps, size, size, 3))
+  frames = np.stack([scene[:, 2 * t:2 * t + size] for t in range(steps)]).astype(np.float64)
+  return np.clip(frames + noise, 0, 255).astype(np.uint8)
+
+
+def _episode_224(i, steps, size):
+  ep = sim_like_episode(i, steps, 8, 8)
+  ep["steps"]["observation"]["image"] = camera_like_frames(i, steps, size)
+  ep["steps"]["observation"]["depth"] = np.ones((steps, size, size), np.float32)
+  return ep
+
+
 def _write_rlds(data_dir, file_format, episodes, steps, size):
   from fisjax.data import rlds_writer  # noqa: PLC0415
   features = rlds_writer.sim_features(size, 8)
-  write_rlds_dataset(data_dir, "fisjax_sim", (sim_like_episode(i, steps, size, 8)
+  write_rlds_dataset(data_dir, "fisjax_sim", (_episode_224(i, steps, size)
                                              for i in range(episodes)), features,
                      file_format=file_format)
 
@@ -75,7 +94,7 @@ def _write_lerobot(root, episodes, steps, size):
   ds = LeRobotDataset.create("bench/sim_like", fps=10, features=features, root=root,
                              use_videos=True)
   for i in range(episodes):
-    ep = sim_like_episode(i, steps, size, 8)["steps"]
+    ep = _episode_224(i, steps, size)["steps"]
     for t in range(steps):
       ds.add_frame({"observation.images.front": ep["observation"]["image"][t],
                     "observation.state": ep["observation"]["state"][t],
@@ -112,15 +131,17 @@ def windows_per_second(args) -> None:
     loader = make_train_loader(config, log=lambda _: None)
     total = args.episodes * args.steps
     batches = max(1, args.epochs * total // config.data.batch_size)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(batches):
       next(loader)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     loader.close()
-    rate = batches * config.data.batch_size / dt
-    print(f"{fmt:12}: {rate:7.0f} windows/s ({rate / (os.cpu_count() or 1):5.0f} per core, "
-          f"{os.cpu_count()} cores), {args.size} px, {args.episodes} episodes x {args.steps} "
-          f"steps, blocks of {args.cache_episodes} episodes, {batches} batches of "
+    windows = batches * config.data.batch_size
+    # Per core: windows per CPU-second of this process (all its threads), which a machine
+    # shared with other work does not distort the way wall time is.
+    print(f"{fmt:12}: {windows / dt:7.0f} windows/s wall, {windows / cpu:5.0f} per core "
+          f"(CPU {cpu:.1f} s in {dt:.1f} s), {args.size} px, {args.episodes} episodes x "
+          f"{args.steps} steps, blocks of {args.cache_episodes} episodes, {batches} batches of "
           f"{config.data.batch_size}; written in {write:.0f} s")
 
 
@@ -130,7 +151,7 @@ def decode_speed(args) -> None:
   episodes in order (the loader's access) with FFmpeg's threads on and off."""
   import av  # noqa: PLC0415
   root = args.data_dir or tempfile.mkdtemp(prefix="fisjax_bench_")
-  frames = sim_like_episode(0, 200, args.size, 8)["steps"]["observation"]["image"]
+  frames = camera_like_frames(0, 200, args.size)
   for codec, options in (("libsvtav1", {"g": "2", "crf": "30", "preset": "12"}),
                          ("h264", {"g": "2", "crf": "30"})):
     path = os.path.join(root, f"{codec}.mp4")

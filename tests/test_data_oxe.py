@@ -267,8 +267,9 @@ def _bridge_orig():
   return features, episode, ("front", "secondary"), hand
 
 
-SPECS = {"bridge_orig": _bridge_orig, "fractal20220817_data": _fractal, "bridge_oxe": _bridge_oxe, "taco_play": _taco_play,
-         "jaco_play": _jaco_play, "language_table": _language_table, "droid": _droid}
+SPECS = {"bridge_orig": _bridge_orig, "fractal20220817_data": _fractal, "bridge_oxe": _bridge_oxe,
+         "taco_play": _taco_play, "jaco_play": _jaco_play, "language_table": _language_table,
+         "droid": _droid}
 
 
 @pytest.mark.parametrize("name", sorted(SPECS))

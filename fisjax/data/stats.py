@@ -1,6 +1,6 @@
 """Normalisation statistics of a config's datasets, as a command.
 
-    python -m fisjax.data.stats --config configs/finetune_lerobot.py [--out stats.json] [--no_mixture]
+    python -m fisjax.data.stats --config configs/finetune_lerobot.py [--out FILE] [--no_mixture]
 
 Computes (with a progress bar, reading actions and states only, no images) or loads the
 statistics train.py uses: per dataset, exactly the cached file the loader writes on its first

@@ -120,12 +120,12 @@ def validate_features(source, mapping: FeatureMapping, entry: Mapping[str, Any],
                       roles: Mapping[str, str]) -> None:
   """Checks the dataset's declared features (no data read). See the module docstring."""
   name = source.name
+  mapping_name = entry.get("mapping", "") or entry.get("format", "") or entry["name"]
   for role, path in ((r, p) for r, value in roles.items() for p in path_parts(value)):
     if source.feature(path) is None:
       raise ValueError(
-          f"dataset {name!r}: feature {path!r} (the {role} of mapping "
-          f"{entry.get('mapping', '') or entry.get('format', '') or entry['name']!r}) is missing; expected a feature at {path!r}, got only: "
-          f"{source.feature_paths()}")
+          f"dataset {name!r}: feature {path!r} (the {role} of mapping {mapping_name!r}) is "
+          f"missing; expected a feature at {path!r}, got only: {source.feature_paths()}")
   size = expected_image_size(entry, model_config)
   for camera in model_config.cameras:
     path = roles[f"images/{camera}"]
