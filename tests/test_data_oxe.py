@@ -267,9 +267,128 @@ def _bridge_orig():
   return features, episode, ("front", "secondary"), hand
 
 
+def _euler(q):
+  """Roll, pitch, yaw of (x, y, z, w) quaternions by SciPy (R = Rz Ry Rx: extrinsic xyz)."""
+  from scipy.spatial.transform import Rotation  # noqa: PLC0415
+  return Rotation.from_quat(q).as_euler("xyz")
+
+
+def _external(state_dim, action_dim, hand_state, hand_action, wrist=True,
+              image=(128, 128, 3)):
+  """A "converted externally to RLDS" layout: image [+ wrist_image], state, action [A],
+  language_instruction; reward, discount; episode_metadata/file_path."""
+  obs = {"image": _img(image), "state": _t(state_dim)}
+  if wrist:
+    obs["wrist_image"] = _img(image)
+  features = _rlds({"observation": f.FeaturesDict(obs), "action": _t(action_dim),
+                    "language_instruction": f.Text(), "discount": f.Scalar(np.float32)},
+                   metadata={"file_path": f.Text()})
+  cameras = ("front", "wrist") if wrist else ("front",)
+
+  def episode(i):
+    o = {"image": _frames(i, image), "state": _vec(i, state_dim)}
+    if wrist:
+      o["wrist_image"] = _frames(i + 5, image)
+    action = _vec(i, action_dim + 20)[:, :action_dim]
+    action[:, -1] = [1, 0, -1, 0.5, 1][:T]  # gripper commands: closed, open, both clips
+    return {"steps": {"observation": o, "action": action, "language_instruction": f"do {i}"},
+            "episode_metadata": {"file_path": f"ep{i}"}}
+
+  def hand(i, ep):
+    o, a = ep["steps"]["observation"], ep["steps"]["action"]
+    images = {"front": o["image"], **({"wrist": o["wrist_image"]} if wrist else {})}
+    return hand_action(a, o["state"]), hand_state(o["state"]), [f"do {i}"] * T, images
+  return lambda: (features, episode, cameras, hand)
+
+
+def _rt1_family(obs_extra, action_extra, hand_state, hand_action, cameras):
+  """The RT-1-style layout: observation/<cameras>, natural_language_instruction, embedding;
+  action/world_vector, rotation_delta + ``action_extra``, terminate_episode."""
+  def spec():
+    obs = {key: _img((96, 128, 3)) for key in cameras.values()}
+    obs.update({k: _t(*shape) for k, shape in obs_extra.items()})
+    obs.update({"natural_language_instruction": f.Text(), "natural_language_embedding": _t(512)})
+    act = {"world_vector": _t(3), "rotation_delta": _t(3), "terminate_episode": np.float32}
+    act.update(action_extra)
+    features = _rlds({"observation": f.FeaturesDict(obs), "action": f.FeaturesDict(act)})
+
+    def episode(i):
+      o = {key: _frames(i + k, (96, 128, 3)) for k, key in enumerate(cameras.values())}
+      o.update({k: _vec(i, shape[0] if shape else 1).reshape(T, *shape)
+                for k, shape in obs_extra.items()})
+      o.update({"natural_language_instruction": f"route {i}",
+                "natural_language_embedding": np.zeros((T, 512), np.float32)})
+      a = {"world_vector": _vec(i, 3), "rotation_delta": _vec(i, 4)[:, :3],
+           "terminate_episode": np.zeros(T, np.float32)}
+      for key, feature in action_extra.items():
+        a[key] = (OPEN > 0 if feature is np.bool_
+                  else np.array([1, 0, -1, 0.5, 1], np.float32).reshape(T, *feature.shape))
+      return {"steps": {"observation": o, "action": a}}
+
+    def hand(i, ep):
+      o, a = ep["steps"]["observation"], ep["steps"]["action"]
+      return (hand_action(a), hand_state(o), [f"route {i}"] * T,
+              {cam: o[key] for cam, key in cameras.items()})
+    return features, episode, tuple(cameras), hand
+  return spec
+
+
+def _cat(*xs):
+  return np.concatenate([np.asarray(x, np.float64).reshape(T, -1) for x in xs], axis=1)
+
+
+Z = np.zeros((T, 1))
+CLOSED = np.array([1, 0, -1, 0.5, 1.0])[:, None]  # the fakes' gripper column
+OPEN_OF_CLOSED = 1 - np.clip(CLOSED, 0, 1)
+MORE_SPECS = {
+    "berkeley_cable_routing": _rt1_family(
+        {"robot_state": (7,)}, {},
+        lambda o: _cat(o["robot_state"], Z), lambda a: _cat(a["world_vector"],
+                                                             a["rotation_delta"], Z),
+        {"front": "image", "secondary": "top_image", "wrist": "wrist45_image"}),
+    "roboturk": _rt1_family(
+        {}, {"gripper_closedness_action": _t(1)}, lambda o: np.zeros((T, 8)),
+        lambda a: _cat(a["world_vector"], a["rotation_delta"], OPEN_OF_CLOSED),
+        {"front": "front_rgb"}),
+    "viola": _rt1_family(
+        {"joint_states": (7,), "gripper_states": (1,)},
+        {"gripper_closedness_action": f.Scalar(np.float32)},
+        lambda o: _cat(o["joint_states"], o["gripper_states"]),
+        lambda a: _cat(a["world_vector"], a["rotation_delta"], OPEN_OF_CLOSED),
+        {"front": "agentview_rgb", "wrist": "eye_in_hand_rgb"}),
+    "toto": _rt1_family(
+        {"state": (7,)}, {"open_gripper": np.bool_}, lambda o: _cat(o["state"], Z),
+        lambda a: _cat(a["world_vector"], a["rotation_delta"], OPEN), {"front": "image"}),
+    "stanford_hydra_dataset_converted_externally_to_rlds": _external(
+        27, 7, lambda s: _cat(s[:, :3], s[:, 7:10], Z, s[:, 24]),
+        lambda a, s: _cat(a[:, :6], 1 - a[:, 6])),
+    "austin_buds_dataset_converted_externally_to_rlds": _external(
+        24, 7, lambda s: s[:, :8], lambda a, s: _cat(a[:, :6], OPEN_OF_CLOSED)),
+    "furniture_bench_dataset_converted_externally_to_rlds": _external(
+        35, 8, lambda s: _cat(s[:, :7], s[:, 34]),
+        lambda a, s: _cat(a[:, :3], _euler(a[:, 3:7]), OPEN_OF_CLOSED), image=(224, 224, 3)),
+    "ucsd_kitchen_dataset_converted_externally_to_rlds": _external(
+        21, 8, lambda s: _cat(s[:, :7], Z), lambda a, s: a[:, :7], wrist=False),
+    "austin_sailor_dataset_converted_externally_to_rlds": _external(
+        8, 7, lambda s: s, lambda a, s: _cat(a[:, :6], OPEN_OF_CLOSED)),
+    "austin_sirius_dataset_converted_externally_to_rlds": _external(
+        8, 7, lambda s: s, lambda a, s: _cat(a[:, :6], OPEN_OF_CLOSED)),
+    "dlr_edan_shared_control_converted_externally_to_rlds": _external(
+        7, 7, lambda s: _cat(s, Z), lambda a, s: _cat(a[:, :6], 1 - a[:, 6]), wrist=False),
+    "iamlab_cmu_pickup_insert_converted_externally_to_rlds": _external(
+        20, 8, lambda s: s[:, :8], lambda a, s: _cat(a[:, :3], _euler(a[:, 3:7]), a[:, 7])),
+    "utaustin_mutex": _external(24, 7, lambda s: s[:, :8],
+                                lambda a, s: _cat(a[:, :6], OPEN_OF_CLOSED)),
+    "berkeley_fanuc_manipulation": _external(
+        13, 6, lambda s: _cat(s[:, :6], Z, s[:, 6]), lambda a, s: _cat(a, 1 - s[:, 6])),
+    "cmu_stretch": _external(4, 8, lambda s: _cat(s[:, :3], np.zeros((T, 4)), s[:, 3]),
+                             lambda a, s: a[:, :7], wrist=False),
+}
+
+
 SPECS = {"bridge_orig": _bridge_orig, "fractal20220817_data": _fractal, "bridge_oxe": _bridge_oxe,
          "taco_play": _taco_play, "jaco_play": _jaco_play, "language_table": _language_table,
-         "droid": _droid}
+         "droid": _droid, **MORE_SPECS}
 
 
 @pytest.mark.parametrize("name", sorted(SPECS))
@@ -316,7 +435,7 @@ def test_named_mixtures():
                                        r"'oxe_magic_soup'"):
     dataset_entries(data)
   data.mixture = "oxe_magic_soup"
-  with pytest.raises(ValueError, match=r"datasets \['kuka', 'berkeley_cable_routing'"):
+  with pytest.raises(ValueError, match=r"datasets \['kuka', 'berkeley_autolab_ur5', "):
     dataset_entries(data)
   data.mixture_skip = tuple(m for m, _ in oxe.OXE_MAGIC_SOUP if m not in oxe.OXE_MAPPINGS)
   entries = dataset_entries(data)

@@ -163,6 +163,93 @@ def joints_only_state(state: np.ndarray) -> np.ndarray:
   return _joints_gripper(state, None)
 
 
+def euler_from_quaternion(q: np.ndarray) -> np.ndarray:
+  """[T, 4] quaternions (x, y, z, w) -> [T, 3] roll, pitch, yaw (rad) with R = Rz Ry Rx."""
+  q = np.asarray(q, np.float64)
+  q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+  x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+  roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+  pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+  yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+  return np.stack([roll, pitch, yaw], axis=1).astype(np.float32)
+
+
+def no_state(values: np.ndarray) -> np.ndarray:
+  """Any per-step feature [T, ...] -> [T, 8] zeros: the dataset has no proprioception."""
+  return np.zeros((len(values), STATE_DIM), np.float32)
+
+
+def delta_open_gripper(action: np.ndarray) -> np.ndarray:
+  """[T, 7] EE delta + gripper 1 = closed -> gripper 1 = open (``1 - g``)."""
+  return _cat(action[:, :6], 1.0 - action[:, 6:7])
+
+
+def delta_open_gripper_clipped(action: np.ndarray) -> np.ndarray:
+  """[T, 7] EE delta + gripper (1 = closed, -1 or 0 = open) -> ``1 - clip(g, 0, 1)``."""
+  return _cat(action[:, :6], 1.0 - np.clip(action[:, 6:7], 0, 1))
+
+
+def rt1_closed_action(action: np.ndarray) -> np.ndarray:
+  """[T, 7] world_vector + rotation_delta + gripper_closedness (absolute, 1 = closed)."""
+  return _cat(action[:, :6], 1.0 - np.clip(action[:, 6:7], 0, 1))
+
+
+def no_gripper_action(action: np.ndarray) -> np.ndarray:
+  """[T, 6] world_vector + rotation_delta, no gripper command -> gripper 0 (OpenVLA's)."""
+  return _cat(action[:, :6], _zeros(action, 1))
+
+
+def quat_action(action: np.ndarray) -> np.ndarray:
+  """[T, 8] xyz + quaternion delta + gripper 1 = closed -> xyz + rpy + ``1 - clip(g)``."""
+  return _cat(action[:, :3], euler_from_quaternion(action[:, 3:7]),
+              1.0 - np.clip(action[:, 7:8], 0, 1))
+
+
+def quat_action_open(action: np.ndarray) -> np.ndarray:
+  """[T, 8] xyz + quaternion delta + gripper already 1 = open -> xyz + rpy + gripper."""
+  return _cat(action[:, :3], euler_from_quaternion(action[:, 3:7]), action[:, 7:8])
+
+
+def drop_last(action: np.ndarray) -> np.ndarray:
+  """[T, 8] -> [T, 7]: the last entry (a terminate flag) dropped."""
+  return np.asarray(action[:, :7], np.float32)
+
+
+def hydra_state(state: np.ndarray) -> np.ndarray:
+  """[T, 27] -> POS_EULER from EE xyz (0:3), rpy (7:10) and the gripper (-3)."""
+  return _cat(state[:, :3], state[:, 7:10], _zeros(state, 1), state[:, -3:-2])
+
+
+def first8_state(state: np.ndarray) -> np.ndarray:
+  """[T, >= 8] -> its first 8 (7 joints + gripper, or xyz + quaternion + gripper)."""
+  return np.asarray(state[:, :8], np.float32)
+
+
+def furniture_state(state: np.ndarray) -> np.ndarray:
+  """[T, 35] -> POS_QUAT: EE xyz + quaternion (0:7) + the gripper (last)."""
+  return _cat(state[:, :7], state[:, -1:])
+
+
+def fanuc_state(state: np.ndarray) -> np.ndarray:
+  """[T, 13] -> JOINT: 6 joints (0:6), 0, gripper (6)."""
+  return _cat(state[:, :6], _zeros(state, 1), state[:, 6:7])
+
+
+def fanuc_action(action_and_state: np.ndarray) -> np.ndarray:
+  """[T, 6 + 13] EE delta + the state -> gripper 1 - its state's gripper (6) (OpenVLA's)."""
+  return _cat(action_and_state[:, :6], 1.0 - action_and_state[:, 12:13])
+
+
+def stretch_state(state: np.ndarray) -> np.ndarray:
+  """[T, 4] xyz + gripper -> POS_EULER with zero rotation."""
+  return _cat(state[:, :3], _zeros(state, 4), state[:, -1:])
+
+
+def state_pad(state: np.ndarray) -> np.ndarray:
+  """[T, 7] -> [T, 8]: a zero appended (OpenVLA's ``None`` gripper)."""
+  return _cat(state, _zeros(state, 1))
+
+
 # -- mappings ----------------------------------------------------------------------------------
 
 _OBS, _ACT = "steps/observation/", "steps/action/"
@@ -212,6 +299,60 @@ OXE_MAPPINGS: dict[str, FeatureMapping] = {
         action=("steps/action_dict/cartesian_velocity", "steps/action_dict/gripper_position"),
         action_transform=droid_action, language="steps/language_instruction"),
 }
+
+_WV, _RD = _ACT + "world_vector", _ACT + "rotation_delta"
+_LANG = "steps/language_instruction"
+
+
+def _external(images, state, state_transform, action_transform, action="steps/action"):
+  """The common layout of the "converted externally to RLDS" datasets."""
+  return FeatureMapping(images=images, state=state, state_transform=state_transform,
+                        action=action, action_transform=action_transform, language=_LANG)
+
+
+_IW = {"front": _OBS + "image", "wrist": _OBS + "wrist_image"}
+OXE_MAPPINGS.update({
+    "berkeley_cable_routing": FeatureMapping(
+        images={"front": _OBS + "image", "secondary": _OBS + "top_image",
+                "wrist": _OBS + "wrist45_image"},
+        state=_OBS + "robot_state", state_transform=state_pad,
+        action=(_WV, _RD), action_transform=no_gripper_action, language=_NLI),
+    "roboturk": FeatureMapping(
+        images={"front": _OBS + "front_rgb"}, state=_WV, state_transform=no_state,
+        action=(_WV, _RD, _ACT + "gripper_closedness_action"),
+        action_transform=rt1_closed_action, language=_NLI),
+    "viola": FeatureMapping(
+        images={"front": _OBS + "agentview_rgb", "wrist": _OBS + "eye_in_hand_rgb"},
+        state=(_OBS + "joint_states", _OBS + "gripper_states"),
+        action=(_WV, _RD, _ACT + "gripper_closedness_action"),
+        action_transform=rt1_closed_action, language=_NLI),
+    "toto": FeatureMapping(
+        images={"front": _OBS + "image"}, state=_OBS + "state", state_transform=state_pad,
+        action=(_WV, _RD, _ACT + "open_gripper"), action_transform=bridge_oxe_action,
+        language=_NLI),
+    "stanford_hydra_dataset_converted_externally_to_rlds": _external(
+        _IW, _OBS + "state", hydra_state, delta_open_gripper),
+    "austin_buds_dataset_converted_externally_to_rlds": _external(
+        _IW, _OBS + "state", first8_state, delta_open_gripper_clipped),
+    "furniture_bench_dataset_converted_externally_to_rlds": _external(
+        _IW, _OBS + "state", furniture_state, quat_action),
+    "ucsd_kitchen_dataset_converted_externally_to_rlds": _external(
+        {"front": _OBS + "image"}, _OBS + "state", joints_only_state, drop_last),
+    "austin_sailor_dataset_converted_externally_to_rlds": _external(
+        _IW, _OBS + "state", first8_state, delta_open_gripper_clipped),
+    "austin_sirius_dataset_converted_externally_to_rlds": _external(
+        _IW, _OBS + "state", first8_state, delta_open_gripper_clipped),
+    "dlr_edan_shared_control_converted_externally_to_rlds": _external(
+        {"front": _OBS + "image"}, _OBS + "state", state_pad, delta_open_gripper),
+    "iamlab_cmu_pickup_insert_converted_externally_to_rlds": _external(
+        _IW, _OBS + "state", first8_state, quat_action_open),
+    "utaustin_mutex": _external(_IW, _OBS + "state", first8_state, delta_open_gripper_clipped),
+    "berkeley_fanuc_manipulation": _external(
+        _IW, _OBS + "state", fanuc_state, fanuc_action,
+        action=("steps/action", _OBS + "state")),
+    "cmu_stretch": _external({"front": _OBS + "image"}, _OBS + "state", stretch_state,
+                             drop_last),
+})
 for _name, _mapping in OXE_MAPPINGS.items():
   MAPPINGS.setdefault(_name, _mapping)
 
