@@ -77,6 +77,43 @@ def _fractal():
   return features, episode, ("front",), hand
 
 
+def _kuka():
+  z = lambda *shape: f.Tensor(shape=shape, dtype=np.float32,  # noqa: E731
+                              encoding=tfds.features.Encoding.ZLIB)
+  features = _rlds({
+      "observation": f.FeaturesDict({
+          "image": _img((512, 640, 3)), "clip_function_input/base_pose_tool_reached": z(7),
+          "clip_function_input/workspace_bounds": z(3, 3), "gripper_closed": z(1),
+          "height_to_bottom": z(1), "natural_language_instruction": f.Text(),
+          "natural_language_embedding": _t(512)}),
+      "action": f.FeaturesDict({
+          "world_vector": _t(3), "rotation_delta": _t(3), "gripper_closedness_action": _t(1),
+          "terminate_episode": _t(3, dtype=np.int32), "base_displacement_vector": _t(2),
+          "base_displacement_vertical_rotation": _t(1)})})
+
+  def episode(i):
+    obs = {"image": _frames(i, (512, 640, 3)),
+           "clip_function_input/base_pose_tool_reached": _vec(i, 7),
+           "clip_function_input/workspace_bounds": np.zeros((T, 3, 3), np.float32),
+           "gripper_closed": _vec(i, 1), "height_to_bottom": _vec(i, 2)[:, :1],
+           "natural_language_instruction": "pick anything",
+           "natural_language_embedding": np.zeros((T, 512), np.float32)}
+    act = {"world_vector": _vec(i, 3), "rotation_delta": _vec(i, 4)[:, :3],
+           "gripper_closedness_action": COMMAND[:, None],
+           "terminate_episode": np.zeros((T, 3), np.int32),
+           "base_displacement_vector": _vec(i, 2), "base_displacement_vertical_rotation":
+           _vec(i, 5)[:, :1]}
+    return {"steps": {"observation": obs, "action": act}}
+
+  def hand(i, ep):
+    o, a = ep["steps"]["observation"], ep["steps"]["action"]
+    action = np.concatenate([a["world_vector"], a["rotation_delta"], OPEN[:, None]], 1)
+    state = np.concatenate([o["clip_function_input/base_pose_tool_reached"],
+                            o["gripper_closed"]], 1)
+    return action, state, ["pick anything"] * T, {"front": o["image"]}
+  return features, episode, ("front",), hand
+
+
 def _bridge_oxe():
   features = _rlds({
       "observation": f.FeaturesDict({
@@ -386,7 +423,7 @@ MORE_SPECS = {
 }
 
 
-SPECS = {"bridge_orig": _bridge_orig, "fractal20220817_data": _fractal, "bridge_oxe": _bridge_oxe,
+SPECS = {"kuka": _kuka, "bridge_orig": _bridge_orig, "fractal20220817_data": _fractal, "bridge_oxe": _bridge_oxe,
          "taco_play": _taco_play, "jaco_play": _jaco_play, "language_table": _language_table,
          "droid": _droid, **MORE_SPECS}
 
@@ -435,7 +472,7 @@ def test_named_mixtures():
                                        r"'oxe_magic_soup'"):
     dataset_entries(data)
   data.mixture = "oxe_magic_soup"
-  with pytest.raises(ValueError, match=r"datasets \['kuka', 'berkeley_autolab_ur5', "):
+  with pytest.raises(ValueError, match=r"datasets \['berkeley_autolab_ur5', "):
     dataset_entries(data)
   data.mixture_skip = tuple(m for m, _ in oxe.OXE_MAGIC_SOUP if m not in oxe.OXE_MAPPINGS)
   entries = dataset_entries(data)

@@ -263,6 +263,14 @@ OXE_MAPPINGS: dict[str, FeatureMapping] = {
         action=(_ACT + "world_vector", _ACT + "rotation_delta",
                 _ACT + "gripper_closedness_action"),
         action_transform=rt1_action, language=_NLI),
+    # QT-Opt's KUKA data: the RT-1 action layout; its state features are zlib-encoded and
+    # named with a "/" inside one key (the reader resolves it).
+    "kuka": FeatureMapping(
+        images={"front": _OBS + "image"},
+        state=(_OBS + "clip_function_input/base_pose_tool_reached", _OBS + "gripper_closed"),
+        action=(_ACT + "world_vector", _ACT + "rotation_delta",
+                _ACT + "gripper_closedness_action"),
+        action_transform=rt1_action, language=_NLI),
     # BridgeData V2 as in the Open X-Embodiment bucket (the project's own release: bridge_orig).
     "bridge_oxe": FeatureMapping(
         images={"front": _OBS + "image"}, state=_OBS + "state",

@@ -62,8 +62,17 @@ def _import_tf():
 
 
 def _lookup(tree: Any, parts: Sequence[str]) -> Any:
-  for part in parts:
-    tree = tree[part]
+  """``tree[a][b]...`` for ``parts``; a key may itself hold ``/`` (kuka's
+  ``clip_function_input/base_pose_tool_reached``): the longest matching join is taken."""
+  i = 0
+  while i < len(parts):
+    for j in range(len(parts), i, -1):
+      key = "/".join(parts[i:j])
+      if key in tree:
+        tree, i = tree[key], j
+        break
+    else:
+      raise KeyError("/".join(parts[i:]))
   return tree
 
 
@@ -135,12 +144,18 @@ class RldsSource:
   def feature(self, path: str):
     """The tfds feature at ``path`` (``steps/observation/image``), or None if absent."""
     node = self.features
-    for part in path.split("/"):
+    parts = path.split("/")
+    i = 0
+    while i < len(parts):
       if isinstance(node, tfds.features.Sequence):
         node = node.feature
-      if not isinstance(node, tfds.features.FeaturesDict) or part not in node:
+      if not isinstance(node, tfds.features.FeaturesDict):
         return None
-      node = node[part]
+      keys = ["/".join(parts[i:j]) for j in range(len(parts), i, -1)]
+      key = next((k for k in keys if k in node), None)  # a key may hold "/" (see _lookup)
+      if key is None:
+        return None
+      node, i = node[key], i + len(key.split("/"))
     return node
 
   def feature_paths(self) -> list[str]:
