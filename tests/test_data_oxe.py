@@ -424,8 +424,8 @@ MORE_SPECS = {
 
 
 SPECS = {"kuka": _kuka, "bridge_orig": _bridge_orig, "fractal20220817_data": _fractal,
-         "bridge_oxe": _bridge_oxe, "taco_play": _taco_play, "jaco_play": _jaco_play, "language_table": _language_table,
-         "droid": _droid, **MORE_SPECS}
+         "bridge_oxe": _bridge_oxe, "taco_play": _taco_play, "jaco_play": _jaco_play,
+         "language_table": _language_table, "droid": _droid, **MORE_SPECS}
 
 
 @pytest.mark.parametrize("name", sorted(SPECS))
