@@ -16,6 +16,6 @@ from fisjax.data.rlds_writer import sim_features, write_rlds_dataset
 
 __all__ = [
     "FeatureMapping", "LeRobotSource", "get_mapping", "register_mapping", "normalize",
-    "unnormalize", "TrainLoader", "make_train_loader", "RldsSource", "find_version_dir", "sim_features",
-    "write_rlds_dataset",
+    "unnormalize", "TrainLoader", "make_train_loader", "RldsSource", "find_version_dir",
+    "sim_features", "write_rlds_dataset",
 ]
