@@ -38,15 +38,26 @@ def vectors(i: int, num: int) -> tuple[np.ndarray, np.ndarray]:
   return state.astype(np.float32), action.astype(np.float32)
 
 
+def cloud(i: int, t: int, points: int) -> np.ndarray:
+  """[points, 3] float32: step ``t`` of episode ``i``'s stored point cloud (i, t, k)."""
+  out = np.zeros((points, 3), np.float32)
+  out[:, 0], out[:, 1], out[:, 2] = i, t, np.arange(points)
+  return out
+
+
 def write(root, num_episodes: int = 4, cameras=("front", "wrist"), height: int = HEIGHT,
-          width: int = WIDTH, vcodec: str = "libsvtav1", lengths=None):
-  """Writes the dataset into ``root`` (which must not exist) with ``LeRobotDataset``."""
+          width: int = WIDTH, vcodec: str = "libsvtav1", lengths=None, points: int = 0):
+  """Writes the dataset into ``root`` (which must not exist) with ``LeRobotDataset``;
+  ``points > 0`` adds ``observation.point_cloud`` float32 [points, 3] (:func:`cloud`)."""
   from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: PLC0415
   features = {f"observation.images.{c}": {"dtype": "video", "shape": (height, width, 3),
                                          "names": ["height", "width", "channels"]}
               for c in cameras}
   features["observation.state"] = {"dtype": "float32", "shape": (7,), "names": None}
   features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
+  if points:
+    features["observation.point_cloud"] = {"dtype": "float32", "shape": (points, 3),
+                                            "names": None}
   ds = LeRobotDataset.create("fisjax/test", fps=FPS, features=features, root=str(root),
                              use_videos=True, vcodec=vcodec)
   for i in range(num_episodes):
@@ -55,6 +66,8 @@ def write(root, num_episodes: int = 4, cameras=("front", "wrist"), height: int =
     state, action = vectors(i, num)
     for t in range(num):
       frame = {"observation.state": state[t], "action": action[t], "task": f"task {i % 3}"}
+      if points:
+        frame["observation.point_cloud"] = cloud(i, t, points)
       for c in cameras:
         frame[f"observation.images.{c}"] = front[t] if c == "front" else 255 - front[t]
       ds.add_frame(frame)

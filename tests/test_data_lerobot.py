@@ -151,3 +151,20 @@ def test_missing_camera_and_unknown_feature_are_errors_naming_them(root):
   i, t = int(batch["info"]["episode"][0]), int(batch["info"]["t"][0])
   wrist = 255 - image_ops.resize(lf.frames(i, lf.episode_length(i)), fx.IMAGE)[t]
   assert np.abs(batch["s1_obs"]["images"][0, 0] - wrist.astype(float)).mean() <= FRAME_MEAN_ERR
+
+
+def test_point_cloud_feature_feeds_system1(tmp_path):
+  """A stored [N, 3] cloud per frame (parquet) reaches System 1's point-cloud input."""
+  root = lf.write(tmp_path / "clouds", 2, cameras=("front",), points=fx.POINTS)
+  config = _config(root, cameras=("front",), point_cloud="observation.point_cloud")
+  config.model.system1_inputs = ("image", "point_cloud", "state")
+  with make_train_loader(config, return_info=True, log=lambda _: None) as loader:
+    batch = next(loader)
+  for k in range(config.data.batch_size):
+    i, t = int(batch["info"]["episode"][k]), int(batch["info"]["t"][k])
+    np.testing.assert_array_equal(batch["s1_obs"]["point_cloud"][k], lf.cloud(i, t, fx.POINTS))
+  # Without the entry's point_cloud field the dataset gives no cloud: a clear error.
+  config = _config(root, cameras=("front",))
+  config.model.system1_inputs = ("image", "point_cloud", "state")
+  with pytest.raises(ValueError, match=r"the model takes a point cloud.*observation.point_cloud"):
+    make_train_loader(config, log=lambda _: None)
