@@ -46,14 +46,16 @@ def cloud(i: int, t: int, points: int) -> np.ndarray:
 
 
 def write(root, num_episodes: int = 4, cameras=("front", "wrist"), height: int = HEIGHT,
-          width: int = WIDTH, vcodec: str = "libsvtav1", lengths=None, points: int = 0):
+          width: int = WIDTH, vcodec: str = "libsvtav1", lengths=None, points: int = 0,
+          state_dim: int = 7):
   """Writes the dataset into ``root`` (which must not exist) with ``LeRobotDataset``;
-  ``points > 0`` adds ``observation.point_cloud`` float32 [points, 3] (:func:`cloud`)."""
+  ``points > 0`` adds ``observation.point_cloud`` float32 [points, 3] (:func:`cloud`);
+  ``state_dim > 7`` pads the state with zeros."""
   from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: PLC0415
   features = {f"observation.images.{c}": {"dtype": "video", "shape": (height, width, 3),
                                          "names": ["height", "width", "channels"]}
               for c in cameras}
-  features["observation.state"] = {"dtype": "float32", "shape": (7,), "names": None}
+  features["observation.state"] = {"dtype": "float32", "shape": (state_dim,), "names": None}
   features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
   if points:
     features["observation.point_cloud"] = {"dtype": "float32", "shape": (points, 3),
@@ -64,6 +66,7 @@ def write(root, num_episodes: int = 4, cameras=("front", "wrist"), height: int =
     num = lengths[i] if lengths is not None else episode_length(i)
     front = frames(i, num, height, width)
     state, action = vectors(i, num)
+    state = np.pad(state, ((0, 0), (0, state_dim - 7)))
     for t in range(num):
       frame = {"observation.state": state[t], "action": action[t], "task": f"task {i % 3}"}
       if points:

@@ -51,10 +51,13 @@ def test_finetune_lerobot_two_steps(tmp_path):
   pytest.importorskip("lerobot", reason="test-only dependency (pyproject.toml, test extra)")
   import fisjax  # noqa: PLC0415
   import _lerobot_fixtures as lf  # noqa: PLC0415
-  lf.write(tmp_path / "lerobot" / "fisjax" / "test", num_episodes=3, cameras=("front",))
+  # An 8-D state, as the RLDS test's: the same train step, compiled once for both tests.
+  lf.write(tmp_path / "lerobot" / "fisjax" / "test", num_episodes=3, cameras=("front",),
+           state_dim=8)
   config = fisjax.load_config(os.path.join(toy.ROOT, "configs", "finetune_lerobot.py:tiny"))
   entry = config.data.datasets[0]
   entry.data_dir, entry.name = str(tmp_path / "lerobot"), "fisjax/test"
+  config.model.state_dim = 8  # what the config reads from the dataset's meta/info.json
   _train(config, tmp_path / "run")
   stats = checkpoint.load_for_inference(tmp_path / "run")["norm_stats"]
   assert len(stats["fisjax/test"]["action"]["q99"]) == 7

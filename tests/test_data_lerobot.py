@@ -75,6 +75,26 @@ def test_timestamps_are_honoured(root):
     next(source.read_indices([1], [key]))
 
 
+def test_timestamps_off_the_fps_grid_are_an_error(root, tmp_path):
+  import shutil  # noqa: PLC0415
+
+  import pyarrow.parquet as pq  # noqa: PLC0415
+  copy = tmp_path / "copy"
+  shutil.copytree(root, copy)
+  path = next((copy / "data").glob("chunk-*/file-*.parquet"))
+  table = pq.read_table(path)
+  stamps = table.column("timestamp").to_numpy().copy()
+  stamps[lf.episode_length(0) + 2] += 0.5 / lf.FPS  # episode 1, frame 2
+  table = table.set_column(table.schema.get_field_index("timestamp"), "timestamp",
+                           [stamps.astype(np.float32)])
+  pq.write_table(table, path)
+  source = LeRobotSource("fisjax_test", copy)
+  next(source.read_indices([0], KEYS))  # the other episodes are untouched
+  with pytest.raises(ValueError, match=r"episode 1, frame 2: timestamp 0.250000 s follows "
+                                       r"0.100000 s; expected 1/fps = 0.100000 s later"):
+    next(source.read_indices([1], ["action"]))
+
+
 def _config(root, cameras=("front", "wrist"), **entry):
   fields = dict(name="fisjax_test", format="lerobot", root=str(root), mapping="",
                 image_size=(lf.HEIGHT, lf.WIDTH))

@@ -14,7 +14,8 @@ A LeRobot dataset is a folder (what ``LeRobotDataset`` writes and the Hugging Fa
 :class:`LeRobotSource` gives the training loader what :class:`fisjax.data.rlds.RldsSource`
 gives: episode ``i`` (the ``i``-th row of ``meta/episodes``) as a flat ``{key: value}`` dict
 over the requested feature keys, every value stacked over the steps (``[T, ...]`` arrays; the
-task text as a list of ``T`` strings). A camera's frames are decoded with PyAV (FFmpeg) for the
+task text as a list of ``T`` strings). Consecutive frames must be ``1/fps`` apart (within
+``tolerance_s``). A camera's frames are decoded with PyAV (FFmpeg) for the
 episode's span of its video only, and matched to the frames' ``timestamp`` column: frame ``k``
 is the decoded frame nearest to ``from_timestamp + timestamp[k]``, which must lie within
 ``tolerance_s`` (LeRobot's rule and default, 1e-4 s), else a ``ValueError`` names the file,
@@ -218,6 +219,14 @@ class LeRobotSource:
         raise ValueError(f"dataset {self.name!r}, episode {i}: {len(rows)} frames in its data "
                          f"file, expected {int(ep['length'])} (meta/episodes)")
       timestamps = rows.column("timestamp").to_numpy().astype(np.float64)
+      # Frames on the dataset's fps grid (LeRobot checks the same when it loads a dataset).
+      off = np.flatnonzero(np.abs(np.diff(timestamps) - 1.0 / self.fps) > self.tolerance_s)
+      if off.size:
+        k = int(off[0]) + 1
+        raise ValueError(
+            f"dataset {self.name!r}, episode {i}, frame {k}: timestamp {timestamps[k]:.6f} s "
+            f"follows {timestamps[k - 1]:.6f} s; expected 1/fps = {1.0 / self.fps:.6f} s "
+            f"later (fps {self.fps:g}, within tolerance_s={self.tolerance_s})")
       out: dict[str, Any] = {}
       for path in paths:
         feature = self._features[path]
