@@ -38,7 +38,10 @@ def get_config(arg: str | None = None):
   config = _base(arg)
   root = os.path.join(os.path.expanduser(DATA_DIR), DATASET)
   info_path = os.path.join(root, "meta", "info.json")
-  info = json.load(open(info_path)) if os.path.exists(info_path) else {}
+  info = {}
+  if os.path.exists(info_path):  # the dataset's state and action sizes
+    with open(info_path) as f:
+      info = json.load(f)
   model = config.model
   model.cameras = tuple(CAMERAS)
   model.state_dim = _vector_size(info, "observation.state", model.state_dim)
