@@ -1,4 +1,4 @@
-"""The training loader: a weighted mixture of RLDS datasets -> FiS training batches.
+"""The training loader: a weighted mixture of RLDS / LeRobot datasets -> FiS training batches.
 
     loader = make_train_loader(config, jax.process_index(), jax.process_count())
     batch = next(loader)          # host-local NumPy, docs/design.md "Training batch"
@@ -47,8 +47,10 @@ import numpy as np
 from fisjax import actions as actions_lib
 from fisjax import spec
 from fisjax.data import images as image_ops
+from fisjax.data import lerobot
 from fisjax.data import mappings as mappings_lib
 from fisjax.data import normalization
+from fisjax.data import oxe
 from fisjax.data import points as points_lib
 from fisjax.data import rlds
 from fisjax.data import validation
@@ -78,13 +80,36 @@ def _rng(*entropy: int) -> np.random.Generator:
   return np.random.default_rng(np.random.SeedSequence([int(e) for e in entropy]))
 
 
-def _per_step(value, num_steps: int, path: str, kind: str = "array"):
+def _per_step(value, num_steps: int, per_step: bool, kind: str = "array"):
   """A per-episode value repeated over the steps, or a per-step value as it is."""
-  if path.startswith("steps/"):
+  if per_step:
     return value
   if kind == "text":
     return [value] * num_steps
   return np.broadcast_to(value, (num_steps, *np.shape(value)))
+
+
+def open_source(entry, model_config):
+  """``(source, FeatureMapping, mapping name)`` of a ``config.data.datasets`` entry.
+
+  ``entry.format``: ``"rlds"`` (default; a tfds folder under ``data_dir``, mapping by name) or
+  ``"lerobot"`` (fisjax/data/lerobot.py; the mapping from the entry's fields, or a registered
+  one where ``mapping`` names it).
+  """
+  kind = entry.get("format", "") or "rlds"
+  name = entry["name"]
+  if kind == "rlds":
+    mapping_name = entry.get("mapping", "") or name
+    source = rlds.RldsSource(name, entry["data_dir"], entry.get("version", None) or None,
+                             entry.get("split", "train"))
+    return source, mappings_lib.get_mapping(mapping_name), mapping_name
+  if kind == "lerobot":
+    source = lerobot.LeRobotSource(name, lerobot.dataset_root(entry),
+                                   entry.get("tolerance_s", None) or lerobot.DEFAULT_TOLERANCE_S)
+    if entry.get("mapping", ""):
+      return source, mappings_lib.get_mapping(entry["mapping"]), entry["mapping"]
+    return source, lerobot.make_mapping(entry, tuple(model_config.cameras)), "lerobot"
+  raise ValueError(f"dataset {name!r}: format {kind!r}; expected 'rlds' or 'lerobot'")
 
 
 class _Dataset:
@@ -97,10 +122,7 @@ class _Dataset:
     self.entry = entry
     self.name = entry["name"]
     self.model_config = config.model
-    self.mapping_name = entry.get("mapping", self.name)
-    self.mapping = mappings_lib.get_mapping(self.mapping_name)
-    self.source = rlds.RldsSource(self.name, entry["data_dir"], entry.get("version", None) or None,
-                                  entry.get("split", "train"))
+    self.source, self.mapping, self.mapping_name = open_source(entry, config.model)
     self.use_plan = bool(config.model.loss.plan_tokens)
     self.absolute = actions_lib.translation(config.model) == "absolute"
     self.repeats_per_metre = float(config.data.get("repeats_per_metre", 0.0))
@@ -132,7 +154,7 @@ class _Dataset:
           dataset=self.name, version_dir=self.source.version_dir,
           mapping_name=self.mapping_name,
           fingerprint=self.mapping.fingerprint() + ("|absolute" if self.absolute else ""),
-          num_episodes=self.source.num_episodes, read_action_state=self._read_action_state,
+          num_episodes=self.source.num_episodes, read_action_state=self.read_action_state,
           action_mask=action_mask, state_mask=state_mask, log=log)
 
     n = self.source.num_episodes
@@ -154,12 +176,12 @@ class _Dataset:
 
   def _mapped_vectors(self, raw, index: int) -> tuple[np.ndarray, np.ndarray]:
     m = self.mapping
-    state = np.asarray(raw[self.roles["state"]], np.float32)
+    state = mappings_lib.gather(raw, self.roles["state"])
     if m.state_indices is not None:
       state = state[:, list(m.state_indices)]
     if m.state_transform is not None:
       state = np.asarray(m.state_transform(state), np.float32)
-    action = np.asarray(raw[self.roles["action"]], np.float32)
+    action = mappings_lib.gather(raw, self.roles["action"])
     if m.action_transform is not None:
       action = np.asarray(m.action_transform(action), np.float32)
     if self.absolute:  # target positions from each step's own state (fisjax.actions)
@@ -170,8 +192,9 @@ class _Dataset:
                          f"values; expected finite numbers")
     return action, state
 
-  def _read_action_state(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    paths = [self.roles["state"], self.roles["action"]]
+  def read_action_state(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    paths = mappings_lib.flat_paths({"state": self.roles["state"],
+                                     "action": self.roles["action"]})
     for i, raw in enumerate(self.source.read(0, self.source.num_episodes, paths)):
       action, state = self._mapped_vectors(raw, i)
       validation.validate_episode(self.name, self.entry, self.model_config, self.roles, {},
@@ -181,7 +204,7 @@ class _Dataset:
   def _load(self, key: tuple[int, int], progress: bool = False) -> EpisodeBlock:
     episodes = self.block_episodes(key)
     size = int(self.model_config.image_size)
-    paths = sorted(set(self.roles.values()))
+    paths = mappings_lib.flat_paths(self.roles)
     ids, lengths = [], []
     cols: dict[str, list] = {"state": [], "action": [], "instructions": [], "plans": [],
                              "point_cloud": []}
@@ -208,11 +231,14 @@ class _Dataset:
         images[cam].append(image_ops.resize(array, size))
       cols["state"].append(state)
       cols["action"].append(action)
-      cols["instructions"] += _per_step(raw[self.roles["language"]], num_steps,
-                                        self.roles["language"], "text")
+      language = raw[self.roles["language"]]
+      if self.mapping.language_transform is not None:
+        language = self.mapping.language_transform(language)
+      cols["instructions"] += _per_step(language, num_steps,
+                                        self.source.per_step(self.roles["language"]), "text")
       if "plan" in self.roles:
-        cols["plans"] += _per_step(raw[self.roles["plan"]], num_steps, self.roles["plan"],
-                                   "text")
+        cols["plans"] += _per_step(raw[self.roles["plan"]], num_steps,
+                                   self.source.per_step(self.roles["plan"]), "text")
       if self.cloud_kind == "point_cloud":
         cols["point_cloud"].append(np.asarray(raw[self.roles["point_cloud"]], np.float32))
       elif self.cloud_kind == "depth":
@@ -220,10 +246,12 @@ class _Dataset:
           d = np.asarray(raw[self.roles[f"depth/{cam}"]], np.float32) * self.mapping.depth_scale
           depth.setdefault(cam, []).append(d)
           k_path = self.roles[f"intrinsics/{cam}"]
-          intrinsics.setdefault(cam, []).append(_per_step(raw[k_path], num_steps, k_path))
+          intrinsics.setdefault(cam, []).append(
+              _per_step(raw[k_path], num_steps, self.source.per_step(k_path)))
           e_path = self.roles.get(f"extrinsics/{cam}")
           if e_path:
-            extrinsics.setdefault(cam, []).append(_per_step(raw[e_path], num_steps, e_path))
+            extrinsics.setdefault(cam, []).append(
+                _per_step(raw[e_path], num_steps, self.source.per_step(e_path)))
       ids.append(index)
       lengths.append(num_steps)
     lengths_arr = np.asarray(lengths, np.int64)
@@ -311,6 +339,40 @@ class _Dataset:
     return order
 
 
+def dataset_entries(data) -> list:
+  """The datasets of ``config.data``: its named ``mixture`` (fisjax/data/oxe.py) where set,
+  else ``datasets``; checked (non-empty, unique names, positive weights)."""
+  entries = oxe.mixture_entries(data) if data.get("mixture", "") else list(data.datasets)
+  if not entries:
+    raise ValueError("config.data.datasets is empty; expected at least one dataset")
+  names = [e["name"] for e in entries]
+  if len(set(names)) != len(names):
+    raise ValueError(f"config.data.datasets: dataset names must be unique; got {names}")
+  weights = np.asarray([float(e.get("weight", 1.0)) for e in entries])
+  if np.any(weights <= 0) or not np.all(np.isfinite(weights)):
+    raise ValueError(f"config.data.datasets: weights must be positive; got "
+                     f"{dict(zip(names, weights.tolist()))}")
+  return entries
+
+
+def open_datasets(config, entries: Sequence, process_index: int = 0, process_count: int = 1,
+                  log: Callable[[str], None] = print) -> list[_Dataset]:
+  """The mixture's datasets, validated, with their statistics (computed once and cached)."""
+  names = [e["name"] for e in entries]
+  seed = int(config.data.shuffle_seed)
+  datasets: list[_Dataset] = []
+  for i, e in enumerate(entries):
+    # stats_from: normalised with an earlier dataset's statistics (e.g. DAgger data beside the
+    # demonstrations it corrects), so one set of statistics un-normalises the policy's actions.
+    source = e.get("stats_from", "") or None
+    if source is not None and source not in names[:i]:
+      raise ValueError(f"config.data.datasets[{i}] ({names[i]!r}): stats_from={source!r} "
+                       f"must name a dataset listed before it, one of {names[:i]}")
+    stats = None if source is None else datasets[names.index(source)].stats
+    datasets.append(_Dataset(i, e, config, seed, process_index, process_count, log, stats))
+  return datasets
+
+
 class TrainLoader:
   """Iterator of host-local training batches; see the module docstring.
 
@@ -324,16 +386,8 @@ class TrainLoader:
                prompt_fn: PromptFn | None = None, return_info: bool = False,
                log: Callable[[str], None] = print):
     data = config.data
-    entries = list(data.datasets)
-    if not entries:
-      raise ValueError("config.data.datasets is empty; expected at least one dataset")
-    names = [e["name"] for e in entries]
-    if len(set(names)) != len(names):
-      raise ValueError(f"config.data.datasets: dataset names must be unique; got {names}")
+    entries = dataset_entries(data)
     weights = np.asarray([float(e.get("weight", 1.0)) for e in entries])
-    if np.any(weights <= 0) or not np.all(np.isfinite(weights)):
-      raise ValueError(f"config.data.datasets: weights must be positive; got "
-                       f"{dict(zip(names, weights.tolist()))}")
     if not 0 <= process_index < process_count:
       raise ValueError(f"process_index {process_index} outside [0, {process_count})")
     if data.batch_size % process_count:
@@ -352,17 +406,7 @@ class TrainLoader:
     for key in _DEFAULT_AUGMENT:
       if f"augment_{key}" in data:
         self._augment[key] = data[f"augment_{key}"]
-    self._datasets: list[_Dataset] = []
-    for i, e in enumerate(entries):
-      # stats_from: normalised with an earlier dataset's statistics (e.g. DAgger data beside the
-      # demonstrations it corrects), so one set of statistics un-normalises the policy's actions.
-      source = e.get("stats_from", "") or None
-      if source is not None and source not in names[:i]:
-        raise ValueError(f"config.data.datasets[{i}] ({names[i]!r}): stats_from={source!r} "
-                         f"must name a dataset listed before it, one of {names[:i]}")
-      stats = None if source is None else self._datasets[names.index(source)].stats
-      self._datasets.append(_Dataset(i, e, config, self.seed, process_index, process_count,
-                                     log, stats))
+    self._datasets = open_datasets(config, entries, process_index, process_count, log)
     self.norm_stats = {d.name: copy.deepcopy(d.stats) for d in self._datasets}
     self._position = self._initial_position()
     self._prefetch = max(0, int(data.get("prefetch", 2)))

@@ -117,7 +117,7 @@ def ensure_sim_dataset(config: ml_collections.ConfigDict, log=print) -> None:
     fisjax.training.trainer.UnavailableError: a dataset is missing and cannot be made here, or
       was collected with other settings than the config's.
   """
-  for ds in config.data.datasets:
+  for ds in (() if config.data.get("mixture", "") else config.data.datasets):  # mixtures: none
     if ds.name not in (trainer.SIM_DATASET, trainer.DAGGER_DATASET):
       continue
     if _version_dir(ds) is not None:

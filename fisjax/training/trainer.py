@@ -88,7 +88,8 @@ def check_datasets(config: ml_collections.ConfigDict) -> None:
   and its data directory lacks. The trainer never collects one (train.py's ``prepare_data``,
   :func:`fisjax.datagen.ensure_sim_dataset`, does); other datasets are the user's, and the
   loader reports them."""
-  for ds in config.data.datasets:
+  # A named mixture (config.data.mixture) replaces config.data.datasets: none is built here.
+  for ds in (() if config.data.get("mixture", "") else config.data.datasets):
     if ds.name in (SIM_DATASET, DAGGER_DATASET) and not _dataset_present(ds):
       raise missing_dataset_error(config, ds)
 
