@@ -4,9 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 pip install -e ".[test]"
-# openpi-client (tests/test_serve.py drives the server with it) pins numpy<2, which JAX cannot
-# run with; its code runs on numpy 2, so it is installed without its pins.
-pip install --no-deps "openpi-client==0.1.2"
+# Installed without their pins: openpi-client (tests/test_serve.py drives the server with it)
+# pins numpy<2, which JAX cannot run with; lerobot (tests/test_data_lerobot.py writes datasets
+# with it) pins torch<2.11 and would replace the CPU torch. Their code runs on what is here.
+pip install --no-deps "openpi-client==0.1.2" "lerobot==0.4.4"
 ruff check .
 python tools/check_layers.py
 python -m pytest -q "$@"
