@@ -59,7 +59,7 @@ def sim_like_episode(i: int, steps: int, size: int, num_points: int) -> dict:
 def camera_like_frames(i: int, steps: int, size: int) -> np.ndarray:
   """[steps, size, size, 3] uint8 that code like a camera's: a smooth random scene panning
   2 px a step, plus sensor noise (std 3 levels), so that PNG and video sizes are realistic."""
-  from PIL import Image  # noqa: PLC0415
+  from PIL import Image
   rng = np.random.default_rng(i)
   coarse = rng.integers(0, 256, (size // 8, size // 8 + steps, 3), dtype=np.uint8)
   scene = np.asarray(Image.fromarray(coarse).resize((size + steps * 2, size), Image.BILINEAR))
@@ -76,7 +76,7 @@ def _episode_224(i, steps, size):
 
 
 def _write_rlds(data_dir, file_format, episodes, steps, size):
-  from fisjax.data import rlds_writer  # noqa: PLC0415
+  from fisjax.data import rlds_writer
   features = rlds_writer.sim_features(size, 8)
   write_rlds_dataset(data_dir, "fisjax_sim", (_episode_224(i, steps, size)
                                              for i in range(episodes)), features,
@@ -85,8 +85,8 @@ def _write_rlds(data_dir, file_format, episodes, steps, size):
 
 def _write_lerobot(root, episodes, steps, size):
   sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-  import conftest  # noqa: F401, PLC0415  (torchvision beside the CPU torch, for lerobot)
-  from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: PLC0415
+  import conftest  # noqa: F401  (torchvision beside the CPU torch, for lerobot)
+  from lerobot.datasets.lerobot_dataset import LeRobotDataset
   features = {"observation.images.front": {"dtype": "video", "shape": (size, size, 3),
                                            "names": ["height", "width", "channels"]},
               "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
@@ -126,7 +126,7 @@ def windows_per_second(args) -> None:
       entry = dict(name="fisjax_sim", data_dir=folder, mapping="fisjax_sim", version="",
                    split="train", weight=1.0, image_size=None)
     write = time.perf_counter() - t0
-    import ml_collections  # noqa: PLC0415
+    import ml_collections
     config.data.datasets = (ml_collections.ConfigDict(entry),)
     loader = make_train_loader(config, log=lambda _: None)
     total = args.episodes * args.steps
@@ -149,7 +149,7 @@ def decode_speed(args) -> None:
   """``--format decode``: frames/s of PyAV decoding one camera's mp4, as LeRobot writes it
   (AV1 through libsvtav1, crf 30, a keyframe every 2 frames, yuv420p; and H.264), whole
   episodes in order (the loader's access) with FFmpeg's threads on and off."""
-  import av  # noqa: PLC0415
+  import av
   root = args.data_dir or tempfile.mkdtemp(prefix="fisjax_bench_")
   frames = camera_like_frames(0, 200, args.size)
   for codec, options in (("libsvtav1", {"g": "2", "crf": "30", "preset": "12"}),

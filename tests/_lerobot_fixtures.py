@@ -51,7 +51,7 @@ def write(root, num_episodes: int = 4, cameras=("front", "wrist"), height: int =
   """Writes the dataset into ``root`` (which must not exist) with ``LeRobotDataset``;
   ``points > 0`` adds ``observation.point_cloud`` float32 [points, 3] (:func:`cloud`);
   ``state_dim > 7`` pads the state with zeros."""
-  from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: PLC0415
+  from lerobot.datasets.lerobot_dataset import LeRobotDataset
   features = {f"observation.images.{c}": {"dtype": "video", "shape": (height, width, 3),
                                          "names": ["height", "width", "channels"]}
               for c in cameras}

@@ -7,8 +7,8 @@ import os
 
 import numpy as np
 import pytest
-
 import training_toy as toy
+
 from fisjax.data import rlds_writer
 from fisjax.training import checkpoint, trainer
 
@@ -24,7 +24,7 @@ SHRINK = {
 
 
 def _train(config, workdir):
-  import fisjax  # noqa: PLC0415
+  import fisjax
   fisjax.apply_overrides(config, SHRINK)
   assert trainer.train(config, str(workdir), progress=False)["step"] == 2
   records = [json.loads(line) for line in open(workdir / "metrics.jsonl")]
@@ -34,8 +34,9 @@ def _train(config, workdir):
 
 @pytest.mark.slow
 def test_finetune_rlds_two_steps(tmp_path):
-  import fisjax  # noqa: PLC0415
-  import test_data_oxe as oxe_fakes  # noqa: PLC0415
+  import test_data_oxe as oxe_fakes
+
+  import fisjax
   features, episode, _, _ = oxe_fakes.SPECS["bridge_orig"]()
   rlds_writer.write_rlds_dataset(tmp_path / "oxe", "bridge_orig",
                                  (episode(i) for i in range(3)), features)
@@ -49,8 +50,9 @@ def test_finetune_rlds_two_steps(tmp_path):
 @pytest.mark.slow
 def test_finetune_lerobot_two_steps(tmp_path):
   pytest.importorskip("lerobot", reason="test-only dependency (pyproject.toml, test extra)")
-  import fisjax  # noqa: PLC0415
-  import _lerobot_fixtures as lf  # noqa: PLC0415
+  import _lerobot_fixtures as lf
+
+  import fisjax
   # An 8-D state, as the RLDS test's: the same train step, compiled once for both tests.
   lf.write(tmp_path / "lerobot" / "fisjax" / "test", num_episodes=3, cameras=("front",),
            state_dim=8)

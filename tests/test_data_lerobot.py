@@ -13,12 +13,13 @@ import pytest
 
 pytest.importorskip("lerobot", reason="test-only dependency (pyproject.toml, test extra)")
 
-import _data_fixtures as fx  # noqa: E402
-import _lerobot_fixtures as lf  # noqa: E402
-from fisjax.data import images as image_ops  # noqa: E402
-from fisjax.data import normalization  # noqa: E402
-from fisjax.data.lerobot import LeRobotSource  # noqa: E402
-from fisjax.data.pipeline import make_train_loader  # noqa: E402
+import _data_fixtures as fx
+import _lerobot_fixtures as lf
+
+from fisjax.data import images as image_ops
+from fisjax.data import normalization
+from fisjax.data.lerobot import LeRobotSource
+from fisjax.data.pipeline import make_train_loader
 
 FRAME_MEAN_ERR = 10.0
 NUM_EPISODES = 4
@@ -76,9 +77,9 @@ def test_timestamps_are_honoured(root):
 
 
 def test_timestamps_off_the_fps_grid_are_an_error(root, tmp_path):
-  import shutil  # noqa: PLC0415
+  import shutil
 
-  import pyarrow.parquet as pq  # noqa: PLC0415
+  import pyarrow.parquet as pq
   copy = tmp_path / "copy"
   shutil.copytree(root, copy)
   path = next((copy / "data").glob("chunk-*/file-*.parquet"))

@@ -2,14 +2,13 @@
 (names, dtypes, shapes, nesting as in its published features.json) through the real tfds
 writer and reader; mapped actions, states, images and text against hand computations."""
 
+import _data_fixtures as fx
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-import _data_fixtures as fx
 from fisjax.data import images as image_ops
-from fisjax.data import oxe
-from fisjax.data import rlds_writer
+from fisjax.data import oxe, rlds_writer
 from fisjax.data.pipeline import dataset_entries, open_datasets
 
 f = tfds.features
@@ -78,7 +77,7 @@ def _fractal():
 
 
 def _kuka():
-  z = lambda *shape: f.Tensor(shape=shape, dtype=np.float32,  # noqa: E731
+  z = lambda *shape: f.Tensor(shape=shape, dtype=np.float32,
                               encoding=tfds.features.Encoding.ZLIB)
   features = _rlds({
       "observation": f.FeaturesDict({
@@ -232,7 +231,7 @@ def _language_table():
 
 def _droid():
   img = _img((180, 320, 3))
-  f64 = lambda d: _t(d, dtype=np.float64)  # noqa: E731
+  f64 = lambda d: _t(d, dtype=np.float64)
   features = _rlds({
       "observation": f.FeaturesDict({
           "exterior_image_1_left": img, "exterior_image_2_left": img, "wrist_image_left": img,
@@ -306,7 +305,7 @@ def _bridge_orig():
 
 def _euler(q):
   """Roll, pitch, yaw of (x, y, z, w) quaternions by SciPy (R = Rz Ry Rx: extrinsic xyz)."""
-  from scipy.spatial.transform import Rotation  # noqa: PLC0415
+  from scipy.spatial.transform import Rotation
   return Rotation.from_quat(q).as_euler("xyz")
 
 
@@ -465,7 +464,7 @@ def test_gripper_conventions_by_hand():
 
 
 def test_named_mixtures():
-  import fisjax  # noqa: PLC0415
+  import fisjax
   data = fisjax.load_config("tiny", {"data.mixture": "oxe_magic_sop",
                                      "data.mixture_data_dir": "/oxe"}).data
   with pytest.raises(ValueError, match=r"unknown mixture 'oxe_magic_sop'.*Did you mean "

@@ -6,9 +6,8 @@ import os
 import subprocess
 import sys
 
-import numpy as np
-
 import _data_fixtures as fx
+import numpy as np
 import training_toy as toy
 
 CONFIG_FILE = '''

@@ -19,14 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Any, Callable, Mapping, Tuple, Union
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
 # A function of a per-step array [T, D_raw] that gives the array fisjax uses [T, D].
 ArrayTransform = Callable[[np.ndarray], np.ndarray]
 # One feature path, or several whose per-step values are concatenated ([T] scalars as [T, 1]).
-Paths = Union[str, Tuple[str, ...]]
+Paths = str | tuple[str, ...]
 
 
 def path_parts(value: Paths) -> tuple[str, ...]:

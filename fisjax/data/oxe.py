@@ -24,7 +24,8 @@ each under ``data_dir/<name>/<version>`` (the folders ``gsutil`` copies from
 from __future__ import annotations
 
 import difflib
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

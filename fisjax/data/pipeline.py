@@ -40,20 +40,17 @@ import copy
 import math
 import queue
 import threading
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from fisjax import actions as actions_lib
 from fisjax import spec
 from fisjax.data import images as image_ops
-from fisjax.data import lerobot
+from fisjax.data import lerobot, normalization, oxe, rlds, validation
 from fisjax.data import mappings as mappings_lib
-from fisjax.data import normalization
-from fisjax.data import oxe
 from fisjax.data import points as points_lib
-from fisjax.data import rlds
-from fisjax.data import validation
 from fisjax.data.windows import EpisodeBlock, PromptFn, latent_age_stride, sample_offsets
 
 STATE_VERSION = 1
@@ -64,7 +61,7 @@ _DEFAULT_AUGMENT = {"shift": 4, "brightness": 0.2, "contrast": 0.2, "saturation"
 
 def make_prompt_fn(model_config) -> PromptFn:
   """System 2's text for a window, from fisjax.tokenizers and ``config.model``."""
-  from fisjax import tokenizers  # pylint: disable=g-import-not-at-top
+  from fisjax import tokenizers  # noqa: PLC0415
   text_tok, action_tok = tokenizers.make_tokenizers(model_config)
   max_len = model_config.text.max_len
   template = model_config.text.prompt
@@ -214,7 +211,7 @@ class _Dataset:
     extrinsics: dict[str, list] = {}
     raws = self.source.read_indices(episodes, paths)
     if progress:  # the first block, while the loader is built (later ones load in the background)
-      from tqdm.auto import tqdm  # pylint: disable=g-import-not-at-top
+      from tqdm.auto import tqdm  # noqa: PLC0415
       raws = tqdm(raws, total=len(episodes), desc=f"decode {self.name}", unit="episode",
                   leave=False)
     for index, raw in zip(episodes, raws):
@@ -255,7 +252,7 @@ class _Dataset:
       ids.append(index)
       lengths.append(num_steps)
     lengths_arr = np.asarray(lengths, np.int64)
-    cat = lambda xs: np.concatenate(xs) if xs else None  # noqa: E731
+    cat = lambda xs: np.concatenate(xs) if xs else None
     return EpisodeBlock(
         episode_ids=np.asarray(ids, np.int64),
         starts=np.concatenate([[0], np.cumsum(lengths_arr)[:-1]]).astype(np.int64),
@@ -500,7 +497,7 @@ class TrainLoader:
         order.append(where)
         parts.append(w)
     inverse = np.argsort(np.concatenate(order), kind="stable")
-    cat = lambda key: np.concatenate([p[key] for p in parts])[inverse]  # noqa: E731
+    cat = lambda key: np.concatenate([p[key] for p in parts])[inverse]
     cameras = tuple(model.cameras)
     s1_images = np.stack([np.concatenate([p["s1_images"][c] for p in parts])[inverse]
                           for c in cameras], axis=1)
@@ -558,7 +555,7 @@ class TrainLoader:
             break
           except queue.Full:
             continue
-    except BaseException as e:  # pylint: disable=broad-except
+    except BaseException as e:
       out.put(e)  # re-raised in the consumer
 
   def _stop_thread(self) -> None:
@@ -568,7 +565,7 @@ class TrainLoader:
       self._thread, self._queue = None, None
       self._stop = threading.Event()
 
-  def __iter__(self) -> "TrainLoader":
+  def __iter__(self) -> TrainLoader:
     return self
 
   def __next__(self) -> dict[str, Any]:

@@ -17,7 +17,8 @@ strings), ``episode_metadata/...`` values as they are (text as ``str``).
 from __future__ import annotations
 
 import re
-from typing import Any, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import tensorflow_datasets as tfds
@@ -66,14 +67,14 @@ def _open_builder(name: str, version_dir: epath.Path):
         "it")
   try:
     return tfds.builder_from_directory(str(version_dir))
-  except Exception as e:  # noqa: BLE001  (tfds raises many kinds)
+  except Exception as e:
     raise DatasetError(f"dataset {name!r}: {version_dir} cannot be opened as a tfds dataset: "
                        f"{type(e).__name__}: {str(e)[:300]}") from e
 
 
 def _import_tf():
   """TensorFlow, imported on first use, kept off any GPU (JAX owns the accelerators)."""
-  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  import tensorflow as tf  # noqa: PLC0415
   try:
     tf.config.set_visible_devices([], "GPU")
   except RuntimeError:  # already initialised by the user: leave it alone
@@ -244,14 +245,14 @@ class RldsSource:
       try:
         self._data_sources[key] = self.builder.as_data_source(
             self.split, decoders=self._skip_decoders(paths) or None)
-      except Exception as e:  # noqa: BLE001  (array_record / tfds raise many kinds)
+      except Exception as e:
         raise self._damaged(f"its {self.split!r} split", e) from e
     source = self._data_sources[key]
     step_paths = [p for p in paths if p.startswith("steps/")]
     for i in indices:
       try:
         episode = source[i]
-      except Exception as e:  # noqa: BLE001
+      except Exception as e:
         raise self._damaged(f"episode {i}", e) from e
       steps = episode["steps"]
       step_list = [steps[k] for k in range(len(steps))]

@@ -85,8 +85,8 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from absl import app, flags  # noqa: PLC0415
-  from ml_collections import config_flags  # noqa: PLC0415
+  from absl import app, flags
+  from ml_collections import config_flags
   # The config flag of train.py: a file, and --config.a.b=value overrides.
   config_flags.DEFINE_config_file("config", None, "Config file (train.py's).")
   flags.DEFINE_string("out", "", "Also write the statistics here (JSON).")

@@ -17,7 +17,8 @@ written at the wrong resolution is caught, a deliberate resize is one config lin
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
