@@ -17,7 +17,6 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -116,17 +115,8 @@ def _default_model():
 # ------------------------------------------------------------------------------------------------
 # Helpers.
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-  if isinstance(d, dict):
-    out = {}
-    for k, v in d.items():
-      out.update(_flatten(v, f"{prefix}{k}."))
-    return out
-  return {prefix[:-1]: d}
-
-
 def _config_changes(saved: dict, current: dict) -> list[str]:
-  a, b = _flatten(saved), _flatten(current)
+  a, b = guard.flatten(saved), guard.flatten(current)
   return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
           if a.get(k) != b.get(k)]
 
