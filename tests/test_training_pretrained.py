@@ -20,7 +20,7 @@ import training_toy as toy
 
 import fisjax
 from fisjax import losses, weights
-from fisjax.training import checkpoint, init_weights, train_step, trainer
+from fisjax.training import checkpoint, init_weights, logger, train_step, trainer
 
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
@@ -110,7 +110,7 @@ def test_run_starts_from_converted_weights_trains_resumes_and_merges(tmp_path, c
   loader.close()
   rng0 = jax.random.fold_in(train_rng, 0)
   loss0 = pfx.fast_jit(lambda p, b: losses.fis_loss(p, config.model, b, rng0)[0])(start, batch)
-  records = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+  records = logger.read_metrics(workdir)  # the history as it stands (no resume markers)
   assert [r["step"] for r in records] == [1, 2, 3]
   np.testing.assert_allclose(records[0]["loss"], float(loss0), rtol=1e-5)
 
