@@ -35,21 +35,13 @@ import jax
 import numpy as np
 from absl import app, flags, logging
 from ml_collections import config_flags
+from synthetic import synthetic_stats  # benchmarks/, the script's own folder
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _STEPS = flags.DEFINE_integer("steps", 48, "Timed control steps per row (a multiple of ratio).")
 _WARMUP = flags.DEFINE_integer("warmup", 8, "Untimed control steps per row (after compiling).")
 _RATIO = flags.DEFINE_integer("ratio", None, "n of the 1:n rows; default model.slow_fast_ratio.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions per row; the median is shown.")
-
-
-def synthetic_stats(model) -> dict:
-  """BOUNDS_Q99 statistics of plausible ranges (m, rad per step; gripper unnormalised)."""
-  mask = [True] * (model.action_dim - 1) + [False]
-  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}
-  return {"action": stat([-0.05] * 3 + [-0.2] * 3 + [0.0], [0.05] * 3 + [0.2] * 3 + [1.0]),
-          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0],
-                        [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
 
 
 def robot_obs(model, seed: int = 0) -> dict:

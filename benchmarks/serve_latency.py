@@ -39,6 +39,7 @@ import jax
 import numpy as np
 from absl import app, flags, logging
 from ml_collections import config_flags
+from synthetic import synthetic_stats  # benchmarks/, the script's own folder
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _REQUESTS = flags.DEFINE_integer("requests", 400, "Timed requests per path.")
@@ -46,15 +47,6 @@ _WARMUP = flags.DEFINE_integer("warmup", 10, "Untimed requests per path first.")
 _RATIO = flags.DEFINE_integer("ratio", 2, "Requests per System 2 refresh.")
 _PAUSE = flags.DEFINE_float("pause_ms", 20.0, "Idle time before each timed call (a control "
                             "period's rest; XLA's CPU threads spin a while after a call).")
-
-
-def synthetic_stats(model) -> dict:
-  """BOUNDS_Q99 statistics of plausible ranges (as benchmarks/control_frequency.py)."""
-  mask = [True] * (model.action_dim - 1) + [False]
-  stat = lambda lo, hi: {"q01": lo, "q99": hi, "mask": mask}
-  return {"action": stat([-0.05] * 3 + [-0.2] * 3 + [0.0], [0.05] * 3 + [0.2] * 3 + [1.0]),
-          "state": stat([0.2, -0.4, 0.0, -0.5, -0.5, -0.5, 0.0],
-                        [0.8, 0.4, 0.6, 0.5, 0.5, 0.5, 1.0])}
 
 
 def wire_obs(model, seed: int = 0) -> dict:
