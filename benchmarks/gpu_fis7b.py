@@ -872,11 +872,14 @@ def fisjax_training() -> dict:
     mesh = sharding.make_mesh(config.train.mesh, jax.devices()[:1])
     try:
       training = train_step.make_training(config, models.init_params, losses.fis_loss, mesh)
-      state = training.init(jax.random.PRNGKey(0))
+      t0 = time.perf_counter()
+      state = jax.block_until_ready(training.init(jax.random.PRNGKey(0)))
+      log(f"  batch {b}: state made in {time.perf_counter() - t0:.1f} s, compiling")
       batch = sharding.make_global_batch(synthetic_batch(config, b), mesh)
       t0 = time.perf_counter()
       compiled = training.step.lower(state, batch).compile()
       compile_s = time.perf_counter() - t0
+      log(f"  batch {b}: compiled in {compile_s:.1f} s")
       for _ in range(2):
         state, metrics = compiled(state, batch)
       jax.block_until_ready(state)

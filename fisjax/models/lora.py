@@ -34,7 +34,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from fisjax.models import layers
+from fisjax.models import init_rng, layers
 
 #: The params key of the adapter subtree.
 KEY = "lora"
@@ -98,7 +98,7 @@ def init(params: Mapping, lora_config: Mapping, rng: jax.Array) -> dict:
   Args:
     params: the model's params (or their ``jax.eval_shape``), without ``"lora"``.
     lora_config: ``config.model.lora`` (``rank``, ``alpha``, ``targets``).
-    rng: PRNG key for the ``a`` factors (one fold per target, in path order).
+    rng: PRNG key for the ``a`` factors (one draw, cut in path order).
 
   Returns:
     ``{"llm": {"block_i": {group: {name: {"a": [D_in, r], "b": [r, D_out]}}}}}``.
@@ -107,11 +107,18 @@ def init(params: Mapping, lora_config: Mapping, rng: jax.Array) -> dict:
   if rank < 1:
     raise ValueError(f"config.model.lora.rank: expected >= 1 for adapters, got {rank}")
   flat = _paths(params)
+  paths = target_paths(params, lora_config["targets"])
+  d_ins = [flat[path].shape[0] for path in paths]
+  # One draw for every ``a`` (the init PRNG): one threefry draw per adapter took minutes to
+  # compile at 7B (224 adapters).
+  noise = jax.random.normal(init_rng.init_key(rng), (sum(d_ins) * rank,), jnp.float32)
   out: dict = {}
-  for i, path in enumerate(target_paths(params, lora_config["targets"])):
-    d_in, d_out = flat[path].shape
-    a = jax.random.normal(jax.random.fold_in(rng, i), (d_in, rank), jnp.float32) / d_in ** 0.5
-    _set(out, path[: -len("/kernel")], {"a": a, "b": jnp.zeros((rank, d_out), jnp.float32)})
+  start = 0
+  for path, d_in in zip(paths, d_ins):
+    a = noise[start: start + d_in * rank].reshape(d_in, rank) / d_in ** 0.5
+    start += d_in * rank
+    _set(out, path[: -len("/kernel")], {"a": a, "b": jnp.zeros((rank, flat[path].shape[1]),
+                                                            jnp.float32)})
   return out
 
 
