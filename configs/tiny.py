@@ -4,6 +4,7 @@
     python eval.py  --config configs/tiny.py --workdir runs/tiny
     python train.py --config configs/tiny.py:variant1 --workdir runs/tiny_v1   # input variant 1
     python train.py --config configs/tiny.py:dagger --workdir runs/tiny_dagger  # + DAgger data
+    python train.py --config configs/tiny.py:oracle --workdir runs/tiny_oracle  # a diagnostic
 
 Every field is documented where it is defined; `configs/fis7b.py` starts from this file and
 changes only values (mostly sizes). Units: metres, radians, pixels; images are uint8 RGB.
@@ -33,15 +34,17 @@ DAGGER_DATASET = dict(name="fisjax_sim_dagger", data_dir="data", weight=1.0,
 
 def get_config(arg: str | None = None):
   """The config; ``arg`` (the part after ``:`` in ``--config configs/tiny.py:<arg>``) is
-  comma-separated options: at most one entry of :data:`INPUT_VARIANTS` (default ``paper``) and
-  ``dagger`` (also train on :data:`DAGGER_DATASET`, weight 1 beside the demonstrations')."""
+  comma-separated options: at most one entry of :data:`INPUT_VARIANTS` (default ``paper``),
+  ``dagger`` (also train on :data:`DAGGER_DATASET`, weight 1 beside the demonstrations') and
+  ``oracle`` (the privileged-state diagnostic: the objects' poses in the state, its own sim
+  dataset in ``data_oracle``; never a policy for a robot)."""
   options = [a.strip() for a in (arg or "").split(",") if a.strip()]
-  dagger = "dagger" in options
-  variants = [a for a in options if a != "dagger"] or ["paper"]
+  dagger, oracle = "dagger" in options, "oracle" in options
+  variants = [a for a in options if a not in ("dagger", "oracle")] or ["paper"]
   inputs = INPUT_VARIANTS.get(variants[0]) if len(variants) == 1 else None
   if inputs is None:
     raise ValueError(f"configs/tiny.py:{arg}: unknown input variant; expected one of "
-                     f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger' (e.g. "
+                     f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger' and 'oracle' (e.g. "
                      "'variant1,dagger')")
   config = ml_collections.ConfigDict()
   config.seed = 0  # params init and the training PRNG; also the sim collection's seed
@@ -54,6 +57,10 @@ def get_config(arg: str | None = None):
   model.cameras = ("front",)
   model.image_size = 64  # square images, pixels (the paper: 224)
   model.state_dim = 7  # ee xyz (m), ee roll/pitch/yaw (rad, relative to top-down), gripper (0..1)
+  # Sim only, a diagnostic: the task bodies' poses appended to the state (state_dim 7 + 18).
+  model.privileged_state = oracle
+  if oracle:
+    model.state_dim = 7 + 18  # fisjax.sim.PRIVILEGED_DIM: two bodies x (xyz + 2 matrix columns)
   model.action_dim = 7  # dx, dy, dz (m), droll, dpitch, dyaw (rad), gripper (1 open, 0 closed)
   # How the model sees the translation (fisjax/actions.py): "relative" = the paper's offsets
   # [dx, dy, dz]; "absolute" = the target position state[:3] + offset, turned back into an
@@ -207,6 +214,8 @@ def get_config(arg: str | None = None):
           stats_from="",
       )),
   )
+  if oracle:  # its state differs: a dataset of its own
+    data.datasets[0].data_dir = "data_oracle"
   if dagger:
     data.datasets += (ml_collections.ConfigDict(DAGGER_DATASET),)
   # A named Open X-Embodiment mixture (fisjax/data/oxe.py: oxe_magic_soup, fis_pretrain, ...)

@@ -82,11 +82,16 @@ def make_env(task: str, config):
                      f"model.image_size={config.model.image_size}: the policy takes images of "
                      "the size it was trained on")
   cameras = tuple(config.model.cameras) if _needs_cameras(config.model) else ()
+  privileged = bool(config.model.get("privileged_state", False))
+  if privileged and int(config.model.state_dim) != 7 + sim.PRIVILEGED_DIM:
+    raise ValueError(f"config.model.privileged_state: expected model.state_dim = 7 + "
+                     f"{sim.PRIVILEGED_DIM} (the robot's state and the task bodies' poses), got "
+                     f"{config.model.state_dim}")
   return sim.make(task, mode=s.mode, image_size=int(s.image_size),
                   num_points=int(config.model.pointcloud.num_points),
                   point_bounds=config.model.pointcloud.get("bounds", None), cameras=cameras,
                   colours=bool(d.colours), lighting=bool(d.lighting),
-                  distractors=int(d.distractors))
+                  distractors=int(d.distractors), privileged_state=privileged)
 
 
 def _needs_cameras(model_config) -> bool:

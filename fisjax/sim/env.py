@@ -45,6 +45,10 @@ EE_ACTION_LIMITS = {"keyframe": (0.5, np.pi), "dense": (0.03, 0.15)}
 JOINT_ACTION_LIMITS = {"keyframe": 2.0, "dense": 0.1}
 #: The dense-mode expert's largest step per control step: translation (m), rotation (rad).
 DENSE_EXPERT_STEP = (0.012, 0.05)
+#: Task bodies (every task has two: the object and its fixture or moving part) and the size of
+#: each one's privileged pose: world xyz (m) + the first two columns of its rotation matrix.
+PRIVILEGED_BODIES = 2
+PRIVILEGED_DIM = PRIVILEGED_BODIES * 9
 
 
 @flax.struct.dataclass
@@ -54,7 +58,8 @@ class State:
   Attributes:
     data: the ``mjx.Data`` of the scene.
     obs: ``state`` [7] float32 (TCP xyz m, roll/pitch/yaw rad relative to the top-down grasp
-      orientation, gripper opening 0..1), ``joint_pos`` [9] float32 (arm rad, fingers m); with
+      orientation, gripper opening 0..1; ``[7 + PRIVILEGED_DIM]`` with ``privileged_state``),
+      ``joint_pos`` [9] float32 (arm rad, fingers m); with
       cameras, ``image`` [H, W, 3] uint8, ``depth`` [H, W] float32 (m, 0 = no surface) of the first
       camera, ``image_<name>``/``depth_<name>`` of the others, and ``point_cloud`` [N, 3] float32
       (world frame, m) from the first camera.
@@ -97,6 +102,9 @@ class Env:
     colours: randomise the colours of the task's recolourable geoms (and distractors) per episode.
     lighting: randomise the light direction per episode.
     distractors: number of visual distractor objects placed on the table per episode.
+    privileged_state: a diagnostic, never a policy's input on a robot: ``state`` gets the task
+      bodies' poses appended (:meth:`privileged`), ``[7 + PRIVILEGED_DIM]``, so that a policy
+      can be trained without having to perceive where the objects are.
     substeps, move_steps, hold_steps: the controller's timing (see :class:`Controller`).
   """
 
@@ -104,6 +112,7 @@ class Env:
                image_size: int = 64, num_points: int = 256, point_bounds=None,
                cameras=("front",),
                colours: bool = False, lighting: bool = False, distractors: int = 0,
+               privileged_state: bool = False,
                substeps: int = 5, move_steps: int = 25, hold_steps: int = 10):
     task_cls = get_task(task)
     if mode not in MODES:
@@ -153,7 +162,29 @@ class Env:
     self._regions = base.np_region(self.task.distractor_regions)
     self._distractor_half_z = np.array([self._half_height(i) for i in range(distractors)],
                                        np.float32)
+    self.privileged_state = bool(privileged_state)
+    self._task_bodies = self._find_task_bodies()
     self._data0 = self._home_data()
+
+  def _find_task_bodies(self) -> np.ndarray:
+    """Ids of the task's own bodies: neither the world, the robot's tree nor a distractor."""
+    m = self.mj_model
+    robot_root = m.body_rootid[m.body("link0").id]
+    ids = [i for i in range(1, m.nbody) if m.body_rootid[i] != robot_root
+           and not m.body(i).name.startswith("distractor")]
+    if self.privileged_state and len(ids) != PRIVILEGED_BODIES:
+      raise ValueError(f"privileged_state: task {self.task.name!r} has {len(ids)} bodies of its "
+                       f"own ({[m.body(i).name for i in ids]}), expected {PRIVILEGED_BODIES}")
+    return np.asarray(ids, np.int32)
+
+  def privileged(self, data: mjx.Data) -> jax.Array:
+    """``[PRIVILEGED_DIM]`` float32: for each task body (in body order) its world position (m)
+    and the first two columns of its world rotation matrix (continuous, unlike a quaternion)."""
+    idx = jnp.asarray(self._task_bodies)
+    pos = data.xpos[idx]  # [2, 3]
+    cols = data.xmat[idx].reshape(-1, 3, 3)[:, :, :2]  # [2, 3, 2]
+    cols = jnp.swapaxes(cols, 1, 2).reshape(len(self._task_bodies), 6)  # column 0, column 1
+    return jnp.concatenate([pos, cols], axis=1).reshape(-1).astype(jnp.float32)
 
   def _home_data(self) -> mjx.Data:
     mj_data = mujoco.MjData(self.mj_model)
@@ -288,8 +319,10 @@ class Env:
     return ctl.pose_step(model, data, pos_target, rot_target, grip)
 
   def _observe(self, model: mjx.Model, data: mjx.Data, info: dict, rng: jax.Array) -> dict:
-    obs = {"state": self.controller.robot_state(data),
-           "joint_pos": self.controller.joint_pos(data)}
+    state = self.controller.robot_state(data)
+    if self.privileged_state:
+      state = jnp.concatenate([state, self.privileged(data)])
+    obs = {"state": state, "joint_pos": self.controller.joint_pos(data)}
     depth0 = None
     for i, (name, cam) in enumerate(zip(self.camera_names, self.cameras)):
       rgb, depth = cam.render(model, data, geom_rgba=info.get("geom_rgba"),

@@ -85,6 +85,8 @@ class Settings:
     cameras: the views rendered and stored (``config.model.cameras``), ``"front"`` first: its
       image is ``image`` and its depth makes the point cloud; the others (``"wrist"``) are
       stored as ``image_<name>``.
+    privileged_state: the task bodies' poses appended to ``state`` (a diagnostic; see
+      :class:`fisjax.sim.Env`).
   """
   batch: int = 16
   seed: int = 0
@@ -99,6 +101,7 @@ class Settings:
   action_noise_relative: float = 0.0
   driver: str = ""
   cameras: tuple[str, ...] = ("front",)
+  privileged_state: bool = False
 
   def __post_init__(self):
     cameras = tuple(str(c) for c in self.cameras)
@@ -130,7 +133,8 @@ CONFIG_KEYS = {
     "point_bounds": "model.pointcloud.bounds", "colours": "sim.domain.colours",
     "lighting": "sim.domain.lighting", "distractors": "sim.domain.distractors",
     "action_noise": "data.collect_action_noise",
-    "action_noise_relative": "data.collect_action_noise_relative", "cameras": "model.cameras"}
+    "action_noise_relative": "data.collect_action_noise_relative", "cameras": "model.cameras",
+    "privileged_state": "model.privileged_state"}
 
 
 def settings_from_config(config, **overrides) -> Settings:
@@ -217,7 +221,8 @@ def _make_env(task: str, settings: Settings) -> env_lib.Env:
                      num_points=settings.num_points, point_bounds=settings.point_bounds,
                      cameras=settings.cameras,
                      colours=settings.colours, lighting=settings.lighting,
-                     distractors=settings.distractors)
+                     distractors=settings.distractors,
+                     privileged_state=settings.privileged_state)
 
 
 def _batched(task: str, settings: Settings) -> env_lib.Batched:
