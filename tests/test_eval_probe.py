@@ -1,0 +1,42 @@
+"""The observation probe (fisjax.eval.probe) on synthetic inputs with known answers."""
+
+import numpy as np
+
+from fisjax import geometry
+from fisjax.eval import probe
+
+
+def test_blind_and_errors_are_the_closed_forms():
+  target = np.array([[0.0, 0, 0], [0.2, 0, 0], [1.0, 1, 1], [0.0, 0, 0]], np.float32)
+  task_id, train = np.array([0, 0, 1, 1]), np.array([True, True, True, False])
+  pred = probe.blind(target, task_id, train)
+  np.testing.assert_allclose(pred, [[0.1, 0, 0], [0.1, 0, 0], [1, 1, 1], [1, 1, 1]], atol=1e-6)
+  e = probe.errors_cm(pred, target, np.array([True, True, False, True]))
+  np.testing.assert_allclose([e["mean"], e["median"]], [(10 + 10 + 100 * 3 ** 0.5) / 3, 10],
+                             rtol=1e-5)
+
+
+def test_point_probe_learns_a_target_its_max_pool_can_read():
+  rng = np.random.default_rng(0)
+  n = 256
+  target = rng.uniform([0.2, -0.4, 0.0], [0.9, 0.4, 0.5], (n, 3)).astype(np.float32)
+  # An object of 4 cm around the target: its points' max is the target + 2 cm, for max-pooling.
+  points = (target[:, None] + rng.uniform(-0.02, 0.02, (n, 32, 3))).astype(np.float32)
+  task = np.ones((n, 1), np.float32)
+  train = np.arange(n) >= 64
+  pred = probe.fit(probe.PointProbe(), points, task, target, train, steps=200)
+  test = ~train
+  blind = probe.errors_cm(probe.blind(target, np.zeros(n, int), train), target, test)["mean"]
+  assert probe.errors_cm(pred, target, test)["mean"] < 0.25 * blind
+
+
+def test_clouds_crop_to_the_workspace_box():
+  k = geometry.intrinsics_from_fovy(90.0, 32, 32)
+  obs = {"depth": np.full((1, 32, 32), 0.3, np.float32), "intrinsics": k,
+         "extrinsics": np.eye(4, dtype=np.float32)[None]}  # world = camera frame: z = depth
+  full = probe.clouds(obs, 200, cropped=False)[0]
+  crop = probe.clouds(obs, 200, cropped=True)[0]
+  low, high = np.asarray(probe.CROP)
+  assert full.shape == crop.shape == (200, 3)
+  assert np.all((crop >= low) & (crop <= high))
+  assert np.any(full[:, 0] < low[0])  # the uncropped view reaches outside the box
