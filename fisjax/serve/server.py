@@ -42,10 +42,10 @@ from typing import Any
 import jax
 import numpy as np
 from websockets import exceptions as ws_exceptions
-from websockets.sync import server as ws_server
 
 from fisjax import protocol
 from fisjax.inference.runner import _System2Worker
+from fisjax.serve import transport
 
 #: Observation keys whose floating arrays are cast to float32 (robot stacks often send float64).
 FLOAT_KEYS = ("state", "point_cloud", "depth", "intrinsics", "extrinsics")
@@ -190,7 +190,8 @@ class PolicyServer:
   # --- one connection ---------------------------------------------------------------------------
 
   def handle(self, ws) -> None:
-    """Serves one websocket connection (``websockets.sync``) until it closes."""
+    """Serves one websocket connection until it closes (a :class:`transport.Connection`, or
+    anything with its ``send`` / ``recv``, e.g. a ``websockets.sync`` server connection)."""
     session = Session(self)
     prev_total = None
     try:
@@ -347,8 +348,7 @@ def serve(policy, *, host: str = "127.0.0.1", port: int = 8000, slow_fast_ratio=
                         **server_options)
   if warm_up:
     log(f"fisjax.serve: compiled the policy in {server.warm_up():.1f} s")
-  ws = ws_server.serve(server.handle, host, port, compression=None,
-                       max_size=int(max_message_mb * 2**20))
+  ws = transport.Server(server.handle, host, port, max_size=int(max_message_mb * 2**20))
   address = ws.socket.getsockname()[:2]
   stop = threading.Event() if stop is None else stop
   previous = {}

@@ -1,0 +1,48 @@
+"""fisjax.serve.transport (one thread reads, handles and answers a connection) against the
+websockets library's own client: what tests/test_serve.py's policy server does not exercise."""
+
+from __future__ import annotations
+
+import socket
+import threading
+
+import pytest
+from websockets import exceptions as ws_exceptions
+from websockets.sync import client as ws_client
+
+from fisjax.serve import transport
+
+
+def test_transport_frames_pings_and_shutdown():
+  seen, done = [], threading.Event()
+
+  def echo(conn):  # answers each message with its type and length
+    try:
+      while True:
+        message = conn.recv()
+        seen.append(message)
+        conn.send(f"{type(message).__name__} {len(message)}")
+    finally:
+      done.set()
+
+  server = transport.Server(echo, "127.0.0.1", 0, max_size=2**20)
+  threading.Thread(target=server.serve_forever, daemon=True).start()
+  port = server.socket.getsockname()[1]
+  with ws_client.connect(f"ws://127.0.0.1:{port}", compression=None) as ws:
+    ws.send([b"a" * 70000, b"b" * 5, b"c"])  # one message in three frames
+    assert ws.recv() == "bytes 70006"
+    assert seen[-1] == b"a" * 70000 + b"b" * 5 + b"c"
+    ws.send("héllo")
+    assert ws.recv() == "str 5" and seen[-1] == "héllo"
+    assert ws.ping().wait(10)  # answered by the reading thread's protocol
+    # A plain HTTP request is refused; the server goes on serving.
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as plain:
+      plain.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
+      assert plain.recv(1024).split(b" ")[1].startswith(b"4")
+    ws.send(b"x")
+    assert ws.recv() == "bytes 1"
+    server.shutdown(timeout=10)  # open connections are closed with 1001 (going away)
+    with pytest.raises(ws_exceptions.ConnectionClosed) as e:
+      ws.recv(timeout=10)
+    assert e.value.rcvd is not None and e.value.rcvd.code == 1001
+  assert done.wait(10)
