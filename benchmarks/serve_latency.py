@@ -15,6 +15,10 @@ shared machine, each call after ``--pause_ms`` idle:
   (fisjax.serve.transport: each connection read and answered by one thread).
 - ``websockets.sync``: the same ``PolicyServer.handle`` behind ``websockets.sync.server`` (the
   server before 2026-12-21: a reader thread per connection hands each message to the handler).
+- ``fisjax.serve, obs not read``: fisjax's transport whose handler runs the same policy call
+  on the observation decoded beforehand (the message is received, not decoded nor checked):
+  the transport with the policy's after-effects (on a CPU, XLA's threads still busy while the
+  reply goes out), without fisjax's protocol work.
 - ``echo``: a bare server that answers every message with a reply of the real reply's bytes,
   behind each of the two transports: the floor of the wire, the websocket library and the
   client (packing the observation and unpacking the reply included) without any policy.
@@ -89,6 +93,26 @@ def _echo(reply: bytes):
   return handle
 
 
+def _policy_only(server, obs):
+  """A handler that runs the policy on ``obs`` (decoded beforehand) for every message, without
+  reading it: the server less the observation's decoding and checks."""
+  from fisjax import protocol, serve
+
+  def handle(ws):
+    session = serve.Session(server)
+    ws.send(protocol.packb(server.metadata))
+    try:
+      while True:
+        ws.recv()
+        t0 = time.perf_counter()
+        reply = session.handle(obs)
+        reply["server_timing"] = {"infer_ms": (time.perf_counter() - t0) * 1e3}
+        ws.send(protocol.packb(reply))
+    except Exception:  # the client went away
+      pass
+  return handle
+
+
 def _listen(make, handler):
   """Serves ``handler`` on a free port of 127.0.0.1 in a thread; the server and its port."""
   server = make(handler)
@@ -127,10 +151,11 @@ def main(argv):
   size = 64 * 2**20
   sync = lambda h: ws_server.serve(h, "127.0.0.1", 0, compression=None, max_size=size)
   own = lambda h: transport.Server(h, "127.0.0.1", 0, max_size=size)
-  servers = [_listen(sync, box["server"].handle), _listen(sync, _echo(reply)),
-             _listen(own, _echo(reply))]
-  paths = ("in-process", "fisjax.serve", "websockets.sync", "echo websockets.sync",
-           "echo fisjax.serve")
+  servers = [_listen(sync, box["server"].handle), _listen(own, _policy_only(box["server"], obs)),
+             _listen(sync, _echo(reply)), _listen(own, _echo(reply))]
+  paths = ("in-process", "fisjax.serve", "websockets.sync", "fisjax.serve, obs not read",
+           "echo websockets.sync", "echo fisjax.serve")
+  policy_paths = paths[1:4]
   ports = [box["port"]] + [port for _, port in servers]
   obs_file = tempfile.NamedTemporaryFile(suffix=".msgpack", delete=False)
   obs_file.write(protocol.packb(obs))
@@ -169,8 +194,9 @@ def main(argv):
         got[paths[0]] = (local["system2"], dt, None)
       else:
         r = remote(j - 1)
-        policy_ms = r["policy_ms"] if j < 3 else 0.0
-        got[paths[j]] = (r["system2"] if j < 3 else None, r["rt_ms"], r["rt_ms"] - policy_ms)
+        policy = paths[j] in policy_paths
+        got[paths[j]] = (r["system2"] if policy else None, r["rt_ms"],
+                         r["rt_ms"] - (r["policy_ms"] if policy else 0.0))
         if j == 1:
           server_ms.append(r["server_ms"] - r["policy_ms"])
     t0 = time.perf_counter()
@@ -182,7 +208,7 @@ def main(argv):
         server_ms.pop()
       continue
     s2 = got[paths[0]][0]
-    for name in paths[1:3]:
+    for name in policy_paths:
       assert got[name][0] == s2, (name, got[name][0], s2)
     for name, (_, rt, added) in got.items():
       key = (name, None if name.startswith("echo") else s2)
@@ -210,8 +236,8 @@ def main(argv):
   print(json.dumps(result, indent=1))
   print("| path, request | round trip median / p99 (ms) | added median / p99 (ms) |")
   print("|---|---|---|")
-  order = [f"{p}{k}" for k in (", System 1 only", ", System 2 refresh") for p in paths[:3]]
-  for name in order + list(paths[3:]):
+  order = [f"{p}{k}" for k in (", System 1 only", ", System 2 refresh") for p in paths[:4]]
+  for name in order + list(paths[4:]):
     r = rows[name]
     a, c = r["round_trip"], r["added"]
     added = "" if c is None else f"{c['median_ms']} / {c['p99_ms']}"

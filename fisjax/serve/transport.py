@@ -3,12 +3,14 @@ thread.
 
 websockets' own sync server (``websockets.sync.server``) reads every connection in a thread of
 its own and hands each message to the handler's thread through a condition variable: one more
-thread wake-up and GIL hand-off per request on the server (0.15 ms median of the ~1.2 ms the
-server added on the development machine, benchmarks/serve_latency.py). Here the handler's thread
-reads its socket itself through websockets' sans-I/O protocol (``websockets.server.
-ServerProtocol``: the same handshake, framing, size limit, ping/pong and close handshake), so a
-request wakes one server thread, not two. The wire is unchanged: any websocket client
-(openpi-client's ``WebsocketClientPolicy``) talks to it.
+thread wake-up and GIL hand-off per request. Here the handler's thread reads its socket itself
+through websockets' sans-I/O protocol (``websockets.server.ServerProtocol``: the same
+handshake, framing, size limit, ping/pong and close handshake), so a request wakes one server
+thread, not two: 0.1 ms less added per request on the development machine (1.25 against 1.37
+ms median, benchmarks/serve_latency.py, docs/benchmarks.md). The wire is unchanged: any
+websocket client (openpi-client's ``WebsocketClientPolicy``) talks to it. Pings are answered
+when the thread next reads, i.e. between requests: a single request longer than the client's
+ping timeout (openpi-client: 20 s) would lose the connection.
 
 A connection (:class:`Connection`) has the interface of websockets' ``ServerConnection`` that
 the handler uses: ``recv()`` (bytes for a binary message, str for a text one), ``send(bytes |
@@ -271,6 +273,8 @@ class Server:
         closing = self._closing
       if conn.handshake(self.open_timeout, reject=closing) and not self._closing:
         self.handler(conn)
+    except ws_exceptions.ConnectionClosed:
+      pass  # the client went away while the handler read or wrote
     except Exception:  # the handler's own errors are its business; never kill the server
       _log.exception("fisjax.serve: a connection failed")
     finally:
