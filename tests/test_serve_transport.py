@@ -14,7 +14,7 @@ from fisjax.serve import transport
 
 
 def test_transport_frames_pings_and_shutdown():
-  seen, done = [], threading.Event()
+  seen, finished = [], []
 
   def echo(conn):  # answers each message with its type and length
     try:
@@ -23,7 +23,7 @@ def test_transport_frames_pings_and_shutdown():
         seen.append(message)
         conn.send(f"{type(message).__name__} {len(message)}")
     finally:
-      done.set()
+      finished.append(conn)
 
   server = transport.Server(echo, "127.0.0.1", 0, max_size=2**20)
   threading.Thread(target=server.serve_forever, daemon=True).start()
@@ -41,8 +41,14 @@ def test_transport_frames_pings_and_shutdown():
       assert plain.recv(1024).split(b" ")[1].startswith(b"4")
     ws.send(b"x")
     assert ws.recv() == "bytes 1"
+  with ws_client.connect(f"ws://127.0.0.1:{port}", compression=None) as bad:
+    bad.send(b"\xff\xfe", text=True)  # a text frame that is not UTF-8: failed with 1007
+    with pytest.raises(ws_exceptions.ConnectionClosed) as e:
+      bad.recv(timeout=10)
+    assert e.value.rcvd is not None and e.value.rcvd.code == 1007
+  with ws_client.connect(f"ws://127.0.0.1:{port}", compression=None) as ws:
     server.shutdown(timeout=10)  # open connections are closed with 1001 (going away)
     with pytest.raises(ws_exceptions.ConnectionClosed) as e:
       ws.recv(timeout=10)
     assert e.value.rcvd is not None and e.value.rcvd.code == 1001
-  assert done.wait(10)
+  assert len(finished) == 3  # the three websocket clients' handlers ended; shutdown waited

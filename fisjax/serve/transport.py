@@ -195,8 +195,14 @@ class Connection:
         self._fragments.append(event.data)
         if event.fin:
           message = b"".join(self._fragments) if len(self._fragments) > 1 else self._fragments[0]
-          self._messages.append(message.decode() if self._text else bytes(message))
           self._fragments = []
+          try:
+            self._messages.append(bytes(message).decode() if self._text else bytes(message))
+          except UnicodeDecodeError:  # as websockets' own connections: fail with 1007
+            with self._lock:
+              self.protocol.fail(CloseCode.INVALID_DATA, "invalid UTF-8 in a text frame")
+              self._flush()
+            break
     return bool(data)
 
   def _flush(self) -> None:
@@ -263,6 +269,8 @@ class Server:
         thread.start()
     finally:
       poller.close()
+      self._wake_r.close()
+      self._wake_w.close()
 
   def _serve(self, sock: socket.socket) -> None:
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, True)
@@ -302,6 +310,4 @@ class Server:
         for conn in connections:
           conn.abort()
         thread.join(timeout=max(0.0, deadline - time.monotonic()))
-    self._wake_r.close()
-    self._wake_w.close()
 
