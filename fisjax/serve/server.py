@@ -104,18 +104,22 @@ class PolicyServer:
   def _post(self, chunk, obs):
     return self.policy.postprocess(chunk, obs["state"] if self.policy.absolute else None)
 
+  # Each returns the next request's key too: split eagerly on the host, it was two more XLA
+  # calls per request (~1 ms on the development CPU).
+
   def _refresh(self, params, obs, rng):
-    _, k_obs, _, k1 = jax.random.split(rng, 4)  # ControlLoop.step's keys
+    rng, k_obs, _, k1 = jax.random.split(rng, 4)  # ControlLoop.step's keys
     chunk, aux = self.policy.refresh(params, self.policy.model_obs(obs, k_obs), k1)
-    return self._post(chunk, obs), aux
+    return self._post(chunk, obs), aux, rng
 
   def _act(self, params, obs, aux, rng):
-    _, k_obs, _, k1 = jax.random.split(rng, 4)
-    return self._post(self.policy.system1(params, self.policy.model_obs(obs, k_obs), aux, k1), obs)
+    rng, k_obs, _, k1 = jax.random.split(rng, 4)
+    chunk = self.policy.system1(params, self.policy.model_obs(obs, k_obs), aux, k1)
+    return self._post(chunk, obs), rng
 
   def _prepare(self, obs, rng):
-    _, k_obs, k2, k1 = jax.random.split(rng, 4)
-    return self.policy.model_obs(obs, k_obs), k2, k1
+    rng, k_obs, k2, k1 = jax.random.split(rng, 4)
+    return self.policy.model_obs(obs, k_obs), k2, k1, rng
 
   def _system1(self, params, model_obs, aux, k1, obs):
     return self._post(self.policy.system1(params, model_obs, aux, k1), obs)
@@ -275,29 +279,29 @@ class Session:
     t0 = time.perf_counter()
     srv = self.server
     obs, prompt, rng = srv.observation(message)
-    rng = self.rng if rng is None else jax.numpy.asarray(rng)
+    rng = self.rng if rng is None else rng
     batched = _batch(obs)
     i = self.requests
     fresh = self.aux is None or (prompt is not None and prompt != self.prompt)
     system2 = fresh or i % srv.n == 0
     if fresh or (system2 and not srv.asynchronous):
-      actions, self.aux = srv._refresh_fn(srv.params, batched, rng)
+      actions, self.aux, self.rng = srv._refresh_fn(srv.params, batched, rng)
       self.latent_step = i
     elif not srv.asynchronous:
-      actions = srv._act_fn(srv.params, batched, self.aux, rng)
+      actions, self.rng = srv._act_fn(srv.params, batched, self.aux, rng)
     else:
-      actions, system2 = self._act_async(batched, rng, i, system2)
-    self.rng = jax.random.split(rng, 4)[0]
+      actions, system2, self.rng = self._act_async(batched, rng, i, system2)
     self.requests += 1
     self.prompt = prompt if prompt is not None else self.prompt
-    actions = np.asarray(actions[0], np.float32)
+    # Indexed on the host: actions[0] on the jax array would be one more XLA call (~0.5 ms).
+    actions = np.asarray(actions)[0].astype(np.float32, copy=False)
     return {"actions": actions, "step": i, "system2": bool(system2),
             "latent_age": i - self.latent_step, "episode": self.episode,
             "policy_timing": {"infer_ms": (time.perf_counter() - t0) * 1e3}}
 
   def _act_async(self, batched, rng, i, submit):
     srv = self.server
-    model_obs, k2, k1 = srv._obs_fn(batched, rng)
+    model_obs, k2, k1, next_rng = srv._obs_fn(batched, rng)
     if self._worker is None:
       self._worker = _System2Worker(srv._s2_fn, srv.params)
     if submit:
@@ -312,7 +316,7 @@ class Session:
         newer = True
     if newer:
       self.aux, self.latent_step = aux, step
-    return srv._s1_fn(srv.params, model_obs, self.aux, k1, batched), newer
+    return srv._s1_fn(srv.params, model_obs, self.aux, k1, batched), newer, next_rng
 
 
 # ------------------------------------------------------------------------------------------------
