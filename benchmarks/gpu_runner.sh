@@ -7,8 +7,8 @@
 set -u
 source benchmarks/gpu_env.sh
 set -o pipefail
-timeout 330 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
+timeout 300 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --params_dtype bfloat16 --steps 40 --repeats 3 \
   2>&1 | tee "$OUT/control_frequency.log"
-timeout 200 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
+timeout 270 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --requests 200 2>&1 | tee "$OUT/serve.log"
