@@ -58,7 +58,35 @@ if "torchvision" not in sys.modules:
   sys.meta_path.insert(0, _TorchvisionSchemas())
 
 
+import os  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
 import pytest  # noqa: E402
+
+#: One persistent XLA compilation cache for the whole test run: the controller makes it (empty:
+#: a run is cold) and its xdist workers and their subprocesses inherit it through the
+#: environment, so a program that a file compiled on one worker loads on the other (each worker
+#: has its own sim_cache and fixtures; MJX programs take 10-60 s to compile here). Set it to
+#: keep a cache between runs.
+CACHE_ENV = "FISJAX_TEST_XLA_CACHE"
+_MADE_CACHE = None
+if CACHE_ENV not in os.environ:
+  _MADE_CACHE = os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="fisjax_test_xla_")
+# Read by JAX when it is imported (after this file); fisjax.compile_cache's setting, so that the
+# key does not depend on the directory.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ[CACHE_ENV])
+os.environ.setdefault("JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES", "none")
+if "jax" in sys.modules:  # a plugin imported JAX first: its flags were read already
+  import jax
+
+  jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+  jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
+
+
+def pytest_unconfigure(config):
+  if _MADE_CACHE and not hasattr(config, "workerinput"):  # the controller, after its workers
+    shutil.rmtree(_MADE_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
@@ -68,3 +96,17 @@ def trained_run(tmp_path_factory):
   "params"}``."""
   import _policy_fixtures  # imports JAX: only when a test asks for the run
   return _policy_fixtures.real_run(str(tmp_path_factory.mktemp("trained_run")))
+
+
+#: The files of a minute or more (serial, 2-core CPU, 2026-12-21), slowest first: xdist's
+#: ``--dist loadfile`` hands files out in collection order, so these go first and the two
+#: workers finish the run on short files instead of one waiting on the other's long one.
+SLOW_FILES = ("test_collect.py", "test_tasks_b.py", "test_variants.py", "test_tasks_a.py",
+              "test_model.py", "test_training_pretrained.py", "test_training_real.py",
+              "test_data_finetune.py", "test_weights_prismatic.py", "test_sim_env.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+  rank = {name: i for i, name in enumerate(SLOW_FILES)}
+  # sorted() is stable: the order within a file, and among the other files, stays as collected.
+  items[:] = sorted(items, key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))

@@ -31,8 +31,10 @@ import numpy as np  # noqa: E402
 
 IN, HIDDEN, OUT = 8, 64, 4
 #: One persistent compilation cache for every toy run of the test session and its subprocesses,
-#: so that each distinct train step compiles once (the toy's steps take 2-5 s to compile here).
-XLA_CACHE = os.path.join(tempfile.gettempdir(), f"fisjax_test_xla_cache_{os.getuid()}")
+#: so that each distinct train step compiles once (the toy's steps take 2-5 s to compile here):
+#: the run's cache (tests/conftest.py), so that switching to it changes nothing.
+XLA_CACHE = os.environ.get("FISJAX_TEST_XLA_CACHE") or os.path.join(
+    tempfile.gettempdir(), f"fisjax_test_xla_cache_{os.getuid()}")
 
 
 def toy_config(**train_overrides):

@@ -11,4 +11,5 @@ pip install --no-deps "openpi-client==0.1.2" "lerobot==0.4.4"
 ruff check .
 python tools/check_layers.py
 # Two workers (FISJAX_TEST_WORKERS to change), whole files each: module fixtures built once.
-python -m pytest -q -n "${FISJAX_TEST_WORKERS:-2}" --dist loadfile "$@"
+# Files start in tests/conftest.py's order (the slowest first), not xdist's count of tests.
+python -m pytest -q -n "${FISJAX_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder "$@"
