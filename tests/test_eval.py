@@ -103,6 +103,60 @@ def test_success_counting_on_hand_made_trajectories():
   assert report.final_line(summary).startswith("mean success: ")
 
 
+def test_two_workers_roll_out_two_tasks_at_once_with_the_serial_results(monkeypatch):
+  """evaluate(workers=2) runs two tasks' rollouts in two threads at once (a barrier each seed
+  that only two concurrent tasks pass) and gives every episode the success and length of the
+  one-worker evaluation and of the hand-made tables, task by task in the requested order."""
+  import os
+  import threading
+
+  import fisjax
+  from fisjax.eval import evaluate_lib
+
+  tasks, horizon, episodes, seeds = ("close_box", "close_laptop_lid"), 4, 3, 2
+  rng = np.random.default_rng(1)
+  tables = {t: [rng.random((episodes, horizon)) < 0.3 for _ in range(seeds)] for t in tasks}
+
+  def prepare(task, config, batch):
+    env = _ScriptedEnv(tables[task], horizon)
+    env.task = type("task", (), {"name": task, "instructions": ("do it",)})
+    return {"env": env, "reset": env.reset, "step": env.step, "compile_s": 0.0}
+
+  class Paired(rollout.ScriptedController):
+    def __init__(self, barrier):
+      super().__init__(lambda env, state: jnp.zeros((episodes, 7)))
+      self.barrier = barrier
+
+    def init(self, env, state, prompt, rng):
+      if self.barrier is not None:
+        self.barrier.wait(timeout=60)  # both tasks' rollouts are running
+      return super().init(env, state, prompt, rng)
+
+  monkeypatch.setattr(evaluate_lib, "_prepare_env", prepare)
+  results, rollout_task = [], rollout.rollout_task
+  monkeypatch.setattr(rollout, "rollout_task",
+                      lambda *a, **k: (results.append(r := rollout_task(*a, **k)), r)[1])
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"))
+  summaries, per_episode = {}, {}
+  for workers, barrier in ((1, None), (2, threading.Barrier(2))):
+    results.clear()
+    summaries[workers] = evaluate_lib.evaluate(
+        None, config, episodes=episodes, seeds=seeds, tasks=",".join(tasks), workers=workers,
+        progress=workers == 2, controller=Paired(barrier), log=lambda *_: None)
+    per_episode[workers] = {r.task: r for r in results}
+  assert summaries[2]["workers"] == 2 and summaries[1]["workers"] == 1
+  for task in tasks:
+    hit = np.stack([t.any(axis=1) for t in tables[task]])
+    first = np.stack([np.where(t.any(axis=1), t.argmax(axis=1) + 1, horizon)
+                      for t in tables[task]])
+    for workers in (1, 2):
+      np.testing.assert_array_equal(per_episode[workers][task].success, hit)
+      np.testing.assert_array_equal(per_episode[workers][task].length, first)
+      assert summaries[workers]["tasks"][task]["per_seed"] == hit.mean(axis=1).tolist()
+  assert list(summaries[2]["tasks"]) == list(tasks)
+
+
 def test_a_tasks_episodes_do_not_depend_on_the_tasks_beside_it():
   """The resets of a task come from its name: ``eval.py --tasks close_fridge`` gives close_fridge
   the episodes it gets in ``--tasks all``, where it is the fifth task (the key of seed ``s`` is

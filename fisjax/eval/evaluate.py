@@ -94,7 +94,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
              seeds: int | None = None, tasks: str | Sequence[str] | None = None,
              seed: int = 0, record: int | None = None, compile_workers: int = 0,
              progress: bool = True, method: str | None = None, meta: dict | None = None,
-             log=print, controller=None) -> dict:
+             log=print, controller=None, workers: int | None = None) -> dict:
   """Rolls ``policy`` out on the requested tasks and (if ``out_dir``) writes the report.
 
   Args:
@@ -120,6 +120,10 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     meta: extra entries for ``results.json``.
     controller: acts instead of the policy's :class:`~fisjax.eval.rollout.PolicyController`
       (e.g. a :class:`~fisjax.eval.remote.RemoteController`: ``eval.py --server``).
+    workers: tasks rolled out at once, a thread each, sharing the policy's compiled control step;
+      default ``config.eval.workers`` (1 where absent); 1 with a controller that is not
+      ``thread_safe``. The per-episode results are the same for any number; the speed in the
+      report is then that of calls sharing the cores.
 
   Returns:
     The summary (see :func:`fisjax.eval.report.summarize`).
@@ -163,34 +167,68 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
     pending = [_prepare_env(task, config, episodes) for task in
                (_progress(task_list, "eval: preparing envs") if progress else task_list)]
 
+  if workers is None:
+    workers = int(ev.get("workers", 1))
+  if int(workers) != workers or workers < 1:
+    raise ValueError(f"eval.workers must be an integer >= 1, got {workers!r}")
+  if not getattr(controller, "thread_safe", False):
+    workers = 1  # one holding per-rollout state (a server connection) serves one task at a time
   bar = None
   if progress:
     from tqdm.auto import tqdm  # noqa: PLC0415
     bar = tqdm(total=len(task_list) * seeds, unit="seed", dynamic_ncols=True, file=sys.stdout,
                desc="eval")
-  results = []
-  try:
-    for k, task in enumerate(task_list):
-      if bar is not None:
-        bar.set_description(f"eval {task} (compiling)")
-      prepared = pending[k].result() if pool is not None else pending[k]
-      if bar is not None:
-        bar.set_description(f"eval {task}")
+  bar_lock = threading.Lock()
+  running: list[str] = []
 
-      def on_seed(s, success, task=task):
-        if bar is not None:
+  def describe(task, state):
+    """The bar names the tasks running; ``state``: "compiling", "running" or "done"."""
+    if bar is None:
+      return
+    with bar_lock:
+      if task in running:
+        running.remove(task)
+      if state != "done":
+        running.append(task)
+      bar.set_description("eval " + ", ".join(running)
+                          + (" (compiling)" if state == "compiling" else ""))
+
+  def run_task(k: int, task: str):
+    describe(task, "compiling" if pool is not None else "running")
+    prepared = pending[k].result() if pool is not None else pending[k]
+    describe(task, "running")
+
+    def on_seed(s, success):
+      if bar is not None:
+        with bar_lock:
           bar.set_postfix(success=f"{np.mean(success):.2f}", refresh=False)
           bar.update(1)
 
-      r = rollout_lib.rollout_task(
-          prepared["env"], controller, episodes=episodes, seeds=seeds, seed=seed,
-          record=record, reset=prepared["reset"], step=prepared["step"],
-          on_seed=on_seed)
-      r.compile_time += prepared["compile_s"]
-      results.append(r)
-      prepared.clear()  # drop the env's compiled functions once its rollouts are done
-      pending[k] = None
+    # The controller's carry is the rollout's own and its jitted step is pure: threads share it.
+    r = rollout_lib.rollout_task(
+        prepared["env"], controller, episodes=episodes, seeds=seeds, seed=seed,
+        record=record, reset=prepared["reset"], step=prepared["step"],
+        on_seed=on_seed)
+    r.compile_time += prepared["compile_s"]
+    prepared.clear()  # drop the env's compiled functions once its rollouts are done
+    pending[k] = None
+    describe(task, "done")
+    return r
+
+  rollouts = None
+  try:
+    if workers == 1 or len(task_list) == 1:
+      results = [run_task(k, task) for k, task in enumerate(task_list)]
+    else:
+      # An MJX step or the policy's control step runs on one core of XLA:CPU: two tasks' rollouts
+      # at once keep two cores busy.
+      rollouts = concurrent.futures.ThreadPoolExecutor(
+          max_workers=min(workers, len(task_list)), thread_name_prefix="fisjax-eval")
+      futures = [rollouts.submit(run_task, k, task) for k, task in enumerate(task_list)]
+      results = [f.result() for f in futures]
   finally:
+    if rollouts is not None:
+      rollouts.shutdown(wait=True, cancel_futures=True)
     if bar is not None:
       bar.close()
     if pool is not None:
@@ -209,7 +247,7 @@ def evaluate(policy, config, *, out_dir: str | None = None, episodes: int | None
                 "system2_inputs": list(mc.system2_inputs),
                 "sample_timesteps": mc.diffusion.sample_timesteps},
       "sim": config.sim.to_dict(),
-      "temporal_ensemble": loop_options["temporal_ensemble"],
+      "temporal_ensemble": loop_options["temporal_ensemble"], "workers": workers,
       # Programs loaded from the persistent compilation cache (e.g. the env programs of the
       # dataset collection) and programs compiled.
       "compilation_cache": {k: v - cache_before[k]

@@ -105,6 +105,10 @@ class PolicyController:
     **loop_options: :class:`ControlLoop` options.
   """
 
+  #: One instance may roll out several tasks at once (evaluate's workers): the carry is each
+  #: rollout's own and the jitted control step a pure function.
+  thread_safe = True
+
   def __init__(self, policy, params, trace_lock=None, **loop_options):
     self.policy, self.params = policy, params
     # Held while the control step traces (its first calls), so that no env program traces in
@@ -254,6 +258,7 @@ class ScriptedController:
 
   policy = None
   traces = None  # unknown: the first call of each task counts as compiling
+  thread_safe = True  # a function of the state alone
 
   def __init__(self, fn: Callable):
     self._fn = fn
