@@ -218,6 +218,7 @@ def get_config(arg: str | None = None):
   data.build_if_missing = True  # train.py collects the sim dataset first if it is absent
   # Demonstrations collected per task (50 against 100: docs/experiments/steps_and_schedule.md).
   data.episodes_per_task = 100
+  data.collect_workers = 0  # tasks collected at once (threads); 0: one per core
   # DART-style collection: std (m, per axis) of the noise on the executed translation at every
   # decision; the stored actions stay the expert's corrections. 0: none
   # (docs/experiments/dart_noise.md).
@@ -314,6 +315,7 @@ def get_config(arg: str | None = None):
   evaluation.tasks = "all"  # tasks to evaluate: "all" or comma-separated names
   evaluation.gifs_per_task = 2  # episodes per task saved as GIFs
   evaluation.temporal_ensemble = False  # System 1 every step, its overlapping chunks averaged
+  evaluation.workers = 2  # tasks rolled out at once, a thread each (an MJX step uses one core)
 
   # The policy server (python -m fisjax.serve; docs/design.md, "Policy server").
   serve = config.serve = ml_collections.ConfigDict()

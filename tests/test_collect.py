@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import shlex
+import threading
 import warnings
 
 import jax
@@ -164,6 +165,43 @@ def test_interrupted_run_is_incomplete_then_resumes_to_the_same_data(collected, 
   # A finished dataset is left alone.
   assert collect_lib.collect(TASK, episodes, str(tmp_path), settings=SETTINGS, progress=False,
                              log=lambda *_: None)["stats"] == {}
+
+
+@pytest.mark.slow
+def test_two_workers_write_the_one_worker_dataset(collected, tmp_path, monkeypatch):
+  """collect(workers=2) collects two tasks in two threads at once (their first batches meet at a
+  barrier that one thread alone never passes) and writes the one-worker run's dataset: the same
+  episodes in the same order, array for array."""
+  tasks = (TASK, "close_laptop_lid")  # close_box compiled by the fixture: one more env here
+  barrier, first, threads = None, set(), set()
+  rollout = episodes_lib.rollout
+
+  def paired_rollout(task, *args):
+    threads.add(threading.current_thread().name)
+    if barrier is not None and task not in first:
+      first.add(task)
+      barrier.wait(timeout=600)  # both tasks are being collected (the second compiles first)
+    return rollout(task, *args)
+
+  monkeypatch.setattr(episodes_lib, "rollout", paired_rollout)
+  datasets = {}
+  for workers in (1, 2):
+    barrier = threading.Barrier(2) if workers == 2 else None
+    threads.clear()
+    collect_lib.collect(tasks, EPISODES, str(tmp_path / str(workers)), settings=SETTINGS,
+                        workers=workers, progress=workers == 2, log=lambda *_: None)
+    datasets[workers] = _read(tmp_path / str(workers))[1]
+    assert len(threads) == workers
+  assert len(datasets[2]) == len(datasets[1]) == len(tasks) * EPISODES
+  assert [e["episode_metadata/task"] for e in datasets[2]] == [
+      e["episode_metadata/task"] for e in datasets[1]]
+  for a, b in zip(datasets[1], datasets[2], strict=True):
+    for path in PATHS:
+      np.testing.assert_array_equal(np.asarray(a[path]), np.asarray(b[path]), err_msg=path)
+  # Traced only in the workers' turns (sim.trace_warm_up): the rollouts' calls traced nothing.
+  for task in tasks:
+    fns = episodes_lib._batched_env(task, SETTINGS)
+    assert (fns.reset.traces, fns.expert.traces) == (1, 1) and fns.step.traces in (1, 2)
 
 
 def _first_difference(a: str, b: str) -> str:

@@ -36,11 +36,14 @@ from __future__ import annotations
 import fisjax  # noqa: F401  isort: skip  (sets the MJX XLA flag before JAX starts)
 
 import argparse
+import concurrent.futures
+import contextlib
 import dataclasses
 import json
 import os
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 
@@ -115,6 +118,89 @@ def _task_shards(stage: str, task: str) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------------------
+# Tasks in threads.
+
+def default_workers(tasks: Sequence[str]) -> int:
+  """Tasks collected at once by default: one per core, at most one per task."""
+  # An MJX program runs on one core of XLA:CPU, so a core per task keeps every core busy.
+  return max(1, min(os.cpu_count() or 1, len(tasks)))
+
+
+class _Stopped(Exception):
+  """A task given up because another one failed."""
+
+
+class _TaskRuns:
+  """The tasks of a collection run in worker threads: their env traces one at a time in task
+  order (:meth:`turn`), their progress on one bar, a failure stopping the rest."""
+
+  def __init__(self, tasks: Sequence[str], bar):
+    self.tasks, self.bar = tuple(tasks), bar
+    self._next = 0  # the task whose turn it is to trace
+    self._turns = threading.Condition()
+    self._bar_lock = threading.Lock()
+    self._running: list[str] = []
+    self._stop = threading.Event()
+
+  @contextlib.contextmanager
+  def turn(self, k: int):
+    # JAX names a program's functions in the order its traces meet them and the compilation
+    # cache keys on those names: traced as a one-worker run traces, eval.py loads the programs.
+    with self._turns:
+      self._turns.wait_for(lambda: self._next == k or self._stop.is_set())
+      try:
+        self.check_stop()
+        yield
+      finally:
+        self._next = k + 1
+        self._turns.notify_all()
+
+  def check_stop(self) -> None:
+    if self._stop.is_set():
+      raise _Stopped()
+
+  def update(self, task: str, n: int, rate: float | None = None) -> None:
+    if self.bar is None:
+      return
+    with self._bar_lock:
+      if task not in self._running:
+        self._running.append(task)
+        self.bar.set_description(", ".join(self._running))
+      if rate is not None:
+        self.bar.set_postfix(success=f"{rate:.2f}", refresh=False)
+      self.bar.update(n)
+
+  def finish(self, task: str) -> None:
+    if self.bar is not None:
+      with self._bar_lock:
+        self._running.remove(task)
+
+  def map(self, fn, workers: int) -> list:
+    """``[fn(k, task) for k, task in enumerate(tasks)]``, ``workers`` tasks at a time; the first
+    failure (in task order) is raised once the running tasks have stopped."""
+    if workers == 1 or len(self.tasks) == 1:
+      return [fn(k, task) for k, task in enumerate(self.tasks)]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=min(workers, len(self.tasks)),
+                                               thread_name_prefix="fisjax-collect") as pool:
+      # Submitted in task order: a task has started only once every earlier one has, so the
+      # task whose turn it is always runs (no deadlock in turn()).
+      futures = [pool.submit(fn, k, task) for k, task in enumerate(self.tasks)]
+      try:
+        concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+      finally:  # a failure or Ctrl-C: the others stop after their current batch
+        if not all(f.done() for f in futures):
+          self._stop.set()
+          with self._turns:
+            self._turns.notify_all()
+          for f in futures:
+            f.cancel()
+    errors = [f.exception() for f in futures if not f.cancelled() and f.exception()]
+    if errors:
+      raise next((e for e in errors if not isinstance(e, _Stopped)), errors[0])
+    return [f.result() for f in futures]
+
+
+# ------------------------------------------------------------------------------------------------
 # The dataset.
 
 def _episodes(stage: str, tasks: Sequence[str], episodes: int | None,
@@ -167,7 +253,8 @@ def _table(stats: dict[str, dict]) -> str:
 def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = "data", *,
             settings: episodes_lib.Settings | None = None, name: str = DATASET,
             overwrite: bool = False, keep_shards: bool = False, progress: bool = True,
-            driver: episodes_lib.Driver | None = None, log=print) -> dict:
+            driver: episodes_lib.Driver | None = None, workers: int | None = None,
+            log=print) -> dict:
   """Collects ``episodes`` successful expert episodes per task into ``<out>/<name>/1.0.0``.
 
   Args:
@@ -183,6 +270,8 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
     keep_shards: keep the per-batch shards after the dataset is written.
     progress: show a tqdm progress bar.
     driver: a policy that leads each episode (DAgger, module docstring); None: the expert alone.
+    workers: tasks collected at once, each in a thread of its own (:func:`default_workers` when
+      None; 1 with a ``driver``). The dataset is the same for any number.
     log: where the table and messages go.
 
   Returns:
@@ -208,44 +297,61 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
   stage = staging_dir(out, name)
   _check_settings(stage, settings)
 
+  workers = default_workers(tasks) if workers is None else int(workers)
+  if workers < 1:
+    raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+  if driver is not None:
+    # The driver's policy traces on its first call, which must not meet an env's trace in
+    # another thread (fisjax.sim.warm_up): a DAgger round runs its tasks one at a time.
+    workers = 1
   bar = None
   if progress:
     from tqdm.auto import tqdm  # noqa: PLC0415
     bar = tqdm(total=episodes * len(tasks), unit="episode", dynamic_ncols=True, file=sys.stderr)
-  stats = {}
-  try:
-    for task in tasks:
-      t0 = time.time()
-      shards = _task_shards(stage, task)
-      attempts = sum(int(s["attempts"]) for s in shards)
-      successes = sum(int(s["successes"]) for s in shards)
-      # What ``episodes`` counts: the rollouts with a driver, the successes without.
+  # The reset keys' eager PRNG ops trace here, before any env, as in a one-worker run.
+  episodes_lib.episode_keys(tasks[0], 0, settings)
+  run = _TaskRuns(tasks, bar)
+
+  def collect_task(k: int, task: str) -> dict:
+    t0 = time.time()
+    shards = _task_shards(stage, task)
+    attempts = sum(int(s["attempts"]) for s in shards)
+    successes = sum(int(s["successes"]) for s in shards)
+    # What ``episodes`` counts: the rollouts with a driver, the successes without.
+    counted = attempts if driver else successes
+    run.update(task, min(counted, episodes))
+    # The env built and its programs traced in task order, one task at a time; compiled in
+    # parallel. A task with nothing left to collect passes its turn on.
+    if counted < episodes:
+      episodes_lib.warm_up(task, settings, lambda: run.turn(k))
+    else:
+      with run.turn(k):  # nothing left to collect: the turn passes on
+        pass
+    act = driver.act_for(task, episodes_lib.make_env(task, settings)) if driver else None
+    while counted < episodes:
+      run.check_stop()
+      if driver is None and attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
+        raise RuntimeError(
+            f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
+            f"({successes / attempts:.1%}); {episodes} successes need more than "
+            f"{MAX_ATTEMPTS_PER_EPISODE} attempts each. Fix the task's expert.")
+      keys = episodes_lib.episode_keys(task, len(shards), settings)
+      out_k = episodes_lib.rollout(task, settings, keys, act)
+      shard = episodes_lib.successful_episodes(out_k)
+      write_shard(_shard_path(stage, task, len(shards)), shard)
+      shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
+      before = counted
+      attempts += int(shard["attempts"])
+      successes += int(shard["successes"])
       counted = attempts if driver else successes
-      if bar is not None:
-        bar.set_description(task)
-        bar.update(min(counted, episodes))
-      act = driver.act_for(task, episodes_lib.make_env(task, settings)) if driver else None
-      while counted < episodes:
-        if driver is None and attempts >= MAX_ATTEMPTS_PER_EPISODE * episodes:
-          raise RuntimeError(
-              f"collect: the {task!r} expert succeeded in {successes} of {attempts} episodes "
-              f"({successes / attempts:.1%}); {episodes} successes need more than "
-              f"{MAX_ATTEMPTS_PER_EPISODE} attempts each. Fix the task's expert.")
-        keys = episodes_lib.episode_keys(task, len(shards), settings)
-        out_k = episodes_lib.rollout(task, settings, keys, act)
-        shard = episodes_lib.successful_episodes(out_k)
-        write_shard(_shard_path(stage, task, len(shards)), shard)
-        shards.append({"attempts": shard["attempts"], "successes": shard["successes"]})
-        before = counted
-        attempts += int(shard["attempts"])
-        successes += int(shard["successes"])
-        counted = attempts if driver else successes
-        if bar is not None:
-          bar.update(min(counted, episodes) - before)
-          bar.set_postfix(success=f"{successes / attempts:.2f}", refresh=False)
-      stats[task] = {"attempts": attempts, "successes": successes,
-                     "rate": successes / max(attempts, 1),
-                     "kept": successes if driver else episodes, "seconds": time.time() - t0}
+      run.update(task, min(counted, episodes) - before, successes / attempts)
+    run.finish(task)
+    return {"attempts": attempts, "successes": successes,
+            "rate": successes / max(attempts, 1),
+            "kept": successes if driver else episodes, "seconds": time.time() - t0}
+
+  try:
+    stats = dict(zip(tasks, run.map(collect_task, workers), strict=True))
   finally:
     if bar is not None:
       bar.close()
@@ -310,6 +416,9 @@ def main(argv=None) -> int:
   parser.add_argument("--action-noise-relative", type=float, default=None,
                       help="DART std added per metre of the expert's move; default "
                            "data.collect_action_noise_relative")
+  parser.add_argument("--workers", type=int, default=None,
+                      help="tasks collected at once, a thread each; default min(cores, tasks) "
+                           "(the dataset is the same for any number)")
   parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
   parser.add_argument("--keep-shards", action="store_true",
                       help="keep the per-batch shards after writing the dataset")
@@ -324,7 +433,7 @@ def main(argv=None) -> int:
                if v is not None}
   settings = episodes_lib.settings_from_config(config, **overrides)
   collect(args.tasks, args.episodes, args.out, settings=settings, overwrite=args.overwrite,
-          keep_shards=args.keep_shards)
+          keep_shards=args.keep_shards, workers=args.workers)
   return 0
 
 

@@ -141,6 +141,7 @@ def ensure_sim_dataset(config: ml_collections.ConfigDict, log=print) -> None:
           f"--out {ds.data_dir}`; an interrupted collection resumes on the next run.")
       t0 = time.time()
       result = collect_lib.collect(tasks, n, ds.data_dir, settings=settings, name=ds.name,
+                                   workers=int(config.data.get("collect_workers", 0)) or None,
                                    log=log)
       log(f"dataset {ds.name!r} built in {time.time() - t0:.0f} s at {result['path']}")
     if jax.process_count() > 1:

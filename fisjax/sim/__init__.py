@@ -15,7 +15,7 @@ import io
 with contextlib.redirect_stdout(io.StringIO()):
   from mujoco import mjx  # noqa: F401
 
-from fisjax.sim.env import Batched, Env, State, batched, make, warm_up
+from fisjax.sim.env import Batched, Env, State, batched, make, trace_warm_up, warm_up
 from fisjax.sim.tasks import TASKS
 
-__all__ = ["Batched", "Env", "State", "TASKS", "batched", "make", "warm_up"]
+__all__ = ["Batched", "Env", "State", "TASKS", "batched", "make", "trace_warm_up", "warm_up"]

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import flax.struct
 import jax
@@ -421,3 +421,28 @@ def warm_up(fns: Batched, batch: int) -> None:
   jax.block_until_ready(fns.step(state, hold))  # a step's output fed back may compile once more
   if fns.env.control == "ee":
     jax.block_until_ready(fns.expert(state))
+
+
+def trace_warm_up(fns: Batched, batch: int) -> list[Callable[[], Any]]:
+  """What :func:`warm_up` traces, traced and lowered in its order, without compiling: the
+  ``compile`` callables of the lowered programs, to call later (in another thread, outside a
+  lock that :func:`warm_up` would have to hold while XLA compiles).
+
+  The programs are traced on abstract inputs of the shapes, dtypes and weak types that
+  :func:`warm_up`'s calls pass, so the traces (and the names in the programs: see
+  :func:`warm_up`) are its own, and the calls that follow the compile load nothing and trace
+  nothing: jit's caches hold the traces, the lowerings and, once compiled, the executables.
+  """
+  def like(tree):
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type),
+                        tree)
+
+  traced = [fns.reset._fn.trace(jax.random.split(jax.random.PRNGKey(0), batch))]
+  hold = hold_action(batch, fns.env.action_dim)
+  traced.append(fns.step._fn.trace(like(traced[0].out_avals), hold))
+  state = like(traced[1].out_avals)
+  if state != like(traced[0].out_avals):  # a step's output fed back: another program
+    traced.append(fns.step._fn.trace(state, hold))
+  if fns.env.control == "ee":
+    traced.append(fns.expert._fn.trace(state))
+  return [t.lower().compile for t in traced]

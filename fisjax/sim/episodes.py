@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import fisjax  # noqa: F401  isort: skip  (sets the MJX XLA flag before JAX starts)
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -221,14 +222,37 @@ def _make_env(task: str, settings: Settings) -> env_lib.Env:
 
 
 def _batched(task: str, settings: Settings) -> env_lib.Batched:
+  warm_up(task, settings)
   return _batched_env(task, _env_settings(settings))
 
 
 @functools.cache
 def _batched_env(task: str, settings: Settings) -> env_lib.Batched:
-  fns = env_lib.batched(make_env(task, settings))
-  env_lib.warm_up(fns, settings.batch)  # in evaluation's order (see warm_up)
-  return fns
+  return env_lib.batched(make_env(task, settings))
+
+
+_WARM: set = set()  # the (task, env settings) whose programs are compiled
+
+
+def warm_up(task: str, settings: Settings, turn=contextlib.nullcontext) -> None:
+  """Builds the task's env and compiles (or loads) its batched programs at ``settings.batch``
+  (what the first :func:`rollout` needs), tracing them as :func:`fisjax.sim.warm_up` does.
+
+  Args:
+    turn: a context manager (factory) held while the env is built and its programs trace and
+      lower; XLA compiles them after it is released. The collection's worker threads take turns
+      in task order through it, so that the traces (and the compilation cache's keys) are a
+      one-worker run's while the compiles run in parallel.
+  """
+  key = (task, _env_settings(settings))
+  if key in _WARM:
+    with turn():
+      return
+  with turn():
+    compiles = env_lib.trace_warm_up(_batched_env(*key), settings.batch)
+  for compile_program in compiles:
+    compile_program()
+  _WARM.add(key)
 
 
 def rollout(task: str, settings: Settings, rngs: jax.Array,

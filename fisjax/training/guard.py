@@ -38,7 +38,8 @@ import jax
 RESUME_SAFE_KEYS = (
     "train.steps", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
     "train.tensorboard", "train.compilation_cache_dir", "train.mesh.", "train.fsdp_min_size",
-    "data.prefetch", "data.build_if_missing", "eval.", "sim.domain.", "init.",
+    "data.prefetch", "data.build_if_missing", "data.collect_workers", "eval.", "sim.domain.",
+    "init.",
 )
 
 
