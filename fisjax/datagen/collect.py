@@ -374,8 +374,8 @@ def collect(tasks: str | Sequence[str] = "all", episodes: int = 100, out: str = 
   path = rlds_writer.write_rlds_dataset(
       out, name, _episodes(stage, tasks, None if driver else episodes, settings),
       rlds_writer.sim_features(image_size=settings.image_size, num_points=settings.num_points,
-                               cameras=settings.cameras, state_dim=7 + (
-                                   env_lib.PRIVILEGED_DIM if settings.privileged_state else 0)),
+                               cameras=settings.cameras,
+                               state_dim=env_lib.state_dim(settings.privileged_state)),
       version=VERSION, metadata=metadata, overwrite=overwrite,
       description=(f"DAgger round of the fisjax MJX suite: {driver.name} leading, the scripted "
                    "expert labelling (fisjax.datagen.dagger)." if driver else

@@ -83,7 +83,7 @@ def make_env(task: str, config):
                      "the size it was trained on")
   cameras = tuple(config.model.cameras) if _needs_cameras(config.model) else ()
   privileged = bool(config.model.get("privileged_state", False))
-  if privileged and int(config.model.state_dim) != 7 + sim.PRIVILEGED_DIM:
+  if privileged and int(config.model.state_dim) != sim.state_dim(privileged):
     raise ValueError(f"config.model.privileged_state: expected model.state_dim = 7 + "
                      f"{sim.PRIVILEGED_DIM} (the robot's state and the task bodies' poses), got "
                      f"{config.model.state_dim}")

@@ -22,10 +22,11 @@ from fisjax.sim.env import (
   State,
   batched,
   make,
+  state_dim,
   trace_warm_up,
   warm_up,
 )
 from fisjax.sim.tasks import TASKS
 
 __all__ = ["PRIVILEGED_DIM", "Batched", "Env", "State", "TASKS", "batched", "make",
-           "trace_warm_up", "warm_up"]
+           "state_dim", "trace_warm_up", "warm_up"]

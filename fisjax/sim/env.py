@@ -49,6 +49,13 @@ DENSE_EXPERT_STEP = (0.012, 0.05)
 #: each one's privileged pose: world xyz (m) + the first two columns of its rotation matrix.
 PRIVILEGED_BODIES = 2
 PRIVILEGED_DIM = PRIVILEGED_BODIES * 9
+#: Size of the robot's own ``state`` (TCP xyz, roll/pitch/yaw, gripper).
+ROBOT_STATE_DIM = 7
+
+
+def state_dim(privileged_state: bool = False) -> int:
+  """Size of ``obs["state"]``: the robot's, plus the task bodies' poses when privileged."""
+  return ROBOT_STATE_DIM + (PRIVILEGED_DIM if privileged_state else 0)
 
 
 @flax.struct.dataclass
