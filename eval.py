@@ -18,9 +18,11 @@ is ``mean success: <m> +- <s>``.
 
 JAX's persistent compilation cache: ``~/.cache/fisjax/xla`` (``$XDG_CACHE_HOME/fisjax/xla``;
 ``--compilation_cache=DIR`` another of your own, ``--compilation_cache=`` none). A compilation
-cache holds executables that JAX runs, so the workdir's own cache (``train.compilation_cache_dir``,
-e.g. ``<workdir>/xla_cache``) is used only with ``--workdir_compilation_cache``: evaluating a
-workdir someone else gave you then runs no code from it.
+cache holds executables that JAX runs, so a cache inside the workdir
+(``train.compilation_cache_dir`` set to ``{workdir}/...``) is used only with
+``--workdir_compilation_cache``: evaluating a workdir someone else gave you then runs no code
+from it. ``configs/tiny.py`` trains with the per-user
+cache too, so the env programs that its dataset collection compiled load here.
 
 With ``--server``, the policy answering there (``python -m fisjax.serve``, or any server of
 openpi's websocket protocol) is evaluated instead of a checkpoint (fisjax/eval/remote.py), into
@@ -67,7 +69,7 @@ _CACHE = flags.DEFINE_string(
     "only you write to: the cache holds executables.")
 _WORKDIR_CACHE = flags.DEFINE_bool(
     "workdir_compilation_cache", False, "Use the run's own cache (train.compilation_cache_dir, "
-    "e.g. <workdir>/xla_cache) instead: only for a workdir you made yourself.")
+    "when it is inside the workdir) instead: only for a workdir you made yourself.")
 _SERVER = flags.DEFINE_string("server", None, "ws://HOST:PORT of a policy server to evaluate "
                               "instead of the workdir's checkpoint.")
 

@@ -303,8 +303,9 @@ def get_config(arg: str | None = None):
   train.param_dtype = "float32"
   train.frozen_param_dtype = ""
   # JAX's persistent compilation cache, so that a resumed run does not compile its train step
-  # again; "{workdir}" is replaced by the run's workdir, "" disables it.
-  train.compilation_cache_dir = "{workdir}/xla_cache"
+  # again and eval.py loads the collection's env programs: "{user_cache}" is the per-user one
+  # that eval.py also uses (~/.cache/fisjax/xla), "{workdir}" the run's workdir, "" none.
+  train.compilation_cache_dir = "{user_cache}"
 
   # ----------------------------------------------------------------------------------------------
   # Simulation suite (fisjax/sim) and evaluation (fisjax/eval).

@@ -3,9 +3,10 @@
     compile_cache.use_run_compilation_cache(config, "runs/tiny")
 
 Training, the sim dataset's collection, evaluation and the diagnostics all turn it on at the
-run's ``config.train.compilation_cache_dir`` (``{workdir}/xla_cache`` in ``configs/tiny.py``), so
-a restarted run loads its compiled train step and ``eval.py`` loads the env programs that the
-collection compiled. :func:`fisjax.utils.compilation_cache_counts` counts its hits and misses.
+run's ``config.train.compilation_cache_dir`` (the per-user :func:`user_cache_dir` in
+``configs/tiny.py``, the one ``eval.py`` uses by default), so a restarted run loads its compiled
+train step and ``eval.py`` loads the env programs that the collection compiled.
+:func:`fisjax.utils.compilation_cache_counts` counts its hits and misses.
 """
 
 from __future__ import annotations
@@ -17,12 +18,27 @@ import ml_collections
 from jax.experimental.compilation_cache import compilation_cache as cc
 
 
-def use_run_compilation_cache(config: ml_collections.ConfigDict, workdir: str) -> None:
-  """:func:`use_compilation_cache` at the run's ``config.train.compilation_cache_dir``
-  (``{workdir}`` replaced by ``workdir``, made absolute); nothing when that is ""."""
+def user_cache_dir() -> str:
+  """The per-user compilation cache: ``$XDG_CACHE_HOME/fisjax/xla`` or ``~/.cache/fisjax/xla``.
+  Programs are keyed by their own content, so one cache serves every run."""
+  base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  return os.path.join(base, "fisjax", "xla")
+
+
+def run_cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str | None:
+  """The run's ``config.train.compilation_cache_dir``, ``{user_cache}`` replaced by
+  :func:`user_cache_dir` and ``{workdir}`` by ``workdir`` (made absolute); None where it is ""."""
   template = config.train.compilation_cache_dir
-  if template:
-    use_compilation_cache(template.format(workdir=os.path.abspath(workdir)))
+  if not template:
+    return None
+  return template.format(workdir=os.path.abspath(workdir), user_cache=user_cache_dir())
+
+
+def use_run_compilation_cache(config: ml_collections.ConfigDict, workdir: str) -> None:
+  """:func:`use_compilation_cache` at :func:`run_cache_dir`; nothing when that is None."""
+  path = run_cache_dir(config, workdir)
+  if path:
+    use_compilation_cache(path)
 
 
 def use_compilation_cache(path: str) -> None:

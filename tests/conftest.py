@@ -68,11 +68,14 @@ import pytest  # noqa: E402
 #: a run is cold) and its xdist workers and their subprocesses inherit it through the
 #: environment, so a program that a file compiled on one worker loads on the other (each worker
 #: has its own sim_cache and fixtures; MJX programs take 10-60 s to compile here). Set it to
-#: keep a cache between runs.
+#: keep a cache between runs. A cache made here is also the per-user cache of the run
+#: (``$XDG_CACHE_HOME/fisjax/xla``) that train.py with configs/tiny.py and eval.py use.
 CACHE_ENV = "FISJAX_TEST_XLA_CACHE"
 _MADE_CACHE = None
 if CACHE_ENV not in os.environ:
-  _MADE_CACHE = os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="fisjax_test_xla_")
+  _MADE_CACHE = os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="fisjax_test_xla_")
+  os.environ[CACHE_ENV] = os.path.join(_MADE_CACHE, "fisjax", "xla")
+  os.makedirs(os.environ[CACHE_ENV])
 # Read by JAX when it is imported (after this file); fisjax.compile_cache's setting, so that the
 # key does not depend on the directory.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ[CACHE_ENV])

@@ -431,7 +431,7 @@ def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
   import json
   import os
 
-  from fisjax.eval import cli, evaluate_lib
+  from fisjax.eval import evaluate_lib
 
   root = str(tmp_path / "eval")
 
@@ -477,10 +477,26 @@ def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
   assert name.startswith("step5_task_number_0+task_number_1+8more-") and len(name) < 80
   assert name != report.evaluation_name(5, many[:9] + ["other"], 20, 3)
 
-  # The compilation cache: per user unless the workdir's own is asked for explicitly.
+
+def test_train_and_eval_share_the_per_user_compilation_cache(tmp_path, monkeypatch):
+  """eval.py's cache is per user unless the workdir's own is asked for explicitly, and
+  configs/tiny.py's train.py cache is that same directory: the evaluation loads the env programs
+  the dataset collection compiled (a 64 px MJX step compiles in 30-60 s on a CPU core)."""
+  import os
+
   import ml_collections
+
+  import fisjax
+  from fisjax import compile_cache
+  from fisjax.eval import cli
+
   config = ml_collections.ConfigDict({"train": {"compilation_cache_dir": "{workdir}/xla_cache"}})
   monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
   assert cli.compilation_cache_dir(config, "/runs/a") == str(tmp_path / "cache" / "fisjax" / "xla")
   assert cli.compilation_cache_dir(config, "/runs/a", use_workdir=True) == "/runs/a/xla_cache"
   assert cli.compilation_cache_dir(config, "/runs/a", cache="") is None
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  tiny = fisjax.load_config(os.path.join(root, "configs", "tiny.py"))
+  assert (compile_cache.run_cache_dir(tiny, "/runs/a") == cli.compilation_cache_dir(tiny, "/runs/a")
+          == str(tmp_path / "cache" / "fisjax" / "xla"))
+

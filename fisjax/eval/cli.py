@@ -9,6 +9,7 @@ import os
 from typing import Any
 
 import fisjax
+from fisjax import compile_cache
 from fisjax.inference import policy as policy_lib
 
 
@@ -63,26 +64,19 @@ def out_path(args: argparse.Namespace, out_name: str) -> str:
   return args.out or os.path.join(os.path.abspath(args.workdir), out_name)
 
 
-def user_cache_dir() -> str:
-  """The per-user compilation cache: ``$XDG_CACHE_HOME/fisjax/xla`` or ``~/.cache/fisjax/xla``."""
-  base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-  return os.path.join(base, "fisjax", "xla")
-
-
 def compilation_cache_dir(config, workdir: str, cache: str | None = None,
                           use_workdir: bool = False) -> str | None:
   """The persistent compilation cache an evaluation uses (None: none).
 
   A cache holds executables that JAX loads and runs, so it must be a directory only you write
-  to: by default :func:`user_cache_dir` (programs are keyed by their own content, so one cache
-  serves every run: ``fisjax.training.trainer.use_compilation_cache``), never the evaluated
-  workdir's. ``use_workdir``: the run's own ``train.compilation_cache_dir`` (``{workdir}``
-  replaced), for a workdir you made yourself (it holds the env programs its dataset collection
-  compiled). ``cache``: another directory; ``""`` none.
+  to: by default :func:`fisjax.compile_cache.user_cache_dir`, the one ``train.py`` uses with
+  ``configs/tiny.py`` (so it holds the env programs the dataset collection compiled), never a
+  directory inside the evaluated workdir. ``use_workdir``: the run's own
+  ``train.compilation_cache_dir`` (:func:`fisjax.compile_cache.run_cache_dir`), for a run you
+  made yourself with a cache of its own. ``cache``: another directory; ``""`` none.
   """
   if use_workdir:
-    template = config.train.compilation_cache_dir
-    return template.format(workdir=os.path.abspath(workdir)) if template else None
+    return compile_cache.run_cache_dir(config, workdir)
   if cache is None:
-    return user_cache_dir()
+    return compile_cache.user_cache_dir()
   return os.path.abspath(os.path.expanduser(cache)) if cache else None
