@@ -52,3 +52,44 @@ def test_transport_frames_pings_and_shutdown():
       ws.recv(timeout=10)
     assert e.value.rcvd is not None and e.value.rcvd.code == 1001
   assert len(finished) == 3  # the three websocket clients' handlers ended; shutdown waited
+
+
+def test_a_client_that_closes_and_keeps_its_socket_open_ends_the_handler_cleanly(caplog):
+  """A close frame with the TCP connection left open (the protocol CLOSING, not CLOSED) ends
+  ``recv`` with ConnectionClosed, as a clean close does, and nothing is logged as a failure."""
+  from websockets.client import ClientProtocol
+  from websockets.uri import parse_uri
+
+  raised = []
+
+  def handler(conn):
+    try:
+      conn.recv()
+    except BaseException as e:  # what the server's handler sees
+      raised.append(e)
+      raise
+
+  server = transport.Server(handler, "127.0.0.1", 0, max_size=2**20)
+  threading.Thread(target=server.serve_forever, daemon=True).start()
+  port = server.socket.getsockname()[1]
+  client = ClientProtocol(parse_uri(f"ws://127.0.0.1:{port}"))
+  with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+    client.send_request(client.connect())
+    for chunk in client.data_to_send():
+      sock.sendall(chunk)
+    while client.handshake_exc is None and not client.events_received():
+      client.receive_data(sock.recv(65536))
+      if client.state.name == "OPEN":
+        break
+    client.send_close(1000, "bye")
+    for chunk in client.data_to_send():
+      sock.sendall(chunk)
+    sock.settimeout(10)
+    assert sock.recv(65536)  # the server's close frame: the handler has seen the close
+    for _ in range(100):
+      if raised:
+        break
+      threading.Event().wait(0.05)
+  server.shutdown(timeout=10)
+  assert len(raised) == 1 and isinstance(raised[0], ws_exceptions.ConnectionClosed), raised
+  assert not [r for r in caplog.records if r.levelname == "ERROR"], caplog.text

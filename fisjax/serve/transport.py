@@ -29,7 +29,7 @@ import time
 from websockets import exceptions as ws_exceptions
 from websockets.frames import CloseCode, Opcode
 from websockets.http11 import Request
-from websockets.protocol import OPEN
+from websockets.protocol import CLOSED, OPEN
 from websockets.server import ServerProtocol
 
 #: Bytes asked of the socket per read (a 160 KB observation arrives in 1-3 reads).
@@ -217,11 +217,14 @@ class Connection:
         break
 
   def _closed_exc(self) -> ws_exceptions.ConnectionClosed:
-    exc = self.protocol.close_exc
+    # websockets knows the close's exception only once CLOSED (a client gone mid-close: CLOSING).
+    exc = self.protocol.close_exc if self.protocol.state is CLOSED else None
     if isinstance(exc, ws_exceptions.ConnectionClosed):
       return exc
-    return ws_exceptions.ConnectionClosedError(self.protocol.close_rcvd,
-                                               self.protocol.close_sent)
+    p = self.protocol
+    return ws_exceptions.ConnectionClosedError(
+        p.close_rcvd, p.close_sent,
+        p.close_rcvd_then_sent if p.close_rcvd and p.close_sent else None)
 
 
 class Server:
