@@ -36,12 +36,16 @@ Timing: every call is followed by ``block_until_ready`` (``torch.cuda.synchroniz
 reference) and timed with the host clock; medians over ``--iters`` calls after ``--warmup``
 calls. jitted functions are checked not to recompile while timed. Random inputs (never zeros).
 
-MFU: model FLOPs / step time / peak. Model FLOPs = 3 x forward FLOPs (backward = 2 x forward),
-forward FLOPs = sum over every matrix product of 2 x (its weight's size) x (tokens through it)
-+ attention 4 x T_q x T_k x width per block (QK^T and PV; causal attention counted in full, as
-XLA computes it); embeddings, norms, activations and the point tokenizer are left out. No
-rematerialisation, so hardware FLOPs equal model FLOPs; XLA's own count (``cost_analysis``) is
-printed beside it. Peak: 989 TFLOP/s (H100 SXM dense bf16, datasheet).
+MFU: model FLOPs / step time / peak. Forward FLOPs = sum over every matrix product of 2 x (its
+weight's size) x (tokens through it) + attention 4 x T_q x T_k x width per block (QK^T and PV;
+causal attention counted in full, as XLA computes it); embeddings, norms, activations, LoRA's
+adapters and the point tokenizer are left out. Model FLOPs count what the training needs
+(:func:`train_model_flops`): a weight product's backward is 1 x its forward for the activations'
+gradient (where a trained part lies below it) plus 1 x for the weight's own (where it trains);
+attention's is 2 x. Full fine-tuning is 3 x forward; frozen towers under LoRA far less.
+Rematerialisation's recomputed forward is not counted (hardware FLOPs exceed model FLOPs);
+XLA's own count (``cost_analysis``, which counts a scanned block once) is printed beside it.
+Peak: 989 TFLOP/s (H100 / H200 SXM dense bf16, datasheet).
 
 Nothing is installed at run time: missing packages are reported at the start, with the fix.
 """
@@ -64,6 +68,7 @@ import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
+import re  # noqa: E402
 import time  # noqa: E402
 
 REQUIRED = ("numpy", "jax", "flax", "optax", "ml_collections")
@@ -789,52 +794,77 @@ def reference_inference(chunks, mode: str = "eager") -> dict:
 # 3. Training.
 
 
-def _vit_fwd_flops(v, tokens: int) -> float:
-  per_block = 2 * tokens * (4 * v.width ** 2 + 2 * v.width * v.mlp_dim) + 4 * tokens ** 2 * v.width
-  return per_block
+def _vit_fwd_flops(v, tokens: int) -> tuple[float, float]:
+  """(weight products, attention) forward FLOPs of one ViT block over ``tokens`` tokens."""
+  return 2 * tokens * (4 * v.width ** 2 + 2 * v.width * v.mlp_dim), 4 * tokens ** 2 * v.width
 
 
-def _llm_block_fwd_flops(llm, tq: int, tk: int) -> float:
+def _llm_block_fwd_flops(llm, tq: int, tk: int) -> tuple[float, float]:
+  """(weight products, attention) forward FLOPs of one LLaMA block: ``tq`` queries, ``tk`` keys."""
   d, m = llm.width, llm.mlp_dim
   kvd = d * llm.kv_heads // llm.heads
-  return 2 * tq * (2 * d * d + 2 * d * kvd + 3 * d * m) + 4 * tq * tk * d
+  return 2 * tq * (2 * d * d + 2 * d * kvd + 3 * d * m), 4 * tq * tk * d
 
 
-def train_model_flops(mc, text_len: int) -> float:
-  """Model FLOPs of one training sample (forward + backward = 3 x forward); see the docstring."""
+def _train_multipliers(trains: bool, grad_below: bool) -> tuple[int, int]:
+  """(weight products, attention) FLOPs of forward + backward, in forwards: the backward gives
+  the activations' gradient where a trained part lies below (1 x, attention 2 x) and the weight's
+  own where it trains (1 x)."""
+  needs_input_grad = grad_below or trains
+  return 1 + int(grad_below) + int(trains), 1 + 2 * int(needs_input_grad)
+
+
+def train_model_flops(mc, text_len: int, freeze=()) -> float:
+  """Model FLOPs of one training sample: forward + the backward that the trained parameters
+  need (see the docstring). ``freeze``: ``config.train.freeze``'s regexes over the params'
+  paths; LoRA with ``freeze_base`` freezes the LLM's own weights (its adapters train)."""
   p = mc.vision.patch_size
   patches = num_vision_tokens(mc)
   g = mc.pointcloud.num_groups[-1]
   nb = lambda v: v.depth + mc.vision.feature_layer + 1 if mc.vision.feature_layer < 0 else \
       mc.vision.feature_layer
   dino, sig = mc.vision.dino, mc.vision.siglip
+  frozen = lambda path: any(re.search(f, path) for f in freeze)
+  vision_trains = not frozen("vision/dino/") and not frozen("vision/siglip/")
+  lora = mc.get("lora") is not None and mc.lora.rank > 0
+  llm_trains = not frozen("llm/block_0/") and not (lora and mc.lora.freeze_base)
+  total = 0.0
 
-  def towers(n_img):  # n_img images; DINO adds cls + registers
-    f = 0.0
-    f += n_img * nb(dino) * _vit_fwd_flops(dino, patches + 1 + dino.num_registers)
-    f += n_img * nb(sig) * _vit_fwd_flops(sig, patches)
-    f += n_img * 2 * patches * p * p * 3 * (dino.width + sig.width)  # patch embeddings
-    return f
+  def add(flops, trains, grad_below, n=1):
+    nonlocal total
+    wm, am = _train_multipliers(trains, grad_below)
+    total += n * (wm * flops[0] + am * flops[1])
+
+  def towers(n_tokens, grad_below, n=1):  # both towers over n_tokens tokens, n times
+    add(_vit_fwd_flops(dino, n_tokens + 1 + dino.num_registers), vision_trains, grad_below,
+        n * nb(dino))
+    add(_vit_fwd_flops(sig, n_tokens), vision_trains, grad_below, n * nb(sig))
 
   vis = dino.width + sig.width
   d = mc.llm.width
-  proj = lambda t: 2 * t * (vis * 4 * vis + 4 * vis * d + d * d)
-  fwd = 0.0
+  proj = lambda t: (2 * t * (vis * 4 * vis + 4 * vis * d + d * d), 0.0)
   s2_img = "image" in mc.system2_inputs
   s1_img = "image" in mc.system1_inputs
-  fwd += towers(int(s2_img) + int(s1_img))
-  fwd += proj(patches * (int(s2_img) + int(s1_img)))
-  if "point_cloud" in mc.system1_inputs:
-    fwd += nb(dino) * _vit_fwd_flops(dino, g) + nb(sig) * _vit_fwd_flops(sig, g) + proj(g)
+  n_img = int(s2_img) + int(s1_img)
+  add((n_img * 2 * patches * p * p * 3 * vis, 0.0), vision_trains, False)  # patch embeddings
+  towers(patches, vision_trains, n_img)
+  below = vision_trains or not frozen("projector/")  # the LLM's inputs carry a gradient
+  add(proj(patches * n_img), not frozen("projector/"), vision_trains)
+  if "point_cloud" in mc.system1_inputs:  # the point tokenizer trains below the towers
+    points_train = not frozen("point_tokenizer/")
+    add(_vit_fwd_flops(dino, g), vision_trains, points_train, nb(dino))
+    add(_vit_fwd_flops(sig, g), vision_trains, points_train, nb(sig))
+    add(proj(g), not frozen("projector/"), points_train or vision_trains)
   t2 = patches * int(s2_img) + text_len
-  fwd += mc.llm.depth * _llm_block_fwd_flops(mc.llm, t2, t2)
-  fwd += 2 * text_len * d * mc.llm.vocab_size  # LM head on the text positions
+  # LoRA's adapters in every block need the activations' gradient down to the first.
+  add(_llm_block_fwd_flops(mc.llm, t2, t2), llm_trains, below or lora, mc.llm.depth)
+  add((2 * text_len * d * mc.llm.vocab_size, 0.0), llm_trains, True)  # LM head, text positions
   prefix = t2 + patches * int(s1_img) + g * int("point_cloud" in mc.system1_inputs) + int(
       "state" in mc.system1_inputs)
   suffix = mc.diffusion.repeated_diffusion_steps * (1 + mc.action_chunk)
-  fwd += mc.s1_blocks * _llm_block_fwd_flops(mc.llm, prefix, prefix + suffix)
-  fwd += mc.s1_blocks * _llm_block_fwd_flops(mc.llm, suffix, prefix + suffix)
-  return 3 * fwd
+  add(_llm_block_fwd_flops(mc.llm, prefix, prefix + suffix), llm_trains, True, mc.s1_blocks)
+  add(_llm_block_fwd_flops(mc.llm, suffix, prefix + suffix), llm_trains, True, mc.s1_blocks)
+  return total
 
 
 def fisjax_training() -> dict:
@@ -897,7 +927,7 @@ def fisjax_training() -> dict:
       continue
     step_s = float(np.median(ts))
     mc = config.model
-    flops = train_model_flops(mc, mc.text.max_len) * b
+    flops = train_model_flops(mc, mc.text.max_len, tuple(config.train.get("freeze", ()))) * b
     try:
       xla_flops = float(compiled.cost_analysis()["flops"])
     except Exception:
