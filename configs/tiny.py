@@ -283,6 +283,9 @@ def get_config(arg: str | None = None):
   train.log_every = 20  # steps between metrics.jsonl / TensorBoard records (window means)
   train.tensorboard = True  # also write TensorBoard event files into the workdir
   train.checkpoint_every = 200  # steps between checkpoints (and one at the end)
+  # Wall-clock budget in seconds (0 = none): past it, the run checkpoints at its next log step
+  # and stops; running again resumes. The schedule still spans train.steps.
+  train.time_limit_s = 0.0
   train.keep_checkpoints = 3  # most recent checkpoints kept on disk
   # Device mesh: "data" replicates params, "fsdp" shards them (and both split the batch).
   train.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))  # -1: all remaining devices

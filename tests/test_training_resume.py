@@ -71,6 +71,16 @@ def test_resume_is_exact(tmp_path):
   with pytest.raises(SystemExit, match="already holds checkpoints"):
     checkpoint.main(["--workdir", str(tmp_path / "resumed"), "--out", str(tmp_path / "policy")])
 
+  # A wall-clock limit (train.time_limit_s) past at the first log step: a checkpoint there and
+  # a stop; the run that resumes it (no limit) ends where the straight run did.
+  capped = _train(toy.toy_config(steps=4, tensorboard=True, time_limit_s=1e-9),
+                  tmp_path / "capped")
+  assert capped["stopped_early"] and capped["step"] == 1
+  assert checkpoint.Checkpointer(tmp_path / "capped", keep=3).all_steps() == [1]
+  uncapped = _train(config, tmp_path / "capped")
+  assert uncapped["start_step"] == 1 and not uncapped["stopped_early"]
+  assert _max_abs_diff(straight["state"], uncapped["state"]) <= 1e-6
+
   # Negative control: without the data position the resumed run sees other batches.
   _train(config, tmp_path / "forgetful", until_step=2)
   forgetful = _train(config, tmp_path / "forgetful",

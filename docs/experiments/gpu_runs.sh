@@ -5,8 +5,8 @@
 #
 #   bash docs/experiments/gpu_runs.sh scaling   # issue 5: "steps, batch or model size?"
 #     A: configs/tiny.py as is (batch 16); B: batch 64; C: a larger model (towers 128 wide x 4
-#     blocks, LLM 256 wide x 6 blocks: 7.6 M params against 3.0 M), batch 16; each as many
-#     steps as fit, from a short calibration run of the three side by side (steps/s).
+#     blocks, LLM 256 wide x 6 blocks: 7.6 M params against 3.0 M), batch 16; 3000 steps each,
+#     or as many as the call's time allows (train.time_limit_s).
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -53,32 +53,22 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=0.28  # three runs share the card
 
 train() {  # name steps
   local name=$1 steps=$2
-  python3 train.py --config ${CONFIG[${name#cal_}]} --workdir $R/$name $COMMON \
+  python3 train.py --config ${CONFIG[$name]} --workdir $R/$name $COMMON \
     --config.train.steps=$steps --config.train.warmup_steps=$(( steps < 500 ? 1 : 50 )) \
     --config.train.checkpoint_every=$(( steps / 4 > 100 ? steps / 4 : 100 )) \
-    ${FLAGS[${name#cal_}]} > $R/$name.log 2>&1
+    ${FLAGS[$name]} > $R/$name.log 2>&1
 }
 
-if [ "$EXPERIMENT" = scaling ]; then
-  # Calibration: 80 steps of each, side by side; steps/s from the last record.
-  for n in $NAMES; do train cal_$n 80 & done; wait
-  echo "calibration done at $(elapsed) s"
-  python3 - "$R" $NAMES <<'EOF' > $R/steps.txt
-import json, sys
-for n in sys.argv[2:]:
-  records = [json.loads(l) for l in open(f"{sys.argv[1]}/cal_{n}/metrics.jsonl")]
-  print(n, records[-1]["steps_per_sec"])
-EOF
-  cat $R/steps.txt
-  LEFT=$(( END_S - $(elapsed) - 60 ))  # 60 s for start-up and compile
-  while read n sps; do
-    steps=$(python3 -c "print(max(200, int(0.9 * $sps * $LEFT) // 100 * 100))")
-    echo "run $n: $steps steps ($sps steps/s in calibration, $LEFT s)"
-    train $n $steps &
-  done < $R/steps.txt
-else
-  for n in $NAMES; do echo "run $n: ${STEPS:-800} steps"; train $n ${STEPS:-800} & done
-fi
+# Each run its steps (one schedule), stopped with a checkpoint by train.time_limit_s where the
+# call's time would run out first. Three runs side by side on an H200 (2026-12-21): 323 s of
+# start-up and compile for 80 steps each, then 17.7 (A), 30.2 (B) and 29.2 (C) steps/s.
+declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [O0]=${STEPS:-800} [O1]=${STEPS:-800}
+                      [O2]=${STEPS:-800})
+for n in $NAMES; do
+  echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
+  FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
+  train $n ${RUN_STEPS[$n]} &
+done
 sleep 1; wait
 echo "training done at $(elapsed) s"
 
@@ -88,6 +78,6 @@ for n in $NAMES; do
     && cp $R/$n/metrics.jsonl /tmp/export/$n/ && cp $R/$n.log /tmp/export/$n/train.log
   tar -C /tmp/export -cf /tmp/export/$n.tar $n && split -b 15M /tmp/export/$n.tar "$OUT/$n.tar.part-"
 done
-(cd $R && tar -czf "$OUT/logs.tgz" *.log $(ls steps.txt 2>/dev/null))
+(cd $R && tar -czf "$OUT/logs.tgz" *.log)
 for n in $NAMES; do tail -n 2 $R/$n.log; done
 echo "all done at $(elapsed) s"; ls -la "$OUT"

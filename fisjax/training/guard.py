@@ -36,7 +36,8 @@ import jax
 #: shardings; ``data.prefetch`` and ``data.build_if_missing`` change no batch; ``init.*``
 #: (pretrained weights) is read by a fresh run only.
 RESUME_SAFE_KEYS = (
-    "train.steps", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every",
+    "train.steps", "train.time_limit_s", "train.checkpoint_every", "train.keep_checkpoints",
+    "train.log_every",
     "train.tensorboard", "train.compilation_cache_dir", "train.mesh.", "train.fsdp_min_size",
     "data.prefetch", "data.build_if_missing", "data.collect_workers", "eval.", "sim.domain.",
     "init.",

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+from jax.experimental import multihost_utils
 
 from fisjax import compile_cache
 from fisjax import data as data_lib
@@ -317,7 +318,16 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
                            "the loss and gradients were finite; no checkpoint was written.")
     ckpt.save(step, state, loader.state(), getattr(loader, "norm_stats", None), config_json)
 
+  time_limit = float(tc.get("time_limit_s", 0.0))
+
+  def out_of_time() -> bool:  # every process decides as process 0 does
+    stop = time_limit > 0 and time.time() - t_start > time_limit
+    if jax.process_count() > 1:
+      stop = bool(multihost_utils.broadcast_one_to_all(np.int32(stop)))
+    return stop
+
   step = start
+  stopped_early = False
   try:
     while step < end:
       try:
@@ -331,12 +341,17 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
       step += 1
       pending.append((step, metrics))
       checkpoint_now = step % int(tc.checkpoint_every) == 0 or step == end
-      if step % int(tc.log_every) == 0 or checkpoint_now:
+      logged = step % int(tc.log_every) == 0 or checkpoint_now
+      if logged:
         flush(step)
+      if logged and step < end and out_of_time():
+        checkpoint_now = stopped_early = True
       if checkpoint_now:
         save(step)
       if bar is not None:
         bar.update(1)
+      if stopped_early:
+        break
     flush(step)
   finally:
     if bar is not None:
@@ -350,7 +365,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   wall = time.time() - t_start
   if is_main and end > start:
     logger_lib.plot_learning_curve(workdir)
+  if stopped_early:
+    _print0(f"fisjax train: stopped at step {step} of {end} by train.time_limit_s={time_limit:g} "
+            f"(the learning-rate schedule spans train.steps={tc.steps}); the checkpoint of step "
+            f"{step} is written, and running again resumes from it")
   _print0(f"fisjax train: step {step}/{tc.steps} ({step - start} this run) in {wall:.1f} s wall, "
           f"final loss {final_loss:.5f}, workdir {workdir}")
   return {"start_step": start, "step": step, "wall_time": wall, "final_loss": final_loss,
-          "workdir": workdir, "state": state}
+          "workdir": workdir, "state": state, "stopped_early": stopped_early}
