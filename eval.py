@@ -21,8 +21,8 @@ JAX's persistent compilation cache: ``~/.cache/fisjax/xla`` (``$XDG_CACHE_HOME/f
 cache holds executables that JAX runs, so a cache inside the workdir
 (``train.compilation_cache_dir`` set to ``{workdir}/...``) is used only with
 ``--workdir_compilation_cache``: evaluating a workdir someone else gave you then runs no code
-from it. ``configs/tiny.py`` trains with the per-user
-cache too, so the env programs that its dataset collection compiled load here.
+from it. ``configs/tiny.py`` trains with the per-user cache too, so the env programs that its
+dataset collection compiled load here.
 
 With ``--server``, the policy answering there (``python -m fisjax.serve``, or any server of
 openpi's websocket protocol) is evaluated instead of a checkpoint (fisjax/eval/remote.py), into

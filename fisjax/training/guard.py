@@ -37,8 +37,8 @@ import jax
 #: (pretrained weights) is read by a fresh run only.
 RESUME_SAFE_KEYS = (
     "train.steps", "train.time_limit_s", "train.checkpoint_every", "train.keep_checkpoints",
-    "train.log_every",
-    "train.tensorboard", "train.compilation_cache_dir", "train.mesh.", "train.fsdp_min_size",
+    "train.log_every", "train.tensorboard", "train.compilation_cache_dir", "train.mesh.",
+    "train.fsdp_min_size",
     "data.prefetch", "data.build_if_missing", "data.collect_workers", "eval.", "sim.domain.",
     "init.",
 )
