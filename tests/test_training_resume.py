@@ -77,6 +77,8 @@ def test_resume_is_exact(tmp_path):
                   tmp_path / "capped")
   assert capped["stopped_early"] and capped["step"] == 1
   assert checkpoint.Checkpointer(tmp_path / "capped", keep=3).all_steps() == [1]
+  with pytest.raises(trainer.ConfigError, match=r"train.time_limit_s must be .* got -1"):
+    _train(toy.toy_config(time_limit_s=-1), tmp_path / "negative")
   uncapped = _train(config, tmp_path / "capped")
   assert uncapped["start_step"] == 1 and not uncapped["stopped_early"]
   assert _max_abs_diff(straight["state"], uncapped["state"]) <= 1e-6

@@ -226,6 +226,11 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
   # warmup, the model's sizes), and the loader may spend minutes collecting the dataset.
   try:
     _check_batch_config(config)
+    time_limit = tc.get("time_limit_s", 0.0)
+    if isinstance(time_limit, bool) or not isinstance(time_limit, (int, float)) or not (
+        time_limit >= 0):
+      raise ValueError(f"config.train.time_limit_s must be a number of seconds >= 0 (0: no "
+                       f"limit), got {time_limit!r}")
     mesh = sharding_lib.make_mesh(tc.mesh)
     divisor = math.lcm(sharding_lib.batch_divisor(mesh), jax.process_count())
     if int(config.data.batch_size) % divisor:
@@ -317,8 +322,6 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, init_fn=None, loss
       raise NonFiniteError(f"training stopped at step {step}: the parameters hold NaN/Inf although "
                            "the loss and gradients were finite; no checkpoint was written.")
     ckpt.save(step, state, loader.state(), getattr(loader, "norm_stats", None), config_json)
-
-  time_limit = float(tc.get("time_limit_s", 0.0))
 
   def out_of_time() -> bool:  # every process decides as process 0 does
     stop = time_limit > 0 and time.time() - t_start > time_limit
