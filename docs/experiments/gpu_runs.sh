@@ -5,8 +5,8 @@
 #
 #   bash docs/experiments/gpu_runs.sh scaling   # issue 5: "steps, batch or model size?"
 #     A: configs/tiny.py as is (batch 16); B: batch 64; C: a larger model (towers 128 wide x 4
-#     blocks, LLM 256 wide x 6 blocks: 7.6 M params against 3.0 M), batch 16; 3000 steps each,
-#     or as many as the call's time allows (train.time_limit_s).
+#     blocks, LLM 256 wide x 6 blocks: 7.6 M params against 3.0 M), batch 16; D: C at batch 64;
+#     3000 steps each, or as many as the call's time allows (train.time_limit_s).
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -41,15 +41,16 @@ BIG="--config.model.vision.siglip.width=128 --config.model.vision.siglip.mlp_dim
 declare -A CONFIG FLAGS
 case "$EXPERIMENT" in
   scaling)
-    NAMES="A B C"
+    NAMES="A B C D"
     for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
-    FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="$BIG") ;;
+    FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="$BIG"
+           [D]="$BIG --config.data.batch_size=64") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling or oracle, got $EXPERIMENT" >&2; exit 2 ;;
 esac
-export XLA_PYTHON_CLIENT_MEM_FRACTION=0.28  # three runs share the card
+export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
 
 train() {  # name steps
   local name=$1 steps=$2
@@ -62,7 +63,7 @@ train() {  # name steps
 # Each run its steps (one schedule), stopped with a checkpoint by train.time_limit_s where the
 # call's time would run out first. Three runs side by side on an H200 (2026-12-21): 323 s of
 # start-up and compile for 80 steps each, then 17.7 (A), 30.2 (B) and 29.2 (C) steps/s.
-declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [O0]=${STEPS:-800} [O1]=${STEPS:-800}
+declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [O0]=${STEPS:-800} [O1]=${STEPS:-800}
                       [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
