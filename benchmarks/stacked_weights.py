@@ -1,0 +1,84 @@
+"""Does stacking repeated weights into one buffer cost kernel time? (issue 31, host dispatch)
+
+A jitted call costs the host ~1 µs per array argument, so passing fewer, stacked buffers would
+cut System 1's ~900 leaves to ~40. That only pays if reading a weight back out of the stack is
+free. Side by side, a chain of ``n`` [d, d] matmuls at batch 1 (a decoder's weights, bandwidth
+bound) with its weights as:
+
+- ``separate``: ``n`` arguments, the layout fisjax uses;
+- ``static slices``: one [n, d, d] argument, ``W[i]`` per layer;
+- ``dynamic index``: one argument, ``lax.dynamic_index_in_dim`` per layer;
+- ``scan``: one argument, ``lax.scan`` over it (the layout of a scanned decoder).
+
+    python benchmarks/stacked_weights.py [--n 8] [--d 1024] [--iters 200] [--json FILE]
+
+Results in docs/benchmarks.md ("Dispatch").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def chain(weights, x):
+  for w in weights:
+    x = jnp.tanh(x @ w)
+  return x
+
+
+def main(argv=None) -> dict:
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--n", type=int, default=8, help="layers")
+  p.add_argument("--d", type=int, default=1024, help="width")
+  p.add_argument("--iters", type=int, default=200)
+  p.add_argument("--json", default="")
+  args = p.parse_args(argv)
+  n, d = args.n, args.d
+  rng = np.random.default_rng(0)
+  separate = tuple(jnp.asarray(rng.normal(size=(d, d)).astype(np.float32) / np.sqrt(d))
+                   for _ in range(n))
+  stacked = jnp.stack(separate)
+  x = jnp.ones((1, d), jnp.float32)
+
+  def scan(w, x):
+    return jax.lax.scan(lambda h, wi: (jnp.tanh(h @ wi), None), x, w)[0]
+
+  cases = {
+      "separate": (jax.jit(chain), separate),
+      "static slices": (jax.jit(lambda w, x: chain([w[i] for i in range(n)], x)), stacked),
+      "dynamic index": (jax.jit(lambda w, x: chain(
+          [jax.lax.dynamic_index_in_dim(w, i, keepdims=False) for i in range(n)], x)), stacked),
+      "scan": (jax.jit(scan), stacked),
+  }
+  reference = np.asarray(cases["separate"][0](separate, x))
+  times = {name: [] for name in cases}
+  for name, (fn, w) in cases.items():
+    np.testing.assert_allclose(np.asarray(fn(w, x)), reference, rtol=1e-4, atol=1e-5)
+  for _ in range(args.iters):  # in turn, so that the shared machine's load falls on all alike
+    for name, (fn, w) in cases.items():
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(w, x))
+      times[name].append(time.perf_counter() - t0)
+  rows = {name: float(np.median(t) * 1e3) for name, t in times.items()}
+  base = rows["separate"]
+  print(f"{n} matmuls [1, {d}] x [{d}, {d}] f32, {jax.devices()[0].platform}, jax "
+        f"{jax.__version__}, median of {args.iters}")
+  for name, ms in rows.items():
+    print(f"  {name:<14s} {ms:8.3f} ms  {ms / base:5.2f}x separate")
+  result = {"machine": f"{platform.node()} {platform.machine()}, {jax.devices()[0].platform}",
+            "jax": jax.__version__, "n": n, "d": d, "median_ms": rows}
+  if args.json:
+    with open(args.json, "w", encoding="utf-8") as f:
+      json.dump(result, f, indent=1)
+  return result
+
+
+if __name__ == "__main__":
+  main()
