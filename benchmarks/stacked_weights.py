@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 import platform
 import time
 
@@ -75,8 +76,7 @@ def main(argv=None) -> dict:
   result = {"machine": f"{platform.node()} {platform.machine()}, {jax.devices()[0].platform}",
             "jax": jax.__version__, "n": n, "d": d, "median_ms": rows}
   if args.json:
-    with open(args.json, "w", encoding="utf-8") as f:
-      json.dump(result, f, indent=1)
+    pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
   return result
 
 
