@@ -61,7 +61,7 @@ def main(argv=None) -> dict:
   reference = np.asarray(cases["separate"][0](separate, x))
   times = {name: [] for name in cases}
   for name, (fn, w) in cases.items():
-    np.testing.assert_allclose(np.asarray(fn(w, x)), reference, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(fn(w, x)), reference, rtol=1e-4, atol=1e-5, err_msg=name)
   for _ in range(args.iters):  # in turn, so that the shared machine's load falls on all alike
     for name, (fn, w) in cases.items():
       t0 = time.perf_counter()
