@@ -3,12 +3,20 @@
 # to $OUT:
 #   1. fisjax fis7b control loop beside the PyTorch reference of the authors' structure, eager
 #      and under torch.compile(mode="reduce-overhead") (benchmarks/gpu_fis7b.py);
+#   2. do stacked weights read in place on the GPU (issue 31's host dispatch;
+#      benchmarks/stacked_weights.py at fis7b's width, with and without XLA's dynamic-slice
+#      fusion);
 #   (the product's Runner and the server: benchmarks/gpu_runner.sh).
 # Run from the repo root with the wheels of fisjax's dependencies missing there in .whl:
 #   device run, carry [".whl"], command "bash benchmarks/gpu_inference.sh"
 set -u
 source benchmarks/gpu_env.sh
 set -o pipefail
-timeout 560 python3 benchmarks/gpu_fis7b.py --no-train --no-pieces --chunks 1,8 --iters 20 \
+timeout 40 python3 benchmarks/stacked_weights.py --n 8 --d 4096 \
+  --json "$OUT/stacked_weights.json" 2>&1 | tee "$OUT/stacked_weights.log"
+XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_dynamic_slice_fusion=true" timeout 40 python3 \
+  benchmarks/stacked_weights.py --n 8 --d 4096 --json "$OUT/stacked_weights_dsf.json" 2>&1 \
+  | tee "$OUT/stacked_weights_dsf.log"
+timeout 480 python3 benchmarks/gpu_fis7b.py --no-train --no-pieces --chunks 1,8 --iters 20 \
   --variants xla+pallas --reference eager,compiled --compiled-chunks 1 \
   --json "$OUT/inference.json" 2>&1 | tee "$OUT/inference.log"
