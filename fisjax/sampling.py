@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 
 from fisjax import models
-from fisjax.models.baselines.autoregressive import greedy_action_tokens
+from fisjax.models.decoding import greedy_action_tokens
 from fisjax.models.sampler import prediction_of, sample_chunk, sampling_schedule
 
 __all__ = ["aux_keys", "greedy_action_tokens", "prediction_of", "refresh_fn", "sample_actions",

@@ -479,6 +479,51 @@ def test_baseline_variants_params_and_loss(variant, own):
                                                "action_token_accuracy"}
 
 
+@pytest.mark.parametrize("variant,latent_norm", [("autoregressive", False), ("fis", True)])
+def test_cached_decode_is_system2_greedy_token_by_token(variant, latent_norm):
+  """The KV-cached greedy decode (``decode_actions``) writes what greedy decoding with the
+  whole System 2 pass (:meth:`system2`, no cache) writes, one token at a time: the same
+  logits at every step and the same action tokens, with the latent normed (``latent_norm``,
+  fis7b's) or not. Rows of different prompt lengths."""
+  from fisjax import tokenizers
+  from fisjax.models import vlm
+
+  config = micro_config(variant=variant, latent_norm=latent_norm, action_chunk=1,
+                        **{"text.max_len": 24, "loss.plan_tokens": False})
+  c = config.model
+  model, params = models.get(c), random_params(config, seed=4)
+  n, first = c.action_chunk * c.action_dim, c.llm.vocab_size - c.action_tokens.n_bins
+  obs = random_obs(c, 2, seed=3, lengths=[5, 9], targets=[0, 0])
+  del obs["target_mask"]
+  whole = fast_jit(lambda p, o: model.teacher_forced(p, o).logits)
+  tokens, mask = np.array(obs["tokens"]), np.array(obs["token_mask"])
+  rows, ref_ids, ref_logits = np.arange(2), [], []
+  for _ in range(n):
+    last = mask.sum(1) - 1
+    logits = np.asarray(whole(params, {**obs, "tokens": tokens, "token_mask": mask}))[rows, last]
+    ids = first + np.argmax(logits[:, first:], axis=-1)
+    tokens[rows, last + 1], mask[rows, last + 1] = ids, True
+    ref_ids.append(ids)
+    ref_logits.append(logits)
+
+  @fast_jit
+  def cached_logits(p, o, ids):  # the cached passes fed the reference's tokens
+    cache, logits, position = model.apply(p, o, n, method=vlm.VLM.s2_prefill)
+    out = [logits]
+    for i in range(n - 1):
+      logits, cache = model.apply(p, cache, ids[i], position + i, method=vlm.VLM.s2_decode_step)
+      out.append(logits)
+    return jnp.stack(out)
+
+  got = np.asarray(cached_logits(params, obs, jnp.asarray(np.stack(ref_ids))))
+  np.testing.assert_allclose(got, np.stack(ref_logits), rtol=1e-4, atol=1e-5)
+  action = tokenizers.ActionTokenizer(c.llm.vocab_size, c.action_tokens.n_bins,
+                                      c.action_tokens.low, c.action_tokens.high)
+  want = action.decode(np.stack(ref_ids, axis=1)).reshape(2, c.action_chunk, c.action_dim)
+  decoded = fast_jit(model.decode_actions)(params, obs)
+  np.testing.assert_array_equal(np.asarray(decoded), want)
+
+
 def _scripted_decoder(sequences, vocab):
   """``decode(cache, tokens, positions)`` of a model that writes ``sequences[b]`` (then eos id
   1 forever): one-hot logits of the next token of each row, whatever it was fed."""
@@ -502,7 +547,7 @@ def test_greedy_action_tokens_write_the_plan_first_then_the_actions():
   decoding collects the actions after it. A row that never writes actions is restricted to
   the action ids once its remaining steps equal its missing tokens. Without a plan budget
   every step is restricted to the action ids (the old behaviour)."""
-  from fisjax.sampling import greedy_action_tokens
+  from fisjax.models.decoding import greedy_action_tokens
 
   vocab, first, n = 40, 30, 3
   sequences = [[5, 6, 7, 32, 31, 39, 1],  # a 3-token plan, then 3 actions, then eos

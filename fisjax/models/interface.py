@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from fisjax.models import init_rng, objectives, vlm
+from fisjax import tokenizers
+from fisjax.models import decoding, init_rng, objectives, vlm
 
 Aux = dict[str, jax.Array]
 Chunk = Float[Array, "b h a"]
@@ -191,6 +192,37 @@ class Variant:
   def teacher_forced(self, params, s2_obs, rng: jax.Array | None = None) -> vlm.S2Output:
     """System 2's whole pass on a training observation (latent, logits, cognition)."""
     return self.apply(params, s2_obs, method=vlm.VLM.system2, rng=rng)
+
+  def decode_actions(self, params, obs, rng: jax.Array | None = None) -> Chunk:
+    """System 2's action tokens decoded greedily from the prompt, with the KV cache.
+
+    What the autoregressive baseline executes; for a variant with a System 1, what its System 2
+    would answer (its LM head is trained by ``L_slow`` all the same). A model trained with the
+    language plan among its targets (``loss.plan_tokens``) writes the plan first, as it was
+    trained to, then the action tokens (:func:`fisjax.models.decoding.greedy_action_tokens`,
+    at most ``text.max_len`` plan tokens); otherwise every step is restricted to the action ids.
+
+    Args:
+      obs: System 2's keys with the PROMPT as ``tokens`` / ``token_mask`` (no targets).
+
+    Returns:
+      [B, H, A] float32 normalised actions (bin centres).
+    """
+    c = self.config
+    n = c.action_chunk * c.action_dim
+    vocab, bins = c.llm.vocab_size, c.action_tokens.n_bins
+    text_steps = int(c.text.max_len) if c.loss.get("plan_tokens", False) else 0
+    cache, logits, position = self.apply(params, obs, text_steps + n,
+                                         method=vlm.VLM.s2_prefill, rng=rng)
+
+    def decode(cache, tokens, positions):
+      return self.apply(params, cache, tokens, positions, method=vlm.VLM.s2_decode_step)
+
+    tokens = decoding.greedy_action_tokens(logits, decode, cache, position, n, vocab - bins,
+                                           text_steps)
+    tokenizer = tokenizers.ActionTokenizer(vocab, bins, c.action_tokens.low, c.action_tokens.high)
+    actions = jnp.asarray(tokenizer.decode(tokens), jnp.float32)
+    return actions.reshape(tokens.shape[0], c.action_chunk, c.action_dim)
 
   def aux_of(self, s2: vlm.S2Output) -> Aux:
     """The ``aux`` System 1 reads, from a full System 2 pass."""

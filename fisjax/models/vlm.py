@@ -49,7 +49,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, UInt8
+from jaxtyping import Array, Bool, Float, Int, UInt8
 
 from fisjax import actions as actions_lib
 from fisjax import spec as spec_lib
@@ -182,6 +182,8 @@ class VLM(nn.Module):
   ``pointcloud.random_centres``):
     system2(obs) -> S2Output
     system2_latent(obs) -> (latent, latent_mask): System 2 up to block L-k, for inference
+    s2_prefill(obs, decode_len) / s2_decode_step(cache, tokens, positions): System 2 with a
+      KV cache, for greedy decoding of its tokens (the same function as ``system2``)
     encode_images / encode_points / encode_images_and_points / encode_state
     init_all(obs, timesteps, noisy_actions): touches every parameter (for init)
   """
@@ -318,6 +320,47 @@ class VLM(nn.Module):
       target = jnp.zeros_like(obs["token_mask"])
     latent_mask = valid & ~_insert_after_bos(c, target, _zeros_bool(x.shape[0], n_pre))
     return latent, latent_mask, (positions, mask, n_pre)
+
+  def _s2_cached(self, x, positions, mask, cache: llama.KVCache):
+    """All LLM blocks on ``x`` with a cache of all blocks; the hidden states entering block
+    L-k normed as :meth:`_s2_latent` norms them (``latent_norm``), so the cached decode is the
+    same function as :meth:`system2`."""
+    c = self.config
+    split = c.llm.depth - c.s1_blocks
+    if not c.get("latent_norm", False):
+      return self.llm.run_blocks(x, positions, mask, 0, c.llm.depth, cache)
+    part = lambda lo, hi: cache._replace(k=cache.k[lo:hi], v=cache.v[lo:hi])
+    x, low = self.llm.run_blocks(x, positions, mask, 0, split, part(0, split))
+    x = self.llm.normed(x).astype(self.dtype)
+    x, high = self.llm.run_blocks(x, positions, mask, split, c.llm.depth,
+                                  part(split, c.llm.depth))
+    return x, high._replace(k=low.k + high.k, v=low.v + high.v)
+
+  def s2_prefill(self, obs, decode_len: int):
+    """System 2 on the prompt with a KV cache of all blocks and ``decode_len`` free slots.
+
+    Returns:
+      (cache, logits [B, V] float32 at the last prompt token, position [B] int32 of the next
+      token, which goes into slot ``T2`` of the cache).
+    """
+    c = self.config
+    x, valid, positions, _ = self._s2_sequence(obs)
+    b, t2 = valid.shape
+    cache = llama.init_cache(c.llm, b, t2 + decode_len, c.llm.depth, self.dtype)
+    cache = llama.write_valid(cache, valid)
+    h, cache = self._s2_cached(x, positions, llama.cache_mask(cache.valid, 0, t2), cache)
+    n_valid = jnp.sum(valid, axis=1).astype(jnp.int32)
+    last = jnp.take_along_axis(h, (n_valid - 1)[:, None, None], axis=1)
+    return cache, self.llm.logits(last)[:, 0], n_valid
+
+  def s2_decode_step(self, cache, tokens: Int[Array, " b"], positions: Int[Array, " b"]):
+    """One greedy-decoding step: tokens at positions -> (logits [B, V] float32, cache)."""
+    b = tokens.shape[0]
+    x = self.llm.embed_tokens(tokens[:, None]).astype(self.dtype)
+    cache = llama.write_valid(cache, _ones_bool(b, 1))
+    h, cache = self._s2_cached(x, positions[:, None],
+                               llama.cache_mask(cache.valid, cache.index, 1), cache)
+    return self.llm.logits(h)[:, 0], cache
 
   def init_all(self, obs, timesteps, noisy_actions):
     """Runs every part the backbone uses, so ``init`` creates all parameters."""
