@@ -46,7 +46,7 @@ def test_offline_cli_on_a_real_run_matches_the_training_metric_and_numpy(trained
   """The CLI on the run's own first batches writes its table, and its numbers hold: System 2's
   exact-token rate equals ``fis_loss``'s ``action_token_accuracy`` (a separate implementation
   of teacher-forced argmax), and the zero-action row's errors equal |demonstration| computed in
-  NumPy from the loader's batches."""
+  NumPy from the loader's batches. The decoder of the decoded row: tests/test_model.py."""
   results = []
 
   def offline_errors(*args, **kwargs):  # the real one, compiled faster, its result kept
@@ -94,4 +94,6 @@ def test_offline_cli_on_a_real_run_matches_the_training_metric_and_numpy(trained
   assert js and sum(rows[("system1", g)].decisions for g in js) == len(demo)
   s1 = rows[("system1", "all")]
   assert np.all(np.isfinite(s1.abs_error)) and s1.gap is not None
-  assert ("system2_tokens", "all") in rows
+  forced, decoded = rows[("system2_tokens", "teacher forced")], rows[("system2_tokens", "decoded")]
+  assert decoded.decisions == forced.decisions > 0 and np.all(np.isfinite(decoded.abs_error))
+  assert "| system2_tokens, decoded |" in text.split("follows")[1]

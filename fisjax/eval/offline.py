@@ -13,7 +13,12 @@ demonstrated action, in robot units:
 * **System 2**: its action tokens, greedy under teacher forcing (each token predicted from the
   true tokens before it, exactly what ``L_slow`` trains and ``action_token_accuracy`` counts),
   decoded to bin centres. Compared with its own targets, the demonstration of the window's
-  System 2 step. It is the cross-check of which head is the more precise.
+  System 2 step.
+* **System 2, decoded**: the same tokens decoded greedily from the prompt alone, each from the
+  tokens it wrote before (the plan first, where it was trained with one), as the OpenVLA-like
+  baseline executes them. Teacher forcing hands each token the true ones before it (dy given
+  the true dx), so the decoded row, not the teacher-forced one, is the fair comparison with
+  System 1.
 
 Errors about as large as a policy that never moves mean the model has not fit its data (more
 steps, a larger model); small errors here and failures in closed loop point at the rollout
@@ -93,23 +98,28 @@ def action_token_positions(target_mask: np.ndarray, n: int) -> np.ndarray | None
 
 def make_predict_fn(model_config, jit=jax.jit):
   """``jit(params, s2_obs, s1_obs, rng) -> (system1 [B, H, A], next_action_id [B, L],
-  next_id [B, L])``: System 1's sampled chunk (normalised), and System 2's teacher-forced greedy
-  next token at every position, restricted to the action ids and unrestricted (position ``i``
-  predicts token ``i + 1``)."""
+  next_id [B, L], decoded [B, H, A])``: System 1's sampled chunk (normalised), System 2's
+  teacher-forced greedy next token at every position, restricted to the action ids and
+  unrestricted (position ``i`` predicts token ``i + 1``), and System 2's action tokens decoded
+  from the prompt alone (normalised bin centres, :meth:`Variant.decode_actions`)."""
   c = model_config
   model = models.get(c)
   vocab, bins = c.llm.vocab_size, c.action_tokens.n_bins
 
   def predict(params, s2_obs, s1_obs, rng):
-    k2, k1 = jax.random.split(rng)
+    k2, k1, kd = jax.random.split(rng, 3)
     s2 = model.teacher_forced(params, s2_obs, k2)
+    prompt = {k: v for k, v in s2_obs.items() if k != "target_mask"}
+    prompt["token_mask"] = s2_obs["token_mask"] & ~s2_obs["target_mask"]
+    decoded = model.decode_actions(params, prompt, kd)
     if model.action_spec.has_system1:
       chunk = model.system1(params, s1_obs, model.aux_of(s2), k1)
     else:  # no System 1: its rows are left out
       chunk = jnp.zeros(s2.latent.shape[:1] + (c.action_chunk, c.action_dim), jnp.float32)
     logits = s2.logits.astype(jnp.float32)
     next_action = vocab - bins + jnp.argmax(logits[..., vocab - bins:], axis=-1)
-    return chunk, next_action.astype(jnp.int32), jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    return (chunk, next_action.astype(jnp.int32), jnp.argmax(logits, axis=-1).astype(jnp.int32),
+            decoded)
 
   return jit(predict)
 
@@ -154,11 +164,11 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
   predict = make_predict_fn(c, jit)
   n_tok = c.action_chunk * c.action_dim
   has_s1 = models.get(c).action_spec.has_system1
-  s1_pred, s1_demo, s1_j, s2_pred, s2_true = [], [], [], [], []
+  s1_pred, s1_demo, s1_j, s2_pred, s2_true, s2_decoded = [], [], [], [], [], []
   exact, counted = 0, 0
   with pipeline.make_train_loader(config, return_info=True, log=lambda _: None) as loader:
     for i, batch in zip(range(batches), loader):
-      chunk, next_action, next_any = jax.device_get(predict(
+      chunk, next_action, next_any, decoded = jax.device_get(predict(
           policy.params, batch["s2_obs"], batch["s1_obs"], jax.random.PRNGKey(seed + i)))
       tokens, target = batch["s2_obs"]["tokens"], batch["s2_obs"]["target_mask"]
       where = [action_token_positions(m, n_tok) for m in target]
@@ -186,6 +196,7 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
         tok = sel & has_tok
         s2_pred.append(np.asarray(p.postprocess(tok_pred, state))[tok].reshape(-1, c.action_dim))
         s2_true.append(np.asarray(p.postprocess(tok_true, state))[tok].reshape(-1, c.action_dim))
+        s2_decoded.append(np.asarray(p.postprocess(decoded, state))[tok].reshape(-1, c.action_dim))
       log(f"offline: batch {i + 1}/{batches}")
   rows = []
   if has_s1:
@@ -194,7 +205,8 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
     rows += [_errors("system1", f"j={v}", pred[j == v], demo[j == v]) for v in np.unique(j)]
   a, b = np.concatenate(s2_pred), np.concatenate(s2_true)
   if len(a):
-    rows.append(_errors("system2_tokens", "all", a, b))
+    rows.append(_errors("system2_tokens", "teacher forced", a, b))
+    rows.append(_errors("system2_tokens", "decoded", np.concatenate(s2_decoded), b))
   demo_all = demo if has_s1 else b
   rows.append(_errors("never_moves", "all", _zero_action(demo_all), demo_all))
   return {"errors": rows, "token_accuracy": exact / counted if counted else float("nan")}
@@ -238,14 +250,15 @@ def table(result: dict[str, Any]) -> str:
                f"{r.gap.gripper:.2f} | ")
     line += " | ".join(f"{e:.4g}" for e in r.abs_error) + " |"
     lines.append(line)
-  with_slope = [r for r in rows if r.group == "all"]
+  with_slope = [r for r in rows if not r.group.startswith("j=")]
   if with_slope:
     lines += ["", "How much of the demonstrations' variation each head follows, per dimension: "
               "the slope of its prediction regressed on the demonstration (1 = all of it, "
               "0 = none; `follow_slope`).", "",
               "| head | " + " | ".join(f"dim {d}" for d in range(dims)) + " |",
               "|---|" + "---|" * dims]
-    lines += [f"| {r.head} | " + " | ".join(f"{v:.2f}" for v in r.slope) + " |"
+    lines += [f"| {r.head}{'' if r.group == 'all' else ', ' + r.group} | "
+              + " | ".join(f"{v:.2f}" for v in r.slope) + " |"
               for r in with_slope]
   return "\n".join(lines)
 
