@@ -2,6 +2,7 @@
 
     python docs/experiments/system1_diagnostics.py timesteps RUN_DIR   # does System 1 read x_t?
     python docs/experiments/system1_diagnostics.py phase RUN_DIR       # where the errors are
+    python docs/experiments/system1_diagnostics.py moves RUN_DIR       # System 1 by sub-task
 
 ``timesteps``: L_fast (System 1's training loss, normalised units) with every draw at one
 timestep t, for t from 0 (x_t is nearly the clean action: copying it is almost exact) to T-1
@@ -12,6 +13,10 @@ the action from the observation alone.
 text before the action tokens, e.g. "grasp the phone") is exact, and gives the translation
 error (mm, first action of the chunk) of System 1 and of System 2's tokens decoded from the
 prompt (``Variant.decode_actions``) on each part.
+
+``moves``: System 1's translation error on the decisions with ``j = 0`` (System 2's step is
+System 1's, so the plan's label is the decision's sub-task), by label and by whether the
+demonstrated move is longer than 5 cm.
 """
 import sys
 
@@ -84,6 +89,36 @@ def phase(policy):
           f"System 2's tokens decoded {decoded_mm[sel].mean():.1f} mm")
 
 
+def moves(policy):
+  config = policy.config
+  c = config.model
+  post = policy.policy_fn()
+  n = c.action_chunk * c.action_dim
+  predict = make_predict_fn(c)
+  text_tok, _ = tokenizers.make_tokenizers(c)
+  err, length = {}, {}
+  with pipeline.make_train_loader(config, return_info=True, log=lambda _: None) as loader:
+    for i, batch in zip(range(BATCHES), loader):
+      chunk = jax.device_get(predict(policy.params, batch["s2_obs"], batch["s1_obs"],
+                                     jax.random.PRNGKey(i)))[0]
+      demo = np.asarray(normalization.unnormalize(batch["actions"], post.stats["action"]))
+      s1 = np.asarray(post.postprocess(chunk, None))
+      targets = np.asarray(batch["s2_obs"]["target_mask"])
+      tokens = np.asarray(batch["s2_obs"]["tokens"])
+      for row in np.flatnonzero(np.asarray(batch["info"]["j"]) == 0):
+        plan = np.flatnonzero(targets[row])
+        plan = plan[plan < action_token_positions(targets[row], n)[0]]
+        move = 1e3 * np.linalg.norm(demo[row, 0, :3])
+        label = text_tok.decode(tokens[row, plan]).strip()
+        key = f"{label!r}, move {'>' if move > 50 else '<='} 5 cm"
+        err.setdefault(key, []).append(1e3 * np.linalg.norm(s1[row, 0, :3] - demo[row, 0, :3]))
+        length.setdefault(key, []).append(move)
+  print(f"step {policy.step}")
+  for key in sorted(err):
+    print(f"  {key}: {len(err[key])} decisions, moves {np.mean(length[key]):.0f} mm on average, "
+          f"System 1 {np.mean(err[key]):.1f} mm off")
+
+
 if __name__ == "__main__":
   which, workdir = sys.argv[1], sys.argv[2]
-  {"timesteps": timesteps, "phase": phase}[which](policy_lib.load_policy(workdir))
+  {"timesteps": timesteps, "phase": phase, "moves": moves}[which](policy_lib.load_policy(workdir))
