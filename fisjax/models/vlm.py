@@ -313,26 +313,30 @@ class VLM(nn.Module):
     x, valid, positions, n_pre = self._s2_sequence(obs, encoded)
     mask = layers.causal_mask(valid)
     latent, _ = self.llm.run_blocks(x, positions, mask, 0, c.llm.depth - c.s1_blocks)
-    if c.get("latent_norm", False):  # the official code's LLaMA norms after any block range
-      latent = self.llm.normed(latent).astype(self.dtype)
+    latent = self._latent_norm(latent)
     target = obs.get("target_mask")
     if target is None:
       target = jnp.zeros_like(obs["token_mask"])
     latent_mask = valid & ~_insert_after_bos(c, target, _zeros_bool(x.shape[0], n_pre))
     return latent, latent_mask, (positions, mask, n_pre)
 
+  def _latent_norm(self, h):
+    """The hidden states entering block L-k as System 1 and System 2's last k blocks read them:
+    final-RMSNormed with ``latent_norm`` (the official code's LLaMA norms after any block
+    range), unchanged otherwise."""
+    if self.config.get("latent_norm", False):
+      return self.llm.normed(h).astype(self.dtype)
+    return h
+
   def _s2_cached(self, x, positions, mask, cache: llama.KVCache):
-    """All LLM blocks on ``x`` with a cache of all blocks; the hidden states entering block
-    L-k normed as :meth:`_s2_latent` norms them (``latent_norm``), so the cached decode is the
-    same function as :meth:`system2`."""
+    """All LLM blocks on ``x`` with a cache of all blocks, in the two ranges of :meth:`system2`
+    (blocks 0 .. L-k-1, :meth:`_latent_norm`, blocks L-k .. L-1), so the cached decode is the
+    same function."""
     c = self.config
     split = c.llm.depth - c.s1_blocks
-    if not c.get("latent_norm", False):
-      return self.llm.run_blocks(x, positions, mask, 0, c.llm.depth, cache)
     part = lambda lo, hi: cache._replace(k=cache.k[lo:hi], v=cache.v[lo:hi])
     x, low = self.llm.run_blocks(x, positions, mask, 0, split, part(0, split))
-    x = self.llm.normed(x).astype(self.dtype)
-    x, high = self.llm.run_blocks(x, positions, mask, split, c.llm.depth,
+    x, high = self.llm.run_blocks(self._latent_norm(x), positions, mask, split, c.llm.depth,
                                   part(split, c.llm.depth))
     return x, high._replace(k=low.k + high.k, v=low.v + high.v)
 
