@@ -42,6 +42,8 @@ def main(argv=None) -> dict:
   p.add_argument("--json", default="")
   args = p.parse_args(argv)
   n, d = args.n, args.d
+  # Full f32 matmuls: a GPU's default TF32 rounds differently per layout (the check's 1e-4 fails).
+  jax.config.update("jax_default_matmul_precision", "highest")
   rng = np.random.default_rng(0)
   separate = tuple(jnp.asarray(rng.normal(size=(d, d)).astype(np.float32) / np.sqrt(d))
                    for _ in range(n))
