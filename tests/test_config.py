@@ -12,7 +12,7 @@ from fisjax import _xla_flags
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.mark.parametrize("name", ["tiny", "fis7b"])
+@pytest.mark.parametrize("name", ["tiny", "fis7b", "sim_gpu"])
 def test_configs_load(name):
   config = fisjax.load_config(os.path.join(ROOT, "configs", f"{name}.py"))
   assert config.model.s1_blocks < config.model.llm.depth

@@ -19,7 +19,7 @@
 #   carry [".gpudata"], command "bash docs/experiments/gpu_runs.sh stage"  # to /tmp/gpudata
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|oracle"}
 if [ "$EXPERIMENT" = stage ]; then
   mkdir -p /tmp/gpudata && cp -r .gpudata/. /tmp/gpudata/ && du -sh /tmp/gpudata/*; exit
 fi
@@ -45,10 +45,24 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
     FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="$BIG"
            [D]="$BIG --config.data.batch_size=64") ;;
+  recipe)  # D's recipe: its seeds 1 and 2, and the two baselines trained the same way
+    NAMES="D1 D2 AR SH"
+    for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
+    FLAGS=([D1]="$BIG --config.data.batch_size=64 --config.seed=1"
+           [D2]="$BIG --config.data.batch_size=64 --config.seed=2"
+           [AR]="$BIG --config.data.batch_size=64 --config.model.variant=autoregressive"
+           [SH]="$BIG --config.data.batch_size=64 --config.model.variant=separate_head") ;;
+  orderings)  # D's recipe at twice the steps, and three of the paper's orderings at seed 0
+    NAMES="E K1 NS R1"
+    for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
+    FLAGS=([E]="$BIG --config.data.batch_size=64"
+           [K1]="$BIG --config.data.batch_size=64 --config.model.s1_blocks=1"
+           [NS]="$BIG --config.data.batch_size=64 --config.model.loss.use_slow=False"
+           [R1]="$BIG --config.data.batch_size=64 --config.model.slow_fast_ratio=1") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
-  *) echo "gpu_runs.sh: expected scaling or oracle, got $EXPERIMENT" >&2; exit 2 ;;
+  *) echo "gpu_runs.sh: expected scaling, recipe, orderings or oracle, got $EXPERIMENT" >&2; exit 2 ;;
 esac
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
 
@@ -63,7 +77,7 @@ train() {  # name steps
 # Each run its steps (one schedule), stopped with a checkpoint by train.time_limit_s where the
 # call's time would run out first. Three runs side by side on an H200 (2026-12-21): 323 s of
 # start-up and compile for 80 steps each, then 17.7 (A), 30.2 (B) and 29.2 (C) steps/s.
-declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [O0]=${STEPS:-800} [O1]=${STEPS:-800}
+declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [AR]=3000 [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [O0]=${STEPS:-800} [O1]=${STEPS:-800}
                       [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
