@@ -7,6 +7,10 @@
 #     A: configs/tiny.py as is (batch 16); B: batch 64; C: a larger model (towers 128 wide x 4
 #     blocks, LLM 256 wide x 6 blocks: 7.6 M params against 3.0 M), batch 16; D: C at batch 64;
 #     3000 steps each, or as many as the call's time allows (train.time_limit_s).
+#   bash docs/experiments/gpu_runs.sh recipe    # issue 30: D's seeds 1, 2 (D1, D2); the baselines
+#     trained as D: OpenVLA-like (AR), CogACT-like (SH)
+#   bash docs/experiments/gpu_runs.sh orderings # issue 30: D at 6000 steps (E); the paper's
+#     orderings at D's recipe: 1 shared block (K1), L_slow off (NS), slow:fast 1:1 (R1)
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
