@@ -9,11 +9,12 @@ state and action (map a depth or point-cloud feature in the entry to turn them o
 fisjax/data/lerobot.py).
 """
 
-import importlib.util
 import json
 import os
 
 import ml_collections
+
+from fisjax.config import load_config
 
 DATA_DIR = "~/.cache/huggingface/lerobot"  # the folder holding <DATASET>/meta/info.json
 DATASET = "my_user/my_robot_dataset"  # the dataset's repo id (its folder under DATA_DIR)
@@ -22,11 +23,7 @@ CAMERAS = {"front": "observation.images.front"}  # model camera -> the dataset's
 
 def _base(arg):
   name = "tiny.py" if arg == "tiny" else "fis7b.py"
-  path = os.path.join(os.path.dirname(__file__), name)
-  spec = importlib.util.spec_from_file_location(f"fisjax_config_{name[:-3]}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  return load_config(os.path.join(os.path.dirname(__file__), name))
 
 
 def _vector_size(info: dict, key: str, default: int) -> int:

@@ -9,10 +9,11 @@ OpenVLA's 8-D encoding; fisjax.data.register_mapping for your own).
 flows). Point clouds are off: the OXE datasets have no camera calibration.
 """
 
-import importlib.util
 import os
 
 import ml_collections
+
+from fisjax.config import load_config
 
 DATA_DIR = "data/oxe"  # the tfds data directory holding <DATASET>/<version>/
 DATASET = "bridge_orig"  # the dataset's folder name (and its mapping's name)
@@ -21,11 +22,7 @@ CAMERAS = ("front",)  # which of the mapping's cameras the model sees: front, se
 
 def _base(arg):
   name = "tiny.py" if arg == "tiny" else "fis7b.py"
-  path = os.path.join(os.path.dirname(__file__), name)
-  spec = importlib.util.spec_from_file_location(f"fisjax_config_{name[:-3]}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  return load_config(os.path.join(os.path.dirname(__file__), name))
 
 
 def get_config(arg: str | None = None):

@@ -10,18 +10,16 @@ fine-tuning recipe (CHEN-H01/Fast-in-Slow ``train.sh`` over ``conf/vla.py``'s
 ``prism-dinosiglip-224px+oxe+diffusion``), where it differs from ours: see :func:`_finetune`.
 """
 
-import importlib.util
 import os
 
 import ml_collections
 
+from fisjax.config import load_config
+
 
 def _tiny(arg):
-  path = os.path.join(os.path.dirname(__file__), "tiny.py")
-  spec = importlib.util.spec_from_file_location("fisjax_config_tiny", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg)
+  tiny = os.path.join(os.path.dirname(__file__), "tiny.py")
+  return load_config(f"{tiny}:{arg}" if arg else tiny)
 
 
 def _finetune(config):

@@ -8,16 +8,14 @@ steps; results and their cost in docs/results.md ("On one GPU") and
 docs/experiments/gpu_scaling.md. The evaluation runs on the CPU as well.
 """
 
-import importlib.util
 import os
+
+from fisjax.config import load_config
 
 
 def _tiny(arg):
-  path = os.path.join(os.path.dirname(__file__), "tiny.py")
-  spec = importlib.util.spec_from_file_location("fisjax_config_tiny", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg)
+  tiny = os.path.join(os.path.dirname(__file__), "tiny.py")
+  return load_config(f"{tiny}:{arg}" if arg else tiny)
 
 
 def get_config(arg: str | None = None):
