@@ -49,20 +49,16 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
     FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="$BIG"
            [D]="$BIG --config.data.batch_size=64") ;;
-  recipe)  # D's recipe: its seeds 1 and 2, and the two baselines trained the same way
+  recipe)  # configs/sim_gpu.py (= D at 3000 steps): D's seeds 1, 2; the baselines trained as D
     NAMES="D1 D2 AR SH"
-    for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
-    FLAGS=([D1]="$BIG --config.data.batch_size=64 --config.seed=1"
-           [D2]="$BIG --config.data.batch_size=64 --config.seed=2"
-           [AR]="$BIG --config.data.batch_size=64 --config.model.variant=autoregressive"
-           [SH]="$BIG --config.data.batch_size=64 --config.model.variant=separate_head") ;;
-  orderings)  # D's recipe at twice the steps, and three of the paper's orderings at seed 0
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([D1]="--config.seed=1" [D2]="--config.seed=2"
+           [AR]="--config.model.variant=autoregressive" [SH]="--config.model.variant=separate_head") ;;
+  orderings)  # D at twice the steps (E), and three of the paper's orderings at D's recipe
     NAMES="E K1 NS R1"
-    for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
-    FLAGS=([E]="$BIG --config.data.batch_size=64"
-           [K1]="$BIG --config.data.batch_size=64 --config.model.s1_blocks=1"
-           [NS]="$BIG --config.data.batch_size=64 --config.model.loss.use_slow=False"
-           [R1]="$BIG --config.data.batch_size=64 --config.model.slow_fast_ratio=1") ;;
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([E]="" [K1]="--config.model.s1_blocks=1" [NS]="--config.model.loss.use_slow=False"
+           [R1]="--config.model.slow_fast_ratio=1") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
