@@ -4,7 +4,7 @@
 # with the main job's protocol (eval.py, 20 episodes x 3 seeds x 10 tasks).
 #
 #   bash docs/experiments/gpu_runs.sh scaling   # issue 5: "steps, batch or model size?"
-#     A: configs/tiny.py as is (batch 16); B: batch 64; C: a larger model (towers 128 wide x 4
+#     A: configs/tiny.py as is (batch 16); B: batch 64; C: sim_gpu.py's model (towers 128 x 4
 #     blocks, LLM 256 wide x 6 blocks: 7.6 M params against 3.0 M), batch 16; D: C at batch 64;
 #     3000 steps each, or as many as the call's time allows (train.time_limit_s).
 #   bash docs/experiments/gpu_runs.sh recipe    # issue 30: D's seeds 1, 2 (D1, D2); the baselines
@@ -38,22 +38,19 @@ for d in .gpudata/*/ /tmp/gpudata/*/; do [ -d "$d" ] && ln -sfn "$(realpath "$d"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
 R=/tmp/runs; mkdir -p $R
 COMMON="--config.model.pointcloud.fps=auto --config.train.tensorboard=False"
-BIG="--config.model.vision.siglip.width=128 --config.model.vision.siglip.mlp_dim=512
-     --config.model.vision.siglip.depth=4 --config.model.vision.dino.width=128
-     --config.model.vision.dino.mlp_dim=512 --config.model.vision.dino.depth=4
-     --config.model.llm.width=256 --config.model.llm.mlp_dim=768 --config.model.llm.depth=6"
 declare -A CONFIG FLAGS
 case "$EXPERIMENT" in
-  scaling)
+  scaling)  # C and D: configs/sim_gpu.py's larger model (D is that config at 3000 steps)
     NAMES="A B C D"
-    for n in $NAMES; do CONFIG[$n]=configs/tiny.py; done
-    FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="$BIG"
-           [D]="$BIG --config.data.batch_size=64") ;;
+    CONFIG=([A]=configs/tiny.py [B]=configs/tiny.py
+            [C]=configs/sim_gpu.py [D]=configs/sim_gpu.py)
+    FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="--config.data.batch_size=16" [D]="") ;;
   recipe)  # configs/sim_gpu.py (= D at 3000 steps): D's seeds 1, 2; the baselines trained as D
     NAMES="D1 D2 AR SH"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([D1]="--config.seed=1" [D2]="--config.seed=2"
-           [AR]="--config.model.variant=autoregressive" [SH]="--config.model.variant=separate_head") ;;
+           [AR]="--config.model.variant=autoregressive"
+           [SH]="--config.model.variant=separate_head") ;;
   orderings)  # D at twice the steps (E), and three of the paper's orderings at D's recipe
     NAMES="E K1 NS R1"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
@@ -62,7 +59,8 @@ case "$EXPERIMENT" in
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
-  *) echo "gpu_runs.sh: expected scaling, recipe, orderings or oracle, got $EXPERIMENT" >&2; exit 2 ;;
+  *) echo "gpu_runs.sh: expected scaling, recipe, orderings or oracle, got $EXPERIMENT" >&2
+     exit 2 ;;
 esac
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
 
@@ -77,8 +75,9 @@ train() {  # name steps
 # Each run its steps (one schedule), stopped with a checkpoint by train.time_limit_s where the
 # call's time would run out first. Three runs side by side on an H200 (2026-12-21): 323 s of
 # start-up and compile for 80 steps each, then 17.7 (A), 30.2 (B) and 29.2 (C) steps/s.
-declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [AR]=3000 [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [O0]=${STEPS:-800} [O1]=${STEPS:-800}
-                      [O2]=${STEPS:-800})
+declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [AR]=3000
+                      [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [O0]=${STEPS:-800}
+                      [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"

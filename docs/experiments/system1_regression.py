@@ -43,14 +43,18 @@ class FiSRegression(fis.FiS):
     return super().fast_loss(params, s2, s1_obs, actions, action_mask, jnp.full_like(t, last),
                              jnp.zeros_like(noise), rng_points)
 
-  def _denoise(self, params, prefix, rng, batch):
-    """The x0 estimate at t = T-1 from noise-free tokens (what L_fast trained), for system1
-    and refresh alike."""
-    del rng
+  def _noise_free_head(self, params, prefix, batch):
+    """[B, H, head width] System 1's head on noise-free action tokens (x_t = 0, t = T-1)."""
     c = self.config
     x = jnp.zeros((batch, 1, c.action_chunk, c.action_dim), jnp.float32)
     t = jnp.full((batch, 1), c.diffusion.num_timesteps - 1, jnp.int32)
     return self.apply(params, prefix, t, x, method=fis.FiSVLA.system1_denoise)[:, 0]
+
+  def _denoise(self, params, prefix, rng, batch):
+    """The x0 estimate at t = T-1 from noise-free tokens (what L_fast trained), for system1
+    and refresh alike."""
+    del rng
+    return self._noise_free_head(params, prefix, batch)
 
 
 class FiSBinnedVLA(fis.FiSVLA):
@@ -79,10 +83,8 @@ class FiSBinned(FiSRegression):
   def _logits(self, params, prefix, batch):
     """[B, H, A, 255] float32 bin logits of the noise-free tokens."""
     c = self.config
-    x = jnp.zeros((batch, 1, c.action_chunk, c.action_dim), jnp.float32)
-    t = jnp.full((batch, 1), c.diffusion.num_timesteps - 1, jnp.int32)
-    out = self.apply(params, prefix, t, x, method=fis.FiSVLA.system1_denoise)[:, 0]
-    return out.reshape(batch, c.action_chunk, c.action_dim, -1)
+    return self._noise_free_head(params, prefix, batch).reshape(
+        batch, c.action_chunk, c.action_dim, -1)
 
   def fast_loss(self, params, s2, s1_obs, actions, action_mask, t, noise, rng_points=None):
     del t, noise
