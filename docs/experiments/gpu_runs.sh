@@ -106,10 +106,14 @@ sleep 1; wait
 echo "training done at $(elapsed) s"
 
 # Policy-only checkpoints (latest step) and the logs back through $OUT.
+# A resumed run (the same command again on a warm machine) exports afresh: the exporter refuses
+# a folder that holds checkpoints, and an old export must not come back as the new one.
 for n in $NAMES; do
+  rm -rf /tmp/export/$n /tmp/export/$n.tar
   python3 -m fisjax.training.checkpoint --workdir $R/$n --out /tmp/export/$n \
-    && cp $R/$n/metrics.jsonl /tmp/export/$n/ && cp $R/$n.log /tmp/export/$n/train.log
-  tar -C /tmp/export -cf /tmp/export/$n.tar $n && split -b 15M /tmp/export/$n.tar "$OUT/$n.tar.part-"
+    && cp $R/$n/metrics.jsonl /tmp/export/$n/ && cp $R/$n.log /tmp/export/$n/train.log \
+    && tar -C /tmp/export -cf /tmp/export/$n.tar $n \
+    && split -b 15M /tmp/export/$n.tar "$OUT/$n.tar.part-" || echo "run $n: no export" >&2
 done
 (cd $R && tar -czf "$OUT/logs.tgz" *.log)
 for n in $NAMES; do tail -n 2 $R/$n.log; done
