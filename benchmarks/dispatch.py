@@ -14,9 +14,10 @@ whole tree, as the runner passed it until issue 31) and "after":
 - ``check_obs``: the observation check in full and cached by shape signature;
 - ``runner.act``: one synchronous control step of :class:`fisjax.inference.Runner` at 1:n,
   ``fast_path=False`` (``ControlLoop.step`` on the whole tree, schedule read back) and the fast
-  path (one call a step, the schedule on the host, each kind of step handed its leaves), the two
-  runners in lockstep, per kind of step (refresh, System 1 on the cached latent), and the fast
-  path's program alone on the same arguments (``act`` minus it is the runner's Python).
+  path (one call a step, the schedule on the host, each kind of step handed its leaves) and the
+  fast path with ``stack_params=True`` (the leaves in a few stacked buffers), the runners in
+  lockstep, per kind of step (refresh, System 1 on the cached latent), and each fast path's
+  program alone on the same arguments (``act`` minus it is the runner's Python).
 
 The calls of a group are timed in turn every iteration, so that the load of the shared machine
 falls on each alike.
@@ -33,7 +34,6 @@ import fisjax  # isort: skip  (sets XLA flags before JAX starts)
 import argparse
 import json
 import platform
-import re
 import time
 
 import jax
@@ -42,6 +42,7 @@ import numpy as np
 
 from fisjax import compile_cache
 from fisjax.inference import Runner, make_policy_fn
+from fisjax.inference.runner import stack_leaves
 
 #: fis7b with tiny widths (depths, stages and modules as fis7b).
 TINY_WIDTHS = {
@@ -115,17 +116,14 @@ def main(argv=None) -> dict:
 
   x = jnp.zeros(())
   empty = jax.jit(lambda p_, x_: x_ + 1, keep_unused=True)
-  # A layout not made: the leaves of repeated blocks stacked (one array per path with the block
-  # index left out), the count of buffers a call would then pass.
-  stacked = {re.sub(r"block_\d+", "block", jax.tree_util.keystr(path))
-             for path, _ in jax.tree_util.tree_flatten_with_path(s1_tree)[0]}
-  counts["system1, blocks stacked"] = len(stacked)
+  # System 1's leaves grouped by shape and dtype into stacked buffers (Runner(stack_params=True)).
+  s1_stacked, _ = stack_leaves(list(s1_flat))
+  counts["system1, stacked buffers"] = len(s1_stacked)
   rows = paired_ms({
       "before: empty, whole tree": lambda: empty(params, x),
       "after: empty, System 1's subtree": lambda: empty(s1_tree, x),
       "after: empty, its leaves as a flat tuple": lambda: empty(s1_flat, x),
-      f"empty, {len(stacked)} leaves (System 1's, blocks stacked)":
-          lambda: empty(s1_flat[:len(stacked)], x),
+      f"after: empty, its {len(s1_stacked)} stacked buffers": lambda: empty(s1_stacked, x),
       "empty, no params": lambda: empty(None, x)}, args.iters)
 
   def system1_flat(flat, o, a, k):
@@ -150,7 +148,9 @@ def main(argv=None) -> dict:
   # The two runners in lockstep (the same schedule), each step timed per kind; after the fast
   # step its program alone on the same arguments: the rest of act is the runner's Python.
   old, new = Runner(pf, params, fast_path=False), Runner(pf, params)
-  for r in (old, new):
+  stacked = Runner(pf, params, stack_params=True)
+  counts["runner, stacked buffers"] = len(stacked._programs["refresh"][1])
+  for r in (old, new, stacked):
     r.reset("close the box")
     for _ in range(2 * mc.slow_fast_ratio):  # compile every branch of the schedule
       r.act(robot)
@@ -166,12 +166,21 @@ def main(argv=None) -> dict:
     program, flat = new._programs[kind]
     jax.block_until_ready(program(flat, new._state, obs))
     t3 = time.perf_counter()
+    stacked.act(robot)
+    t4 = time.perf_counter()
+    program, buffers = stacked._programs[kind]
+    jax.block_until_ready(program(buffers, stacked._state, obs))
+    t5 = time.perf_counter()
     for name, t in ((f"before: runner.act, {kind} steps, fast_path=False", t1 - t0),
                     (f"after: runner.act, {kind} steps, fast path", t2 - t1),
                     (f"after: its program alone, {kind} steps", t3 - t2),
                     (f"after: act minus its program, {kind} steps", (t2 - t1) - (t3 - t2)),
+                    (f"stacked: runner.act, {kind} steps", t4 - t3),
+                    (f"stacked: its program alone, {kind} steps", t5 - t4),
+                    (f"stacked: act minus its program, {kind} steps", (t4 - t3) - (t5 - t4)),
                     ("before: runner.act (1:n), fast_path=False", t1 - t0),
-                    ("after: runner.act (1:n), fast path", t2 - t1)):
+                    ("after: runner.act (1:n), fast path", t2 - t1),
+                    ("stacked: runner.act (1:n), stack_params=True", t4 - t3)):
       times.setdefault(name, []).append(t)
   rows.update({name: stats_ms(t) for name, t in sorted(times.items())})
 

@@ -16,6 +16,7 @@ from _model_testing import random_params
 
 from fisjax import models
 from fisjax.inference import policy as policy_lib
+from fisjax.inference import runner as runner_lib
 from fisjax.inference.runner import Runner
 
 
@@ -59,21 +60,42 @@ def test_each_system_given_only_its_params_gives_the_same_output(setup):
     models.select_params(params, ("llm/block_9",))
 
 
-@pytest.mark.slow  # ~2 min on 2 CPU cores: the previous path's program and the fast path's two
+def test_stacked_leaves_give_back_each_leaf():
+  rng = np.random.default_rng(0)
+  leaves = [rng.normal(size=(3, 2)).astype(np.float32), rng.normal(size=(4,)).astype(np.float32),
+            rng.normal(size=(3, 2)).astype(np.float32), np.arange(6, dtype=np.int32).reshape(3, 2),
+            rng.normal(size=(3, 2)).astype(np.float32)]
+  buffers, index = runner_lib.stack_leaves([jax.numpy.asarray(x) for x in leaves])
+  # Grouped by shape and dtype: the three [3, 2] float32 leaves in one buffer, the rest alone.
+  assert [b.shape for b in buffers] == [(3, 3, 2), (4,), (3, 2)]
+  assert index == ((0, 0), (1, None), (0, 1), (2, None), (0, 2))
+  back = jax.jit(runner_lib.unstack_leaves, static_argnums=1)(buffers, index)
+  for got, want in zip(back, leaves, strict=True):
+    assert got.dtype == want.dtype
+    np.testing.assert_array_equal(np.asarray(got), want)
+
+
+@pytest.mark.slow  # ~3 min on 2 CPU cores: five programs (the previous path's, two per fast path)
 def test_fast_path_gives_the_previous_paths_actions(setup):
   # 1:2 with H = 2 open loop: steps of every kind (refresh at 0 and 4, System 1 on the cached
   # latent at 2 and 6, the chunk's second action at the odd steps).
   c, pf, params = setup["config"].model, setup["pf"], setup["params"]
   runs = {}
-  for fast in (False, True):
-    runner = Runner(pf, params, fast_path=fast, slow_fast_ratio=2, rng=jax.random.PRNGKey(7))
+  for path in ("previous", "fast", "stacked"):
+    runner = Runner(pf, params, fast_path=path != "previous", stack_params=path == "stacked",
+                    slow_fast_ratio=2, rng=jax.random.PRNGKey(7))
     runner.reset("close the box")
     actions = np.stack([runner.act(pfx.robot_obs(c, None, seed=t)) for t in range(8)])
-    runs[fast] = actions, [(e["system1"], e["latent_step"]) for e in runner.log]
+    runs[path] = actions, [(e["system1"], e["latent_step"]) for e in runner.log]
     assert runner.system2_calls == 2
-  np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=1e-5, atol=1e-6)
-  assert runs[True][1] == runs[False][1] == [(True, 0), (False, 0), (True, 0), (False, 0),
-                                              (True, 4), (False, 4), (True, 4), (False, 4)]
+  np.testing.assert_allclose(runs["fast"][0], runs["previous"][0], rtol=1e-5, atol=1e-6)
+  # Slices of a stacked buffer are the leaves themselves: the same programs' arithmetic.
+  np.testing.assert_allclose(runs["stacked"][0], runs["fast"][0], rtol=1e-6, atol=1e-7)
+  assert runs["fast"][1] == runs["previous"][1] == runs["stacked"][1] == [
+      (True, 0), (False, 0), (True, 0), (False, 0), (True, 4), (False, 4), (True, 4), (False, 4)]
+  # Each kind of step is handed the same few stacked buffers, not a buffer per leaf.
+  (_, refresh), (_, system1) = runner._programs["refresh"], runner._programs["system1"]
+  assert refresh is system1 and len(refresh) < len(jax.tree.leaves(params)) / 4
   # The observation check is cached by shape, its value checks are not.
   obs = pfx.robot_obs(c, None)
   obs["state"][0] = np.nan

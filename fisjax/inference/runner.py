@@ -303,6 +303,33 @@ class ControlLoop:
 # One real robot.
 
 
+def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | None], ...]]:
+  """``leaves`` grouped by shape and dtype, each group of two or more stacked into one buffer:
+  ``(buffers, index)`` with ``leaves[j] == buffers[g][i]`` for ``(g, i) = index[j]`` (``i``
+  None: a leaf alone in its group, passed as it is). fis7b's 1,175 params leaves become ~60
+  buffers (a call's host cost is ~1 µs per buffer); the stacked copies take the leaves' memory a
+  second time."""
+  groups: dict = {}
+  for j, x in enumerate(leaves):
+    groups.setdefault((tuple(x.shape), jnp.dtype(x.dtype)), []).append(j)
+  buffers, index = [], [None] * len(leaves)
+  for members in groups.values():
+    g = len(buffers)
+    if len(members) == 1:
+      buffers.append(leaves[members[0]])
+      index[members[0]] = (g, None)
+      continue
+    buffers.append(jnp.stack([leaves[j] for j in members]))
+    for i, j in enumerate(members):
+      index[j] = (g, i)
+  return tuple(buffers), tuple(index)
+
+
+def unstack_leaves(buffers, index) -> list:
+  """The leaves of :func:`stack_leaves`, back out of ``buffers`` (static slices, traced)."""
+  return [buffers[g] if i is None else buffers[g][i] for g, i in index]
+
+
 def _select(policy, params, system: str):
   """``policy.select_params(params, system)``: the subtree that pass reads (a stub policy
   without the method: the whole tree)."""
@@ -407,6 +434,11 @@ class Runner:
     system2_device: async only: where System 2 runs; default the second local device if there
       is one, else the same device as System 1.
     rng: PRNG key (default ``PRNGKey(0)``).
+    stack_params: fast path only: the programs read their params out of a few stacked buffers
+      (:func:`stack_leaves`, made once here) instead of a buffer per leaf, so a call passes ~60
+      buffers, not ~1,200. Costs the params' memory a second time; on XLA:CPU each slice of a
+      stack is copied before its matmul (docs/benchmarks.md, "Dispatch"), so it pays only
+      where the kernels are tiny or slicing is free.
     fast_path: synchronous only: one device call per control step with the schedule decided on
       the host's counters (the same as the carry's), a program per kind of step (refresh,
       System 1 on the cached latent, emit only) compiled at the first ``act``, each handed
@@ -425,7 +457,8 @@ class Runner:
 
   def __init__(self, policy, params, *, asynchronous: bool = False,
                max_staleness: int | None = None, system2_device=None,
-               rng: jax.Array | None = None, fast_path: bool = True, **loop_options):
+               rng: jax.Array | None = None, fast_path: bool = True,
+               stack_params: bool = False, **loop_options):
     self.policy, self.params = policy, params
     self.loop = ControlLoop(policy, **loop_options)
     self.asynchronous = bool(asynchronous)
@@ -442,6 +475,7 @@ class Runner:
     self._obs_fn = jax.jit(self._prepare)
     self.fast_path = bool(fast_path) and not self.asynchronous
     # kind of step -> (jitted program, the params leaves it reads); see _fast_programs.
+    self.stack_params = bool(stack_params) and self.fast_path
     self._programs = self._fast_programs(policy, params) if self.fast_path else {}
     self._worker = None
     if self.asynchronous:
@@ -467,26 +501,38 @@ class Runner:
     ``"refresh"`` (both systems), ``"system1"`` (on the cached latent, when ``n > 1``) and
     ``"emit"`` (the chunk's next action, open loop with ``execute > 1``). ``program(leaves,
     state, obs)`` takes the selected params as one flat tuple (the tree is flattened here, once)
-    and one robot's observation, and returns ``(state, action [A])``."""
+    and one robot's observation, and returns ``(state, action [A])``. With ``stack_params``
+    every kind is handed the same few buffers (:func:`stack_leaves` over the union of the
+    kinds' leaves) and slices its own leaves out of them."""
     loop = self.loop
     kinds = {"refresh": (True, True, "refresh")}
     if loop.n > 1:
       kinds["system1"] = (True, False, "system1")
     if not loop.temporal_ensemble and loop.execute > 1:
       kinds["emit"] = (False, False, None)
-    out = {}
-    for kind, (run1, run2, system) in kinds.items():
+    flat = {}
+    for kind, (_, _, system) in kinds.items():
       sub = None if system is None else _select(policy, params, system)
-      leaves, treedef = jax.tree_util.tree_flatten(sub)
+      flat[kind] = jax.tree_util.tree_flatten(sub)
+    if self.stack_params:  # the kinds share leaves (System 1's are refresh's): each stacked once
+      union = {id(x): x for leaves, _ in flat.values() for x in leaves}
+      position = {key: j for j, key in enumerate(union)}
+      buffers, index = stack_leaves(list(union.values()))
+    out = {}
+    for kind, (run1, run2, _) in kinds.items():
+      leaves, treedef = flat[kind]
+      stacked = self.stack_params and bool(leaves)  # emit reads no params: handed none
+      where = tuple(index[position[id(x)]] for x in leaves) if stacked else None
 
-      def program(leaves, state, obs, treedef=treedef, run1=run1, run2=run2):
-        batched = jax.tree.map(lambda x: jnp.asarray(x)[None], obs)
+      def program(args, state, obs, treedef=treedef, where=where, run1=run1, run2=run2):
+        leaves = args if where is None else unstack_leaves(args, where)
+        batched = jax.tree.map(lambda a: jnp.asarray(a)[None], obs)
         state, action, _ = loop.scheduled_step(jax.tree_util.tree_unflatten(treedef, leaves),
                                                state, batched, run1, run2)
         return state, action[0]
 
       program.__name__ = f"control_step_{kind}"
-      out[kind] = (jax.jit(program), tuple(leaves))
+      out[kind] = (jax.jit(program), buffers if stacked else tuple(leaves))
     return out
 
   def _system1_step(self, params, state, model_obs, aux, latent_step, k1, robot_state):
