@@ -13,6 +13,8 @@ process and one run so that they compare as ratios on a noisy shared machine:
 - ``sync 1:n``: the paper's schedule: System 2 every ``n`` steps, in the control thread.
 - ``async 1:n``: System 2 in a background thread (second device if there is one), System 1
   never waits for it unless its latent would be older than ``max_staleness`` steps.
+- ``sync 1:n, stacked params``: ``sync 1:n`` with ``stack_params=True`` (the programs read their
+  params out of a few stacked buffers instead of one buffer per leaf).
 
 Control Hz = ``act`` calls per second; actions/s = actions System 1 produced per second
 (``action_chunk`` per call). Random params of the config's shapes (speed does not depend on the
@@ -42,6 +44,9 @@ _STEPS = flags.DEFINE_integer("steps", 48, "Timed control steps per row (a multi
 _WARMUP = flags.DEFINE_integer("warmup", 8, "Untimed control steps per row (after compiling).")
 _RATIO = flags.DEFINE_integer("ratio", None, "n of the 1:n rows; default model.slow_fast_ratio.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions per row; the median is shown.")
+_ROWS = flags.DEFINE_string("rows", "", "Comma-separated row names to run (e.g. 'sync 1:4,sync "
+                            "1:4, stacked params' as 'sync,stacked'); default all. Keys: "
+                            "sync1, sync, async, stacked.")
 _PARAMS_DTYPE = flags.DEFINE_string(
     "params_dtype", "", "Store the float params in this dtype (e.g. bfloat16, as a GPU policy "
     "would be served); default: as init_params makes them (float32).")
@@ -103,17 +108,22 @@ def main(argv):
   policy_fn = policy_lib.make_policy_fn(config, synthetic_stats(m))
   obs = robot_obs(m)
   rows = {}
-  for name, options in (("sync 1:1", dict(slow_fast_ratio=1)),
-                        (f"sync 1:{n}", dict(slow_fast_ratio=n)),
-                        (f"async 1:{n}", dict(slow_fast_ratio=n, asynchronous=True))):
+  every = {"sync1": ("sync 1:1", dict(slow_fast_ratio=1)),
+           "sync": (f"sync 1:{n}", dict(slow_fast_ratio=n)),
+           "async": (f"async 1:{n}", dict(slow_fast_ratio=n, asynchronous=True)),
+           "stacked": (f"sync 1:{n}, stacked params", dict(slow_fast_ratio=n, stack_params=True))}
+  keys = [k.strip() for k in _ROWS.value.split(",") if k.strip()] or list(every)
+  if unknown := [k for k in keys if k not in every]:
+    raise ValueError(f"--rows: expected keys of {sorted(every)}, got {unknown}")
+  for name, options in (every[k] for k in keys):
     with Runner(policy_fn, params, **options) as runner:
       rows[name] = time_runner(runner, obs, _STEPS.value, _WARMUP.value, _REPEATS.value)
       if runner.asynchronous:
         rows[name]["max_staleness"] = runner.max_staleness
     print(name, rows[name], flush=True)
-  base = rows["sync 1:1"]["control_hz"]
+  base = rows[next(iter(rows))]["control_hz"]  # the first row run (sync 1:1 by default)
   for r in rows.values():
-    r["speedup_vs_sync_1_1"] = round(r["control_hz"] / base, 2)
+    r["speedup_vs_first"] = round(r["control_hz"] / base, 2)
   result = {
       **fisjax.utils.run_info(),
       "action_chunk": int(m.action_chunk),
@@ -121,10 +131,10 @@ def main(argv):
       "rows": rows,
   }
   print(json.dumps(result, indent=1))
-  print("| runner | control Hz | actions/s | x sync 1:1 | max latent age | waits |")
+  print(f"| runner | control Hz | actions/s | x {next(iter(rows))} | max latent age | waits |")
   print("|---|---|---|---|---|---|")
   for name, r in rows.items():
-    print(f"| {name} | {r['control_hz']} | {r['actions_per_s']} | {r['speedup_vs_sync_1_1']} | "
+    print(f"| {name} | {r['control_hz']} | {r['actions_per_s']} | {r['speedup_vs_first']} | "
           f"{r['max_latent_age']} | {r['waited_steps']} |")
 
 

@@ -14,11 +14,9 @@ One run measures, on the same device:
    tokens), a refreshing step (``sampling.refresh_fn``: both on one obs, vision once), their
    pieces, and the control loop as a robot runs it (a refreshing step every ``slow_fast_ratio``
    steps, System 1 alone at the others, each step waiting for its actions; also with System 2
-   and System 1 as separate calls), for action chunks 1 and 8; and the loop as
-   ``fisjax.inference.Runner.act`` runs it (chunk 1), its params per leaf and stacked.
-   ``--variants`` adds runs with other options (cuDNN attention, the Pallas FPS, points in their
-   own tower pass), each against the first in the same process; ``--profile`` adds where the
-   time goes.
+   and System 1 as separate calls), for action chunks 1 and 8. ``--variants`` adds runs with
+   other options (cuDNN attention, the Pallas FPS, points in their own tower pass), each against
+   the first in the same process; ``--profile`` adds where the time goes.
 2. The reference built as the official code builds it (CloudEngineHub/Fast-in-Slow,
    ``FiSvla.predict_action`` / ``PrismaticVLM``): PyTorch eager, bf16, timm
    ``vit_large_patch14_reg4_dinov2`` and ``vit_so400m_patch14_siglip_224`` (features of the
@@ -96,8 +94,6 @@ def parse_args(argv=None):
   p.add_argument("--compiled-chunks", default="1", help="chunks the compiled reference runs")
   p.add_argument("--no-train", action="store_true", help="skip the training benchmark")
   p.add_argument("--no-inference", action="store_true", help="skip fisjax inference")
-  p.add_argument("--no-runner", action="store_true",
-                 help="skip the Runner's control loop (per-leaf and stacked params)")
   p.add_argument("--no-pieces", action="store_true",
                  help="skip timing System 1's and System 2's pieces alone (saves ~1 min of "
                       "compiles)")
@@ -535,46 +531,6 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
   log(f"  control step, (refresh + {n - 1} x S1) / {n} from the medians  "
       f"{r['step_amortised_ms']:8.3f} ms")
   use_attention("xla")
-  return r
-
-
-def fisjax_runner(params, config) -> dict:
-  """The control loop through :class:`fisjax.inference.Runner` (what a robot's code calls:
-  the fast path, each kind of step handed only the params it reads), its params as one buffer
-  per leaf and stacked (``stack_params=True``), the two runners in lockstep: per-step wall time
-  of ``act`` (observation check, one call, the action read back) by kind of step."""
-  from benchmarks.dispatch import identity_stats
-  from fisjax.inference import Runner, make_policy_fn
-
-  mc = config.model
-  pf = make_policy_fn(config, identity_stats(mc.action_dim))
-  robot = {k: np.asarray(v[0]) for k, v in random_obs(mc, 0, ARGS.prompt_len).items()
-           if k in ("images", "point_cloud", "state")}
-  robot["images"] = {cam: robot["images"][i] for i, cam in enumerate(mc.cameras)}
-  runners = {"fast path": Runner(pf, params), "stacked": Runner(pf, params, stack_params=True)}
-  r = {"buffers": {name: len(run._programs["refresh"][1]) for name, run in runners.items()}}
-  for run in runners.values():
-    run.reset("close the box")
-    for _ in range(2 * mc.slow_fast_ratio + ARGS.warmup):  # every kind compiled, then warm
-      run.act(robot)
-  times: dict = {}
-  for _ in range(ARGS.loop_steps):
-    for name, run in runners.items():
-      t0 = time.perf_counter()
-      run.act(robot)
-      dt = time.perf_counter() - t0
-      e = run.log[-1]
-      kind = "refresh" if e["latent_step"] == e["step"] else "system1"
-      times.setdefault(f"{name}, {kind} steps", []).append(dt)
-      times.setdefault(f"{name}, every step", []).append(dt)
-  log(f"\nRunner.act (1:{mc.slow_fast_ratio}, chunk {mc.action_chunk}), buffers a refresh "
-      f"call passes: {r['buffers']}")
-  for name, t in times.items():
-    r[name] = {"ms": float(np.median(t) * 1e3), "mean_ms": float(np.mean(t) * 1e3),
-               "n": len(t)}
-    log(f"  {name:<36s} {r[name]['ms']:8.3f} ms median, {r[name]['mean_ms']:8.3f} mean")
-  for name in runners:
-    r[f"{name} hz"] = 1e3 / r[f"{name}, every step"]["mean_ms"]
   return r
 
 
@@ -1020,9 +976,6 @@ def main():
     params = random_bf16_params(model_config(1))
     log(f"\nrandom bf16 params: {fisjax.count_params(params) / 1e9:.2f} B, made on {dev} in "
         f"{time.perf_counter() - t0:.1f} s")
-  if params is not None and not ARGS.no_runner:
-    RESULTS["runner"] = fisjax_runner(params, model_config(1))
-    save()
   for vi, variant in enumerate(variants if params is not None else []):
     if vi == 1 and not ARGS.no_reference and "eager" in REFERENCES:
       RESULTS["reference"] = reference_inference(chunks)
@@ -1089,10 +1042,6 @@ def summary():
              if rc else "")
           + (f"; compiled reference {cc['hz']:.1f} Hz, fisjax/compiled {r['hz'] / cc['hz']:.2f}x"
              if cc else ""))
-  run = RESULTS.get("runner")
-  if run:
-    log(f"Runner.act, chunk 1: {run['fast path hz']:.1f} Hz (one buffer per leaf), "
-        f"{run['stacked hz']:.1f} Hz (stack_params=True, {run['buffers']['stacked']} buffers)")
   tr = RESULTS.get("train")
   if tr and "step_ms" in tr:
     log(f"train (llm.depth={tr['llm_depth']}, batch {tr['batch']}): {tr['step_ms']:.1f} ms/step, "

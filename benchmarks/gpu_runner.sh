@@ -1,6 +1,7 @@
 #!/bin/bash
 # One device call (<= 10 min): fis7b through the product's control loop and server, bf16 params:
-#   1. Runner.act back to back, sync 1:1, sync 1:4, async 1:4 (benchmarks/control_frequency.py);
+#   1. Runner.act back to back, sync 1:1, sync 1:4, async 1:4, sync 1:4 with stacked params
+#      (benchmarks/control_frequency.py);
 #   2. the policy server's added latency over the in-process call (benchmarks/serve_latency.py).
 # Run from the repo root with the wheels of fisjax's dependencies missing there in .whl:
 #   device run, carry [".whl"], command "bash benchmarks/gpu_runner.sh"
@@ -9,6 +10,7 @@ source benchmarks/gpu_env.sh
 set -o pipefail
 timeout 300 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --params_dtype bfloat16 --steps 40 --repeats 3 \
+  --rows sync1,sync,async,stacked \
   2>&1 | tee "$OUT/control_frequency.log"
 timeout 270 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --requests 200 2>&1 | tee "$OUT/serve.log"
