@@ -16,6 +16,10 @@
 #     E with image augmentation (AUG: random shift + colour jitter)
 #   bash docs/experiments/gpu_runs.sh data      # issue 30: E on 300 demonstrations per task
 #     (.gpudata/data300, X0-X2: training seeds 0-2) and X0 with augmentation (XA)
+#   bash docs/experiments/gpu_runs.sh dagger    # issue 30: E's seeds 1, 2 (E1, E2) and E with a
+#     DAgger round beside its demonstrations (configs/sim_gpu.py:dagger, DG0, DG1: seeds 0, 1);
+#     the round (`python -m fisjax.datagen.dagger --workdir E --rollouts 100 --data-dir D`)
+#     staged into /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -28,7 +32,7 @@
 #   carry [".gpudata"], command "bash docs/experiments/gpu_runs.sh stage"  # to /tmp/gpudata
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|dagger|oracle"}
 if [ "$EXPERIMENT" = stage ]; then
   mkdir -p /tmp/gpudata && cp -r .gpudata/. /tmp/gpudata/ && du -sh /tmp/gpudata/*; exit
 fi
@@ -65,11 +69,16 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([X0]="$D300" [X1]="$D300 --config.seed=1" [X2]="$D300 --config.seed=2"
            [XA]="$D300 --config.data.augment=True") ;;
+  dagger)  # E's seeds 1, 2 and E with a DAgger round (seeds 0, 1)
+    NAMES="E1 E2 DG0 DG1"
+    CONFIG=([E1]=configs/sim_gpu.py [E2]=configs/sim_gpu.py
+            [DG0]=configs/sim_gpu.py:dagger [DG1]=configs/sim_gpu.py:dagger)
+    FLAGS=([E1]="--config.seed=1" [E2]="--config.seed=2" [DG0]="" [DG1]="--config.seed=1") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
-  *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data or oracle, got" \
-       "$EXPERIMENT" >&2
+  *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, dagger or oracle," \
+       "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
 [ -n "${SKIP_INSTALL:-}" ] || python3 -m pip install -q --no-index --no-deps --no-compile \
@@ -95,8 +104,8 @@ train() {  # name steps
 # start-up and compile for 80 steps each, then 17.7 (A), 30.2 (B) and 29.2 (C) steps/s.
 declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [AR]=3000
                       [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [E1]=6000 [E2]=6000
-                      [PC]=6000 [AUG]=6000 [X0]=6000 [X1]=6000 [X2]=6000 [XA]=6000 [O0]=${STEPS:-800}
-                      [O1]=${STEPS:-800} [O2]=${STEPS:-800})
+                      [PC]=6000 [AUG]=6000 [X0]=6000 [X1]=6000 [X2]=6000 [XA]=6000 [DG0]=6000
+                      [DG1]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
