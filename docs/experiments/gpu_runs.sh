@@ -19,7 +19,7 @@
 #   bash docs/experiments/gpu_runs.sh dagger    # issue 30: E's seeds 1, 2 (E1, E2) and E with a
 #     DAgger round beside its demonstrations (configs/sim_gpu.py:dagger, DG0, DG1: seeds 0, 1);
 #     the round (`python -m fisjax.datagen.dagger --workdir E --rollouts 100 --data-dir D`)
-#     staged into /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations
+#     staged into /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations (see below)
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -30,11 +30,15 @@
 # in $WHL (default .whl). The dataset (37 MB) and the wheels (33 MB) do not fit one call's
 # 64 MiB, so two calls on one warm machine:
 #   carry [".gpudata"], command "bash docs/experiments/gpu_runs.sh stage"  # to /tmp/gpudata
+# (a dataset over one call's limit in parts: .gpudata_a, .gpudata_b, each its own call with
+# STAGE=<folder>; the DAgger round: carry [".gpudata_dag"], STAGE=.gpudata_dag, merged into
+# /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
 EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|dagger|oracle"}
-if [ "$EXPERIMENT" = stage ]; then
-  mkdir -p /tmp/gpudata && cp -r .gpudata/. /tmp/gpudata/ && du -sh /tmp/gpudata/*; exit
+if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
+  mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
+  exit
 fi
 END_S=${END_S:-535}  # seconds into the call by which training must end (the call's limit: 600)
 T0=$(date +%s)
