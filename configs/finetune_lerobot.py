@@ -14,7 +14,7 @@ import os
 
 import ml_collections
 
-from fisjax.config import load_config
+from fisjax.config import load_sibling
 
 DATA_DIR = "~/.cache/huggingface/lerobot"  # the folder holding <DATASET>/meta/info.json
 DATASET = "my_user/my_robot_dataset"  # the dataset's repo id (its folder under DATA_DIR)
@@ -23,7 +23,7 @@ CAMERAS = {"front": "observation.images.front"}  # model camera -> the dataset's
 
 def _base(arg):
   name = "tiny.py" if arg == "tiny" else "fis7b.py"
-  return load_config(os.path.join(os.path.dirname(__file__), name))
+  return load_sibling(__file__, name)
 
 
 def _vector_size(info: dict, key: str, default: int) -> int:

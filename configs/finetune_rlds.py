@@ -9,11 +9,9 @@ OpenVLA's 8-D encoding; fisjax.data.register_mapping for your own).
 flows). Point clouds are off: the OXE datasets have no camera calibration.
 """
 
-import os
-
 import ml_collections
 
-from fisjax.config import load_config
+from fisjax.config import load_sibling
 
 DATA_DIR = "data/oxe"  # the tfds data directory holding <DATASET>/<version>/
 DATASET = "bridge_orig"  # the dataset's folder name (and its mapping's name)
@@ -22,7 +20,7 @@ CAMERAS = ("front",)  # which of the mapping's cameras the model sees: front, se
 
 def _base(arg):
   name = "tiny.py" if arg == "tiny" else "fis7b.py"
-  return load_config(os.path.join(os.path.dirname(__file__), name))
+  return load_sibling(__file__, name)
 
 
 def get_config(arg: str | None = None):

@@ -10,16 +10,9 @@ fine-tuning recipe (CHEN-H01/Fast-in-Slow ``train.sh`` over ``conf/vla.py``'s
 ``prism-dinosiglip-224px+oxe+diffusion``), where it differs from ours: see :func:`_finetune`.
 """
 
-import os
-
 import ml_collections
 
-from fisjax.config import load_config
-
-
-def _tiny(arg):
-  tiny = os.path.join(os.path.dirname(__file__), "tiny.py")
-  return load_config(f"{tiny}:{arg}" if arg else tiny)
+from fisjax.config import load_sibling
 
 
 def _finetune(config):
@@ -49,7 +42,7 @@ def get_config(arg: str | None = None):
   options = [a.strip() for a in (arg or "").split(",") if a.strip()]
   finetune = "finetune" in options
   arg = ",".join(a for a in options if a != "finetune") or None
-  config = _tiny(arg)
+  config = load_sibling(__file__, "tiny.py", arg)
   model = config.model
   model.image_size = 224  # pixels, the paper's
   model.dtype = "bfloat16"  # compute dtype; params stay float32

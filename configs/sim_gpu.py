@@ -8,19 +8,12 @@ steps; results and their cost in docs/results.md ("On one GPU") and
 docs/experiments/gpu_scaling.md. The evaluation runs on the CPU as well.
 """
 
-import os
-
-from fisjax.config import load_config
-
-
-def _tiny(arg):
-  tiny = os.path.join(os.path.dirname(__file__), "tiny.py")
-  return load_config(f"{tiny}:{arg}" if arg else tiny)
+from fisjax.config import load_sibling
 
 
 def get_config(arg: str | None = None):
   """configs/tiny.py's config for ``arg`` with the GPU recipe's sizes and schedule."""
-  config = _tiny(arg)
+  config = load_sibling(__file__, "tiny.py", arg)
   model = config.model
   for tower in (model.vision.siglip, model.vision.dino):
     tower.width, tower.depth, tower.mlp_dim = 128, 4, 512  # tiny: 96 x 3 blocks

@@ -114,6 +114,14 @@ def load_config(path: str | os.PathLike,
   return apply_overrides(config, overrides)
 
 
+def load_sibling(config_file: str, name: str, arg: str | None = None) -> ml_collections.ConfigDict:
+  """The config file ``name`` in the folder of ``config_file`` (a config's own ``__file__``),
+  its ``get_config(arg)``: how one config builds on another (``configs/sim_gpu.py`` on
+  ``tiny.py``)."""
+  path = os.path.join(os.path.dirname(os.path.abspath(config_file)), name)
+  return load_config(f"{path}:{arg}" if arg else path)
+
+
 # ------------------------------------------------------------------------------------------------
 # Command-line flags (train.py, eval.py).
 

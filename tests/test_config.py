@@ -19,6 +19,18 @@ def test_configs_load(name):
   assert config.model.image_size % config.model.vision.patch_size == 0
 
 
+def test_a_config_built_on_another_passes_its_option_on():
+  # configs/sim_gpu.py is tiny.py's config for the same option, resized: ":dagger" adds the
+  # DAgger round's dataset there as in tiny.py.
+  tiny = fisjax.load_config(os.path.join(ROOT, "configs", "tiny.py:dagger"))
+  gpu = fisjax.load_config(os.path.join(ROOT, "configs", "sim_gpu.py:dagger"))
+  assert [d.name for d in gpu.data.datasets] == [d.name for d in tiny.data.datasets] == [
+      "fisjax_sim", "fisjax_sim_dagger"]
+  assert (gpu.data.batch_size, tiny.data.batch_size) == (64, 16)
+  with pytest.raises(ValueError, match="dager"):
+    fisjax.load_config(os.path.join(ROOT, "configs", "sim_gpu.py:dager"))
+
+
 def test_bare_name_and_overrides():
   config = fisjax.load_config("tiny", {"model.s1_blocks": 3, "train": {"steps": 7}})
   assert config.model.s1_blocks == 3 and config.train.steps == 7
