@@ -27,7 +27,7 @@ def test_a_config_built_on_another_passes_its_option_on():
   assert [d.name for d in gpu.data.datasets] == [d.name for d in tiny.data.datasets] == [
       "fisjax_sim", "fisjax_sim_dagger"]
   assert (gpu.data.batch_size, tiny.data.batch_size) == (64, 16)
-  with pytest.raises(ValueError, match="dager"):
+  with pytest.raises(ValueError, match=r"sim_gpu.py:dager \(options as tiny.py's\).*dager"):
     fisjax.load_config(os.path.join(ROOT, "configs", "sim_gpu.py:dager"))
 
 
