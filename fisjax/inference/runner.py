@@ -306,7 +306,7 @@ class ControlLoop:
 def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | None], ...]]:
   """``leaves`` grouped by shape and dtype, each group of two or more stacked into one buffer:
   ``(buffers, index)`` with ``leaves[j] == buffers[g][i]`` for ``(g, i) = index[j]`` (``i``
-  None: a leaf alone in its group, passed as it is). fis7b's 1,175 params leaves become ~60
+  None: a leaf alone in its group, passed as it is). fis7b's 1,199 refresh leaves become 30
   buffers (a call's host cost is ~1 µs per buffer); the stacked copies take the leaves' memory a
   second time."""
   groups: dict = {}
@@ -435,10 +435,10 @@ class Runner:
       is one, else the same device as System 1.
     rng: PRNG key (default ``PRNGKey(0)``).
     stack_params: fast path only: the programs read their params out of a few stacked buffers
-      (:func:`stack_leaves`, made once here) instead of a buffer per leaf, so a call passes ~60
-      buffers, not ~1,200. Costs the params' memory a second time; on XLA:CPU each slice of a
-      stack is copied before its matmul (docs/benchmarks.md, "Dispatch"), so it pays only
-      where the kernels are tiny or slicing is free.
+      (:func:`stack_leaves`, made once here) instead of a buffer per leaf, so a call passes 30
+      buffers for fis7b, not ~1,200. Costs the params' memory a second time; on XLA:CPU each
+      slice of a stack is copied before its matmul (docs/benchmarks.md, "Dispatch"), so there
+      it saves no time; on a GPU slices are read in place.
     fast_path: synchronous only: one device call per control step with the schedule decided on
       the host's counters (the same as the carry's), a program per kind of step (refresh,
       System 1 on the cached latent, emit only) compiled at the first ``act``, each handed
@@ -474,8 +474,8 @@ class Runner:
     self._emit_fn = jax.jit(self.loop.emit)
     self._obs_fn = jax.jit(self._prepare)
     self.fast_path = bool(fast_path) and not self.asynchronous
-    # kind of step -> (jitted program, the params leaves it reads); see _fast_programs.
     self.stack_params = bool(stack_params) and self.fast_path
+    # kind of step -> (jitted program, the params leaves it reads); see _fast_programs.
     self._programs = self._fast_programs(policy, params) if self.fast_path else {}
     self._worker = None
     if self.asynchronous:
