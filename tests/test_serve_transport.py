@@ -47,6 +47,8 @@ def test_transport_frames_pings_and_shutdown():
       bad.recv(timeout=10)
     assert e.value.rcvd is not None and e.value.rcvd.code == 1007
   with ws_client.connect(f"ws://127.0.0.1:{port}", compression=None) as ws:
+    ws.send(b"y")  # its handler is running (not still starting) when the shutdown comes
+    assert ws.recv() == "bytes 1"
     server.shutdown(timeout=10)  # open connections are closed with 1001 (going away)
     with pytest.raises(ws_exceptions.ConnectionClosed) as e:
       ws.recv(timeout=10)

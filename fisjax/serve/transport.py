@@ -282,8 +282,11 @@ class Server:
       with self._lock:
         self._connections.add(conn)
         closing = self._closing
-      if conn.handshake(self.open_timeout, reject=closing) and not self._closing:
-        self.handler(conn)
+      if conn.handshake(self.open_timeout, reject=closing):
+        if self._closing:  # shutdown began during the handshake: going away, as the others
+          conn.send_close(CloseCode.GOING_AWAY)
+        else:
+          self.handler(conn)
     except ws_exceptions.ConnectionClosed:
       pass  # the client went away while the handler read or wrote
     except Exception:  # the handler's own errors are its business; never kill the server
