@@ -93,6 +93,7 @@ for d in .gpudata/*/ /tmp/gpudata/*/; do [ -d "$d" ] && ln -sfn "$(realpath "$d"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
 R=/tmp/runs; mkdir -p $R
 COMMON="--config.model.pointcloud.fps=auto --config.train.tensorboard=False"
+NAMES=${ONLY:-$NAMES}  # ONLY="PC AUG": some of the experiment's runs
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
 
 train() {  # name steps
