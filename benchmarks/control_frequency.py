@@ -44,9 +44,9 @@ _STEPS = flags.DEFINE_integer("steps", 48, "Timed control steps per row (a multi
 _WARMUP = flags.DEFINE_integer("warmup", 8, "Untimed control steps per row (after compiling).")
 _RATIO = flags.DEFINE_integer("ratio", None, "n of the 1:n rows; default model.slow_fast_ratio.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repetitions per row; the median is shown.")
-_ROWS = flags.DEFINE_string("rows", "", "Comma-separated row names to run (e.g. 'sync 1:4,sync "
-                            "1:4, stacked params' as 'sync,stacked'); default all. Keys: "
-                            "sync1, sync, async, stacked.")
+_ROWS = flags.DEFINE_string("rows", "", "Comma-separated keys of the rows to run, in order: "
+                            "sync1, sync, async, stacked (a key may repeat, to alternate rows); "
+                            "default all four.")
 _PARAMS_DTYPE = flags.DEFINE_string(
     "params_dtype", "", "Store the float params in this dtype (e.g. bfloat16, as a GPU policy "
     "would be served); default: as init_params makes them (float32).")
@@ -115,7 +115,9 @@ def main(argv):
   keys = [k.strip() for k in _ROWS.value.split(",") if k.strip()] or list(every)
   if unknown := [k for k in keys if k not in every]:
     raise ValueError(f"--rows: expected keys of {sorted(every)}, got {unknown}")
-  for name, options in (every[k] for k in keys):
+  for i, (name, options) in enumerate(every[k] for k in keys):
+    if name in rows:  # a repeated row keeps its own entry
+      name = f"{name} (row {i + 1})"
     with Runner(policy_fn, params, **options) as runner:
       rows[name] = time_runner(runner, obs, _STEPS.value, _WARMUP.value, _REPEATS.value)
       if runner.asynchronous:

@@ -119,8 +119,10 @@ def load_sibling(config_file: str, name: str, arg: str | None = None) -> ml_coll
   its ``get_config(arg)``: how one config builds on another (``configs/sim_gpu.py`` on
   ``tiny.py``)."""
   path = os.path.join(os.path.dirname(os.path.abspath(config_file)), name)
+  if not arg:
+    return load_config(path)
   try:
-    return load_config(f"{path}:{arg}" if arg else path)
+    return load_config(f"{path}:{arg}")
   except ValueError as e:  # the option was given to config_file: say so
     raise ValueError(f"{os.path.basename(config_file)}:{arg} (options as {name}'s): {e}") from None
 
