@@ -97,3 +97,59 @@ def test_offline_cli_on_a_real_run_matches_the_training_metric_and_numpy(trained
   forced, decoded = rows[("system2_tokens", "teacher forced")], rows[("system2_tokens", "decoded")]
   assert decoded.decisions == forced.decisions > 0 and np.all(np.isfinite(decoded.abs_error))
   assert "| system2_tokens, decoded |" in text.split("follows")[1]
+
+
+def test_offline_on_other_episodes_normalises_them_with_the_checkpoints_statistics(
+    trained_run, tmp_path, monkeypatch):
+  """``--data-dir``: episodes the run never saw (other actions, so other statistics of their
+  own) are read with the checkpoint's statistics, and the tool's numbers are theirs: the
+  zero-action row equals |demonstration| of the loader's first batch on them, in NumPy."""
+  import _data_fixtures as dfx
+
+  from fisjax.data import rlds_writer
+
+  c = trained_run["config"].model
+  heldout = str(tmp_path / "heldout")
+  rlds_writer.write_rlds_dataset(
+      heldout, pfx.DATASET, (dfx.sim_episode(i, c.image_size, c.pointcloud.num_points)
+                             for i in range(pfx.RUN_EPISODES, pfx.RUN_EPISODES + 4)),
+      rlds_writer.sim_features(image_size=c.image_size, num_points=c.pointcloud.num_points))
+  policy = policy_lib.load_policy(trained_run["workdir"])
+  config = offline._on_episodes(policy.config, heldout)
+  assert [d.data_dir for d in config.data.datasets] == [heldout]
+  assert policy.config.data.datasets[0].data_dir != heldout  # the policy's config is kept
+
+  with pipeline.make_train_loader(config, log=lambda _: None) as own:
+    own_stats = own.norm_stats[pfx.DATASET]["action"]
+  ckpt = policy_lib.resolve_norm_stats(policy.norm_stats)["action"]
+  assert not np.allclose(own_stats["q99"], ckpt["q99"])  # else the test could not tell them apart
+  with pipeline.make_train_loader(config, log=lambda _: None,
+                                  norm_stats=policy.norm_stats) as loader:
+    np.testing.assert_array_equal(loader.norm_stats[pfx.DATASET]["action"]["q99"], ckpt["q99"])
+    batch = next(iter(loader))
+    valid = np.asarray(batch["action_mask"], bool)
+    demo = np.asarray(normalization.unnormalize(batch["actions"], ckpt), np.float64)[valid]
+
+  bad = {pfx.DATASET: {**policy.norm_stats[pfx.DATASET]}}
+  bad[pfx.DATASET]["action"] = {**bad[pfx.DATASET]["action"],
+                                "mask": [not m for m in ckpt["mask"]]}
+  with pytest.raises(ValueError, match="the given norm_stats normalises action dimensions"):
+    pipeline.make_train_loader(config, log=lambda _: None, norm_stats=bad)
+  with pytest.raises(ValueError, match=r"no statistics for dataset\(s\) \['fisjax_sim'\]"):
+    pipeline.make_train_loader(config, log=lambda _: None, norm_stats={"other": {}})
+
+  results = []
+  real = offline.offline_errors
+  monkeypatch.setattr(offline, "offline_errors",
+                      lambda *a, **k: results.append(real(*a, **{**k, "jit": fast_jit}))
+                      or results[-1])
+  out = tmp_path / "offline.md"
+  with pytest.raises(ValueError, match="data_dir: expected a folder of episodes"):
+    offline.main(["--workdir", trained_run["workdir"], "--data-dir", str(tmp_path / "none"),
+                  "--out", str(out)])
+  assert offline.main(["--workdir", trained_run["workdir"], "--data-dir", heldout,
+                       "--batches", "1", "--out", str(out)]) == 0
+  assert f"batches of the episodes in {heldout}" in out.read_text()
+  zero = {(r.head, r.group): r for r in results[-1]["errors"]}[("never_moves", "all")]
+  assert zero.decisions == len(demo)
+  np.testing.assert_allclose(zero.abs_error[:6], np.abs(demo[:, :6]).mean(0), rtol=1e-5)

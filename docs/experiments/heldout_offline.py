@@ -7,7 +7,8 @@
     python docs/experiments/heldout_offline.py RUN_DIR /tmp/heldout wine_at_rack,phone_on_base,...
 
 ``fisjax.eval.offline`` on each task's held-out episodes (collected with another seed than the
-training data's), normalised with the run's own statistics, 6 batches of 32 decisions: the
+training data's; its ``data_dir``, so normalised with the run's statistics), 6 batches of 32
+decisions: the
 mean absolute error per action dimension of System 1's first action (robot units: m, rad),
 that of a policy that never moves, and System 1's follow slope. Writes RUN_DIR/heldout.json.
 """
@@ -16,7 +17,6 @@ import os
 import sys
 
 import fisjax
-from fisjax.data import normalization
 from fisjax.eval import offline
 
 
@@ -25,15 +25,10 @@ def main(run: str, data_root: str, tasks: str) -> dict:
   for task in tasks.split(","):
     policy = fisjax.load_policy(run)
     with policy.config.unlocked():
-      policy.config.data.datasets[0].data_dir = os.path.join(data_root, task)
       policy.config.data.batch_size = 32
-      policy.config.data.repeats_per_metre = 0.0  # each window once
-    # The run's statistics, not the held-out episodes' own: what the policy was trained with.
-    stats = policy.policy_fn().stats
-    normalization.load_or_compute_stats = lambda stats=stats, **_: {
-        k: stats[k] for k in ("action", "state")}
-    rows = {f"{e.head}/{e.group}": e
-            for e in offline.offline_errors(policy, batches=6, log=lambda _: None)["errors"]}
+    errors = offline.offline_errors(policy, batches=6, log=lambda _: None,
+                                    data_dir=os.path.join(data_root, task))["errors"]
+    rows = {f"{e.head}/{e.group}": e for e in errors}
     s1, zero = rows["system1/all"], rows["never_moves/all"]
     out[task] = {"decisions": s1.decisions, "system1_abs": s1.abs_error.tolist(),
                  "never_moves_abs": zero.abs_error.tolist(), "system1_slope": s1.slope.tolist()}

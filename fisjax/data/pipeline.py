@@ -129,12 +129,14 @@ class _Dataset:
       state_mask = mappings_lib.state_norm_mask(self.mapping, config.model.state_dim)
     except ValueError as e:
       raise ValueError(f"dataset {self.name!r}, mapping {self.mapping_name!r}: {e}") from None
-    if stats is not None:  # another dataset's (stats_from): its normalisation masks must agree
+    if stats is not None:  # given (stats_from, a checkpoint's): its normalisation masks must agree
+      origin = (f"stats_from={entry['stats_from']!r}" if entry.get("stats_from")
+                else "the given norm_stats")
       for part, mask in (("action", action_mask), ("state", state_mask)):
         if list(stats[part]["mask"]) != [bool(m) for m in mask]:
           raise ValueError(
-              f"dataset {self.name!r}: stats_from={entry['stats_from']!r} normalises {part} "
-              f"dimensions {stats[part]['mask']}, this dataset's mapping "
+              f"dataset {self.name!r}: {origin} normalises {part} "
+              f"dimensions {list(stats[part]['mask'])}, this dataset's mapping "
               f"{self.mapping_name!r} {[bool(m) for m in mask]}")
       self.stats = stats
     else:
@@ -344,9 +346,14 @@ def dataset_entries(data) -> list:
 
 
 def open_datasets(config, entries: Sequence, process_index: int = 0, process_count: int = 1,
-                  log: Callable[[str], None] = print) -> list[_Dataset]:
-  """The mixture's datasets, validated, with their statistics (computed once and cached)."""
+                  log: Callable[[str], None] = print,
+                  norm_stats: Mapping[str, Any] | None = None) -> list[_Dataset]:
+  """The mixture's datasets, validated, with their statistics (computed once and cached, or
+  ``norm_stats[name]`` where given: a checkpoint's, to read new episodes as its run did)."""
   names = [e["name"] for e in entries]
+  if norm_stats is not None and (missing := [n for n in names if n not in norm_stats]):
+    raise ValueError(f"norm_stats: no statistics for dataset(s) {missing}; they hold "
+                     f"{sorted(norm_stats)}")
   seed = int(config.data.shuffle_seed)
   datasets: list[_Dataset] = []
   for i, e in enumerate(entries):
@@ -356,7 +363,8 @@ def open_datasets(config, entries: Sequence, process_index: int = 0, process_cou
     if source is not None and source not in names[:i]:
       raise ValueError(f"config.data.datasets[{i}] ({names[i]!r}): stats_from={source!r} "
                        f"must name a dataset listed before it, one of {names[:i]}")
-    stats = None if source is None else datasets[names.index(source)].stats
+    stats = (datasets[names.index(source)].stats if source is not None
+             else None if norm_stats is None else norm_stats[names[i]])
     datasets.append(_Dataset(i, e, config, seed, process_index, process_count, log, stats))
   return datasets
 
@@ -372,7 +380,8 @@ class TrainLoader:
 
   def __init__(self, config, process_index: int = 0, process_count: int = 1, *,
                prompt_fn: PromptFn | None = None, return_info: bool = False,
-               log: Callable[[str], None] = print):
+               log: Callable[[str], None] = print,
+               norm_stats: Mapping[str, Any] | None = None):
     data = config.data
     entries = dataset_entries(data)
     weights = np.asarray([float(e.get("weight", 1.0)) for e in entries])
@@ -395,7 +404,8 @@ class TrainLoader:
     for key in _DEFAULT_AUGMENT:
       if f"augment_{key}" in data:
         self._augment[key] = data[f"augment_{key}"]
-    self._datasets = open_datasets(config, entries, process_index, process_count, log)
+    self._datasets = open_datasets(config, entries, process_index, process_count, log,
+                                   norm_stats)
     self.norm_stats = {d.name: copy.deepcopy(d.stats) for d in self._datasets}
     self._position = self._initial_position()
     self._prefetch = max(0, int(data.get("prefetch", 2)))
@@ -591,7 +601,8 @@ class TrainLoader:
 
 def make_train_loader(config, process_index: int = 0, process_count: int = 1, *,
                       prompt_fn: PromptFn | None = None, return_info: bool = False,
-                      log: Callable[[str], None] = print) -> TrainLoader:
+                      log: Callable[[str], None] = print,
+                      norm_stats: Mapping[str, Any] | None = None) -> TrainLoader:
   """The training loader of ``config`` for one process (module docstring).
 
   Args:
@@ -601,10 +612,13 @@ def make_train_loader(config, process_index: int = 0, process_count: int = 1, *,
     return_info: add ``batch["info"]`` = ``{"dataset", "episode", "t", "s2_step", "j"}``
       [B] ints (debugging, tests).
     log: where to say what it is doing (statistics computed, datasets found).
+    norm_stats: ``{dataset name: {"action": ..., "state": ...}}`` to normalise with instead of
+      each dataset's own (a checkpoint's ``norm_stats``: new episodes read as its run read its
+      data); default: each dataset's, computed once and cached.
 
   Returns:
     A :class:`TrainLoader`. Building it validates every dataset against the config and
     decodes the first block of each, so bad data fails here.
   """
   return TrainLoader(config, process_index, process_count, prompt_fn=prompt_fn,
-                     return_info=return_info, log=log)
+                     return_info=return_info, log=log, norm_stats=norm_stats)

@@ -1,9 +1,11 @@
 """How far a trained policy's actions are from its own demonstrations, without the simulator.
 
     python -m fisjax.eval.offline --workdir runs/tiny [--batches 16 --step 800 --set model.K=V]
+    python -m fisjax.eval.offline --workdir runs/tiny --data-dir held_out/  # other episodes
 
 Batches come from the run's own training loader (the same datasets, windows and System 2
-offsets ``j`` as training). For every decision in them it compares two predictions with the
+offsets ``j`` as training), or with ``--data-dir`` from other episodes of its first dataset
+(held-out ones, say), read with the checkpoint's statistics. For every decision in them it compares two predictions with the
 demonstrated action, in robot units:
 
 * **System 1**: the chunk sampled by prefix-cached denoising, what the policy executes. System
@@ -135,7 +137,7 @@ def _errors(head: str, group: str, pred: np.ndarray, demo: np.ndarray) -> Errors
 
 
 def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
-                   jit=jax.jit) -> dict[str, Any]:
+                   jit=jax.jit, data_dir: str | None = None) -> dict[str, Any]:
   """System 1's and System 2's errors on ``batches`` training batches (module docstring).
 
   Args:
@@ -144,6 +146,9 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
     seed: the diffusion noise.
     log: where progress goes.
     jit: how the prediction is compiled (tests pass a faster-compiling ``jax.jit``).
+    data_dir: other episodes instead of the training data (e.g. held-out ones): a tfds
+      ``data_dir`` holding a dataset of the run's first dataset's name and format, read alone,
+      each window once, normalised with the checkpoint's statistics.
 
   Returns:
     ``{"errors": [Errors], "token_accuracy": float}``: rows for System 1 (all decisions and
@@ -157,16 +162,23 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
   if batches < 1:
     raise ValueError(f"batches: expected at least 1, got {batches}")
   config = policy.config
+  norm_stats = None
+  if data_dir is not None:
+    config = _on_episodes(config, data_dir)
+    norm_stats = policy.norm_stats
+    if "action" in norm_stats:  # one dataset's statistics, unnamed
+      norm_stats = {config.data.datasets[0].name: norm_stats}
   c = config.model
   names = [d.name for d in config.data.datasets]
-  post = [policy.policy_fn(dataset=n if len(names) > 1 else None) for n in names]
+  post = [policy.policy_fn(dataset=n) for n in names]  # each dataset's statistics
   _, action_tok = tokenizers.make_tokenizers(c)
   predict = make_predict_fn(c, jit)
   n_tok = c.action_chunk * c.action_dim
   has_s1 = models.get(c).action_spec.has_system1
   s1_pred, s1_demo, s1_j, s2_pred, s2_true, s2_decoded = [], [], [], [], [], []
   exact, counted = 0, 0
-  with pipeline.make_train_loader(config, return_info=True, log=lambda _: None) as loader:
+  with pipeline.make_train_loader(config, return_info=True, log=lambda _: None,
+                                  norm_stats=norm_stats) as loader:
     for i, batch in zip(range(batches), loader):
       chunk, next_action, next_any, decoded = jax.device_get(predict(
           policy.params, batch["s2_obs"], batch["s1_obs"], jax.random.PRNGKey(seed + i)))
@@ -210,6 +222,24 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
   demo_all = demo if has_s1 else b
   rows.append(_errors("never_moves", "all", _zero_action(demo_all), demo_all))
   return {"errors": rows, "token_accuracy": exact / counted if counted else float("nan")}
+
+
+def _on_episodes(config, data_dir: str):
+  """``config`` reading only its first dataset, from ``data_dir``, each window once."""
+  import os  # noqa: PLC0415
+
+  import ml_collections  # noqa: PLC0415
+
+  if not os.path.isdir(data_dir):
+    raise ValueError(f"data_dir: expected a folder of episodes (a tfds data_dir), got "
+                     f"{data_dir!r}, which is not a folder")
+  config = config.copy_and_resolve_references()
+  with config.unlocked():
+    first = config.data.datasets[0].to_dict()
+    config.data.datasets = (ml_collections.ConfigDict({**first, "data_dir": data_dir,
+                                                       "weight": 1.0}),)
+    config.data.repeats_per_metre = 0.0
+  return config
 
 
 def _robot_state(batch, policy_fn) -> np.ndarray:
@@ -270,12 +300,18 @@ def main(argv=None) -> int:
                              "offline.md")
   parser.add_argument("--batches", type=int, default=16, help="training batches compared")
   parser.add_argument("--seed", type=int, default=0, help="diffusion noise seed")
+  parser.add_argument("--data-dir", default=None,
+                      help="compare on these episodes instead of the training data (a tfds "
+                           "data_dir with a dataset of the run's first dataset's name, e.g. "
+                           "held-out episodes); normalised with the checkpoint's statistics")
   args = parser.parse_args(argv)
 
   policy, overrides = cli.load_policy(args, "offline")
-  result = offline_errors(policy, args.batches, args.seed)
+  result = offline_errors(policy, args.batches, args.seed, data_dir=args.data_dir)
+  where = ("training batches" if args.data_dir is None
+           else f"batches of the episodes in {args.data_dir}")
   text = (f"Policy {policy.path} ({cli.describe(policy, overrides)}) on {args.batches} of its "
-          f"training batches (`python -m fisjax.eval.offline`); action errors in robot units, "
+          f"{where} (`python -m fisjax.eval.offline`); action errors in robot units, "
           f"mean absolute per dimension. System 2's exact action tokens (teacher forced): "
           f"{result['token_accuracy']:.3f}.\n\n" + table(result) + "\n")
   out = cli.out_path(args, "offline.md")
