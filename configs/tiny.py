@@ -248,6 +248,9 @@ def get_config(arg: str | None = None):
   # Windows whose first action moves the end effector far appear more often in an epoch:
   # 1 + round(R |dxyz|) times, R per metre (0: each once; docs/experiments/long_moves.md).
   data.repeats_per_metre = 0.0
+  # Bounds of the action/state normalisation: "q01_q99" (OpenVLA's BOUNDS_Q99, the paper's) or
+  # "min_max" (nothing clipped; a rare large action keeps its size: fisjax/data/normalization.py).
+  data.normalization = "q01_q99"
   data.augment = False  # random shift + colour jitter of the training images
   data.augment_shift = 4  # pixels, max shift each way (edge-padded)
   data.augment_brightness = 0.2  # factors uniform in [1 - x, 1 + x]

@@ -122,3 +122,31 @@ def test_corrupt_cache_is_reported_and_rebuilt(tmp_path):
     assert again == fresh
     assert json.loads(path.read_text()) == good
   normalization.check_stats(fresh, "fresh")  # a computed one passes
+
+
+def test_min_max_bounds_keep_a_rare_large_action_that_q01_q99_clips():
+  """``"bounds": "min_max"`` (OpenVLA's BOUNDS): the closed form with the data's min and max, an
+  exact round trip on all of it; the default q01/q99 (BOUNDS_Q99) turns a dimension that moves
+  in under 1% of the steps (one tilt of 0.85 in 200 steps) into ~0 and back. Bad bounds name
+  where they came from."""
+  x = np.zeros((200, 2))
+  x[:, 0] = np.linspace(-1.0, 1.0, 200)
+  x[7, 1] = 0.85  # the rare tilt
+  stats = normalization.compute_stats(x, np.array([True, True]))
+  q99 = normalization.unnormalize(normalization.normalize(x, stats), stats)
+  assert abs(q99[7, 1]) < 1e-6  # q01 = q99 = 0 there: the tilt is lost
+  wide = normalization.with_bounds({"action": stats, "state": stats}, "min_max")["action"]
+  assert "bounds" not in stats and wide["q99"] == stats["q99"]  # a copy; the statistics kept
+  y = normalization.normalize(x.astype(np.float32), wide)
+  lo, hi = x.min(0), x.max(0)
+  np.testing.assert_allclose(y, 2 * (x - lo) / (hi - lo) - 1, atol=1e-6)
+  np.testing.assert_allclose(normalization.unnormalize(y, wide), x, atol=1e-6)
+  assert normalization.bounds_keys(wide) == ("min", "max")
+  assert normalization.bounds_keys(stats) == ("q01", "q99")  # absent: the default
+
+  with pytest.raises(ValueError, match=r"config.data.normalization: expected one of "
+                                       r"\['min_max', 'q01_q99'\], got 'minmax'"):
+    normalization.with_bounds({"action": stats, "state": stats}, "minmax")
+  payload = {"action": {**stats, "bounds": "q99"}, "state": stats}
+  with pytest.raises(ValueError, match=r"cache.json: action: bounds 'q99'; expected one of"):
+    normalization.check_stats(payload, "cache.json")

@@ -321,6 +321,42 @@ def test_stats_from_normalises_with_another_datasets_statistics(sim_dir, tmp_pat
     make_train_loader(config, log=lambda _: None)
 
 
+def test_min_max_normalisation_uses_the_datas_whole_range(sim_dir):
+  """``config.data.normalization="min_max"``: actions and states against a float64 reference
+  with the data's min and max as bounds (the statistics themselves unchanged), the bounds in
+  ``norm_stats`` for the checkpoint; an unknown value names the field."""
+  config = fx.tiny_config(sim_dir)
+  config.data.normalization = "min_max"
+  episodes = [fx.sim_episode(i) for i in range(SIM_EPISODES)]
+  raw = {"action": np.concatenate([e["steps"]["action"] for e in episodes]).astype(np.float64),
+         "state": np.concatenate([e["steps"]["observation"]["state"]
+                                  for e in episodes]).astype(np.float64)}
+  ref = {k: {"q01": v.min(0), "q99": v.max(0), "mask": np.arange(7) < 6} for k, v in raw.items()}
+  with make_train_loader(config, return_info=True, log=lambda _: None) as loader:
+    stats = loader.norm_stats["fisjax_sim"]
+    assert stats["action"]["bounds"] == stats["state"]["bounds"] == "min_max"
+    np.testing.assert_allclose(stats["action"]["q99"], np.quantile(raw["action"], 0.99, axis=0),
+                               rtol=1e-6)
+    originals = _original_index(sim_dir)
+    reached = 0.0
+    for batch in _batches(loader, 2):
+      info = batch["info"]
+      for k in range(len(info["t"])):
+        i, t = originals[info["episode"][k]], int(info["t"][k])
+        ep, length = episodes[i]["steps"], fx.episode_length(i)
+        steps = [min(t + h, length - 1) for h in range(config.model.action_chunk)]
+        np.testing.assert_allclose(batch["actions"][k], _ref_normalize(
+            ep["action"][steps].astype(np.float64), ref["action"]), atol=1e-5)
+        np.testing.assert_allclose(batch["s1_obs"]["state"][k], _ref_normalize(
+            ep["observation"]["state"][t].astype(np.float64), ref["state"]), atol=1e-5)
+      reached = max(reached, float(np.abs(batch["actions"][..., :6]).max()))
+  assert reached > 0.9  # near the ends of the range: min/max, not a clip at q01/q99
+  config.data.normalization = "q99"
+  with pytest.raises(ValueError, match=r"config.data.normalization: expected one of "
+                                       r"\['min_max', 'q01_q99'\], got 'q99'"):
+    make_train_loader(config, log=lambda _: None)
+
+
 def test_tfrecord_bridge_mixed_with_array_record_sim(mix_dir):
   import ml_collections
   config = _bridge_config(mix_dir)

@@ -64,4 +64,6 @@ def test_stats_command_matches_numpy(tmp_path):
     if name != "mixture":  # the very file the loader (train.py) reads on its next run
       cached = json.loads(next((tmp_path / name / "1.0.0").glob("fisjax_norm_stats.*.json"))
                           .read_text())
-      assert cached["action"] == stats["action"] and cached["state"] == stats["state"]
+      for part in ("action", "state"):  # the cache holds the statistics, the config the bounds
+        assert stats[part]["bounds"] == "q01_q99"
+        assert cached[part] == {k: v for k, v in stats[part].items() if k != "bounds"}

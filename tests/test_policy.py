@@ -77,6 +77,25 @@ def test_unnormalisation_inverts_the_training_normalisation(setup):
   np.testing.assert_array_equal(got[:, 6], [0.0, 0.0, 1.0, 1.0])
 
 
+def test_min_max_statistics_unnormalise_to_the_datas_range(setup):
+  """Statistics saying ``"bounds": "min_max"`` (``config.data.normalization``) un-normalise
+  with min and max (NumPy formula), those without the key with q01/q99 as before; unknown
+  bounds are an error naming them."""
+  stats = normalization.with_bounds(setup["stats"]["fisjax_sim"], "min_max")
+  pf = policy_lib.make_policy_fn(setup["config"], {"fisjax_sim": stats})
+  assert pf.stats["action"]["bounds"] == "min_max" and setup["pf"].stats["action"]["bounds"] == (
+      "q01_q99")
+  lo, hi = (np.asarray(stats["action"][k], np.float64) for k in ("min", "max"))
+  assert np.any(hi[:6] > np.asarray(stats["action"]["q99"])[:6])  # else min_max = q01_q99 here
+  y = np.random.default_rng(3).uniform(-1.5, 1.5, (4, 7))
+  got = np.asarray(pf.postprocess(jnp.asarray(y, jnp.float32)))
+  np.testing.assert_allclose(got[:, :6], (np.clip(y[:, :6], -1, 1) + 1) / 2 * (hi - lo)[:6]
+                             + lo[:6], rtol=1e-5, atol=1e-6)
+  bad = {"fisjax_sim": {**stats, "action": {**stats["action"], "bounds": "std"}}}
+  with pytest.raises(ValueError, match=r"norm_stats\['action'\]: bounds 'std'; expected one of"):
+    policy_lib.make_policy_fn(setup["config"], bad)
+
+
 def test_state_normalised_as_in_training(setup):
   c, pf = setup["config"].model, setup["pf"]
   obs = pfx.robot_obs(c, 3, policy=pf)

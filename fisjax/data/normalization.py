@@ -1,6 +1,8 @@
-"""Action/state statistics and BOUNDS_Q99 normalisation (OpenVLA's convention).
+"""Action/state statistics and bounds normalisation (OpenVLA's BOUNDS_Q99 and BOUNDS).
 
-Per dimension, with ``lo = q01`` and ``hi = q99`` of the dataset:
+Per dimension, with ``lo, hi`` the dataset's bounds: ``q01, q99`` by default (OpenVLA's
+BOUNDS_Q99, the paper's) or ``min, max`` where the statistics say ``"bounds": "min_max"``
+(OpenVLA's BOUNDS; :func:`with_bounds`, ``config.data.normalization``):
 
     normalize:   y = clip(2 (x - lo) / (hi - lo) - 1, -1, 1)      where mask
                  y = x                                           where not mask (the gripper)
@@ -8,12 +10,15 @@ Per dimension, with ``lo = q01`` and ``hi = q99`` of the dataset:
 
 A normalised dimension that is constant in the data (``hi == lo``) maps to 0 and back to ``lo``
 (OpenVLA maps unused dimensions to 0 too); no division by zero, no NaN. ``unnormalize`` inverts
-``normalize`` exactly on ``[q01, q99]``; outside it the clip loses the excess, by design.
+``normalize`` exactly on ``[lo, hi]``; outside it the clip loses the excess, by design. That
+excess is a rare action's whole size when a dimension moves in under 1% of the steps (the sim
+suite's single-step tilts and turns: water_plants' 0.85 rad roll becomes 0.006 rad), so such
+data wants ``min_max``, which clips nothing it was computed on.
 
 Statistics are a plain nested dict of lists (JSON-able, saved into every checkpoint)::
 
     {"action": {"mean", "std", "q01", "q99", "min", "max": [A] floats, "mask": [A] bools,
-                "count": steps},
+                "count": steps, optional "bounds": "q01_q99" | "min_max"},
      "state":  {... the same with [S]}}
 
 They are computed once per dataset (with a progress bar) and cached as JSON beside the dataset.
@@ -36,6 +41,25 @@ from etils import epath
 
 STATS_VERSION = 1
 STAT_NAMES = ("mean", "std", "q01", "q99", "min", "max")
+#: ``stats[part]["bounds"]`` -> the statistics that bound the normalised range (absent: the first).
+BOUNDS = {"q01_q99": ("q01", "q99"), "min_max": ("min", "max")}
+
+
+def bounds_keys(stats: Mapping[str, Any], where: str = "norm_stats") -> tuple[str, str]:
+  """``("q01", "q99")`` or ``("min", "max")``: the keys of one part's bounds (module docstring)."""
+  bounds = stats.get("bounds", "q01_q99")
+  if bounds not in BOUNDS:
+    raise ValueError(f"{where}: bounds {bounds!r}; expected one of {sorted(BOUNDS)}")
+  return BOUNDS[bounds]
+
+
+def with_bounds(stats: Mapping[str, Any], bounds: str) -> dict[str, Any]:
+  """``stats`` (``{"action": ..., "state": ...}``) normalising with ``bounds`` (a key of
+  :data:`BOUNDS`; ``config.data.normalization``): a copy, the statistics themselves unchanged."""
+  if bounds not in BOUNDS:
+    raise ValueError(f"config.data.normalization: expected one of {sorted(BOUNDS)}, got "
+                     f"{bounds!r}")
+  return {part: {**entry, "bounds": bounds} for part, entry in stats.items()}
 
 
 def _xp(x):
@@ -64,8 +88,9 @@ def compute_stats(values: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
 
 def _bounds(stats: Mapping[str, Any], x):
   xp = _xp(x)
-  lo = xp.asarray(stats["q01"], dtype=xp.float32)
-  hi = xp.asarray(stats["q99"], dtype=xp.float32)
+  lo_key, hi_key = bounds_keys(stats)
+  lo = xp.asarray(stats[lo_key], dtype=xp.float32)
+  hi = xp.asarray(stats[hi_key], dtype=xp.float32)
   mask = xp.asarray(stats["mask"], dtype=bool)
   if x.shape[-1] != lo.shape[-1]:
     raise ValueError(f"normalisation statistics have {lo.shape[-1]} dimensions; the values "
@@ -76,7 +101,7 @@ def _bounds(stats: Mapping[str, Any], x):
 
 
 def normalize(x, stats: Mapping[str, Any]):
-  """BOUNDS_Q99: [..., D] raw -> [..., D] in [-1, 1] on the masked dims. NumPy or jnp."""
+  """[..., D] raw -> [..., D] in [-1, 1] on the masked dims (module docstring). NumPy or jnp."""
   xp = _xp(x)
   x = xp.asarray(x, dtype=xp.float32)
   xp, lo, span, mask, constant = _bounds(stats, x)
@@ -86,7 +111,7 @@ def normalize(x, stats: Mapping[str, Any]):
 
 
 def unnormalize(y, stats: Mapping[str, Any]):
-  """Inverse of :func:`normalize` (on ``[q01, q99]``): [..., D] -> raw units. NumPy or jnp."""
+  """Inverse of :func:`normalize` (on ``[lo, hi]``): [..., D] -> raw units. NumPy or jnp."""
   xp = _xp(y)
   y = xp.asarray(y, dtype=xp.float32)
   xp, lo, span, mask, constant = _bounds(stats, y)
@@ -133,6 +158,7 @@ def check_stats(stats: Any, where: str) -> None:
       sizes.add(len(values))
     if len(sizes) != 1:
       raise ValueError(f"{where}: the {part} statistics have different lengths {sorted(sizes)}")
+    bounds_keys(entry, f"{where}: {part}")
 
 
 def _read(path: epath.Path, key: Mapping[str, Any] | None = None) -> dict | None:

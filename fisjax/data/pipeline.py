@@ -146,6 +146,8 @@ class _Dataset:
           fingerprint=self.mapping.fingerprint() + ("|absolute" if self.absolute else ""),
           num_episodes=self.source.num_episodes, read_action_state=self.read_action_state,
           action_mask=action_mask, state_mask=state_mask, log=log)
+      self.stats = normalization.with_bounds(
+          self.stats, config.data.get("normalization", "q01_q99"))
 
     n = self.source.num_episodes
     if n < process_count:

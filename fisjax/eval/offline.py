@@ -5,8 +5,8 @@
 
 Batches come from the run's own training loader (the same datasets, windows and System 2
 offsets ``j`` as training), or with ``--data-dir`` from other episodes of its first dataset
-(held-out ones, say), read with the checkpoint's statistics. For every decision in them it compares two predictions with the
-demonstrated action, in robot units:
+(held-out ones, say), read with the checkpoint's statistics. For every decision in them it
+compares two predictions with the demonstrated action, in robot units:
 
 * **System 1**: the chunk sampled by prefix-cached denoising, what the policy executes. System
   2's latent comes from the window's older observation (``j`` control steps back, as in

@@ -44,8 +44,9 @@ instruction is text, which ``jit`` cannot carry: :meth:`PolicyFn.tokenize` makes
 outside ``jit`` (or pass ``"instruction": str`` to an un-jitted call, which tokenizes it
 first). :func:`from_sim_obs` turns the simulator's ``State.obs`` into this format.
 
-The output: ``actions [(B,) H, A]`` float32 in the robot's units (BOUNDS_Q99 un-normalised,
-clipped to the data's ``[q01, q99]`` range on the normalised dimensions, gripper binarised at
+The output: ``actions [(B,) H, A]`` float32 in the robot's units (un-normalised, clipped to
+the data's bounds on the normalised dimensions: ``[q01, q99]``, or ``[min, max]`` with
+``config.data.normalization="min_max"``; fisjax/data/normalization.py), gripper binarised at
 0.5: 1 open, 0 closed; with ``config.model.action_translation="absolute"`` the model's target
 positions are turned into offsets from ``obs["state"]``, which is then always required:
 :mod:`fisjax.actions`) and ``aux``, System 2's output (``latent``, ``latent_mask``, and
@@ -80,7 +81,7 @@ from fisjax import actions as actions_lib
 from fisjax import geometry, models, spec
 from fisjax.data import normalization, transforms
 
-STAT_KEYS = ("q01", "q99", "mask")
+STAT_KEYS = ("mask",)  # and the two of the bounds (normalization.bounds_keys)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -117,11 +118,13 @@ def resolve_norm_stats(norm_stats: Mapping[str, Any], dataset: str | None = None
   for part in ("action", "state"):
     if part not in chosen:
       raise ValueError(f"norm_stats: missing {part!r} statistics, got keys {sorted(chosen)}")
-    missing = [k for k in STAT_KEYS if k not in chosen[part]]
+    keys = (*normalization.bounds_keys(chosen[part], f"norm_stats[{part!r}]"), *STAT_KEYS)
+    missing = [k for k in keys if k not in chosen[part]]
     if missing:
       raise ValueError(f"norm_stats[{part!r}]: missing {missing}")
     out[part] = {k: np.asarray(chosen[part][k], bool if k == "mask" else np.float32)
-                 for k in STAT_KEYS}
+                 for k in keys}
+    out[part]["bounds"] = chosen[part].get("bounds", "q01_q99")
   return out
 
 
@@ -198,7 +201,7 @@ class PolicyFn:
     mc = self.model_config = config.model if "model" in config else config
     self.stats = resolve_norm_stats(norm_stats, dataset)
     for part, dim in (("action", mc.action_dim), ("state", mc.state_dim)):
-      got = self.stats[part]["q01"].shape
+      got = self.stats[part]["mask"].shape
       if got != (dim,):
         raise ValueError(f"norm_stats[{part!r}] have {got[0] if got else 0} dimensions, the "
                          f"config's model.{part}_dim is {dim}")
