@@ -28,6 +28,11 @@ def test_stats_equal_numpy_float64():
                              rtol=1e-12)
   np.testing.assert_array_equal(stats["min"], x64.min(0))
   np.testing.assert_array_equal(stats["max"], x64.max(0))
+  lo, hi = np.percentile(x64, [1, 99], axis=0)
+  for d in range(x.shape[1]):  # the share of sum |x| beyond [q01, q99], summed in a loop
+    beyond = sum(max(v - hi[d], lo[d] - v, 0.0) for v in x64[:, d])
+    np.testing.assert_allclose(stats["clip_share"][d], beyond / np.abs(x64[:, d]).sum(),
+                               rtol=1e-9, atol=1e-12)
   assert stats["mask"] == mask.tolist() and stats["count"] == len(x)
   json.dumps(stats)  # plain lists: goes into a checkpoint as is
 
@@ -143,6 +148,10 @@ def test_min_max_bounds_keep_a_rare_large_action_that_q01_q99_clips():
   np.testing.assert_allclose(normalization.unnormalize(y, wide), x, atol=1e-6)
   assert normalization.bounds_keys(wide) == ("min", "max")
   assert normalization.bounds_keys(stats) == ("q01", "q99")  # absent: the default
+  assert stats["clip_share"][0] < 0.01 and stats["clip_share"][1] == 1.0  # the tilt: all lost
+  both = {"action": stats, "state": stats}
+  assert "(dim 1: 100%)" in normalization.clip_warning(both, "sim")
+  assert normalization.clip_warning(normalization.with_bounds(both, "min_max"), "sim") is None
 
   with pytest.raises(ValueError, match=r"config.data.normalization: expected one of "
                                        r"\['min_max', 'q01_q99'\], got 'minmax'"):

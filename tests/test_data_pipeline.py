@@ -357,6 +357,27 @@ def test_min_max_normalisation_uses_the_datas_whole_range(sim_dir):
     make_train_loader(config, log=lambda _: None)
 
 
+def test_a_rare_large_action_lost_to_the_q99_clip_is_warned_about(tmp_path):
+  """One step of one episode turns far (a single-step tilt, as water_plants' expert gives):
+  q01/q99 bounds clip it away and the loader warns, naming the dataset, the dimension and the
+  remedy; with ``min_max`` it says nothing."""
+  import warnings
+
+  from fisjax.data import rlds_writer
+  episodes = [fx.sim_episode(i) for i in range(6)]
+  episodes[2]["steps"]["action"][3, 4] = 60.0  # dim 4 is 0.3 in the other ~290 steps
+  rlds_writer.write_rlds_dataset(tmp_path, "fisjax_sim", iter(episodes), rlds_writer.sim_features(
+      image_size=fx.IMAGE, num_points=fx.POINTS))
+  config = fx.tiny_config(tmp_path)
+  with pytest.warns(UserWarning, match=r"dataset 'fisjax_sim': the q01/q99 normalisation bounds "
+                                       r"clip away .*\(dim 4: \d+%\).*'min_max' keeps it"):
+    make_train_loader(config, log=lambda _: None).close()
+  config.data.normalization = "min_max"
+  with warnings.catch_warnings():
+    warnings.filterwarnings("error", message=".*normalisation bounds clip")
+    make_train_loader(config, log=lambda _: None).close()
+
+
 def test_tfrecord_bridge_mixed_with_array_record_sim(mix_dir):
   import ml_collections
   config = _bridge_config(mix_dir)

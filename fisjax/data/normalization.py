@@ -17,8 +17,8 @@ data wants ``min_max``, which clips nothing it was computed on.
 
 Statistics are a plain nested dict of lists (JSON-able, saved into every checkpoint)::
 
-    {"action": {"mean", "std", "q01", "q99", "min", "max": [A] floats, "mask": [A] bools,
-                "count": steps, optional "bounds": "q01_q99" | "min_max"},
+    {"action": {"mean", "std", "q01", "q99", "min", "max", "clip_share": [A] floats,
+                "mask": [A] bools, "count": steps, optional "bounds": "q01_q99" | "min_max"},
      "state":  {... the same with [S]}}
 
 They are computed once per dataset (with a progress bar) and cached as JSON beside the dataset.
@@ -39,8 +39,11 @@ import jax.numpy as jnp
 import numpy as np
 from etils import epath
 
-STATS_VERSION = 1
-STAT_NAMES = ("mean", "std", "q01", "q99", "min", "max")
+STATS_VERSION = 2
+#: ``clip_share``: the share of a dimension's sum of |x| that the q01/q99 bounds clip away.
+STAT_NAMES = ("mean", "std", "q01", "q99", "min", "max", "clip_share")
+#: A normalised action dimension losing more of its motion to the q01/q99 clip is warned about.
+CLIP_SHARE_WARNING = 0.2
 #: ``stats[part]["bounds"]`` -> the statistics that bound the normalised range (absent: the first).
 BOUNDS = {"q01_q99": ("q01", "q99"), "min_max": ("min", "max")}
 
@@ -51,6 +54,22 @@ def bounds_keys(stats: Mapping[str, Any], where: str = "norm_stats") -> tuple[st
   if bounds not in BOUNDS:
     raise ValueError(f"{where}: bounds {bounds!r}; expected one of {sorted(BOUNDS)}")
   return BOUNDS[bounds]
+
+
+def clip_warning(stats: Mapping[str, Any], dataset: str) -> str | None:
+  """A message when q01/q99 bounds clip away more than :data:`CLIP_SHARE_WARNING` of a
+  normalised action dimension's motion (rare large actions, as single-step turns), else None."""
+  action = stats["action"]
+  if bounds_keys(action) != BOUNDS["q01_q99"] or "clip_share" not in action:
+    return None
+  lost = {d: share for d, (share, m) in enumerate(zip(action["clip_share"], action["mask"]))
+          if m and share > CLIP_SHARE_WARNING}
+  if not lost:
+    return None
+  dims = ", ".join(f"dim {d}: {share:.0%}" for d, share in lost.items())
+  return (f"dataset {dataset!r}: the q01/q99 normalisation bounds clip away a large share of "
+          f"these action dimensions' motion ({dims}), which the policy then cannot learn; "
+          "config.data.normalization='min_max' keeps it")
 
 
 def with_bounds(stats: Mapping[str, Any], bounds: str) -> dict[str, Any]:
@@ -78,8 +97,11 @@ def compute_stats(values: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
   if mask.shape != values.shape[1:]:
     raise ValueError(f"mask of shape {mask.shape} for values with {values.shape[1]} dimensions")
   q01, q99 = np.quantile(values, [0.01, 0.99], axis=0)
+  total = np.abs(values).sum(0)
+  clipped = np.abs(values - np.clip(values, q01, q99)).sum(0)
   stats = {"mean": values.mean(0), "std": values.std(0), "q01": q01, "q99": q99,
-           "min": values.min(0), "max": values.max(0)}
+           "min": values.min(0), "max": values.max(0),
+           "clip_share": np.divide(clipped, total, out=np.zeros_like(total), where=total > 0)}
   out: dict[str, Any] = {k: [float(x) for x in v] for k, v in stats.items()}
   out["mask"] = [bool(m) for m in mask]
   out["count"] = int(values.shape[0])

@@ -40,6 +40,7 @@ import copy
 import math
 import queue
 import threading
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -148,6 +149,8 @@ class _Dataset:
           action_mask=action_mask, state_mask=state_mask, log=log)
       self.stats = normalization.with_bounds(
           self.stats, config.data.get("normalization", "q01_q99"))
+      if (message := normalization.clip_warning(self.stats, self.name)) and process_index == 0:
+        warnings.warn(message, stacklevel=2)
 
     n = self.source.num_episodes
     if n < process_count:

@@ -5,7 +5,9 @@
 Computes (with a progress bar, reading actions and states only, no images) or loads the
 statistics train.py uses: per dataset, exactly the cached file the loader writes on its first
 run (``fisjax_norm_stats.<mapping>.json`` beside the dataset; fisjax/data/normalization.py),
-through the same code. It prints q01 / q99 / mean / std of actions and states per dataset and
+through the same code. It prints q01 / q99 / min / max / mean / std of actions and states per
+dataset, and ``clip_share``, the share of each dimension's sum of |x| that q01/q99 bounds clip
+away (a large one for an action: ``config.data.normalization="min_max"``), and the same
 for the mixture (all datasets' steps pooled, each step once; the loader does not use it, it
 shows the spread the datasets have together). ``--out`` writes
 ``{"datasets": {name: {"action", "state"}}, "mixture": {...}}`` as JSON.
@@ -21,7 +23,7 @@ import numpy as np
 from fisjax.data import normalization
 from fisjax.data.pipeline import dataset_entries, open_datasets
 
-_SHOWN = ("q01", "q99", "mean", "std")
+_SHOWN = ("q01", "q99", "min", "max", "mean", "std", "clip_share")
 
 
 def compute(config, mixture: bool = True, log=print) -> dict[str, Any]:
@@ -54,10 +56,11 @@ def compute(config, mixture: bool = True, log=print) -> dict[str, Any]:
 def format_stats(name: str, stats: dict) -> str:
   lines = [f"== {name} ({stats['action']['count']} steps)"]
   for part in ("action", "state"):
-    lines.append(f"  {part:6} " + " ".join(f"{'dim ' + str(k):>9}"
+    lines.append(f"  {part:10} " + " ".join(f"{'dim ' + str(k):>9}"
                                            for k in range(len(stats[part]["mean"]))))
     for key in _SHOWN:
-      lines.append(f"  {key:6} " + " ".join(f"{v:9.4f}" for v in stats[part][key]))
+      if key in stats[part]:  # clip_share: statistics computed since it was added
+        lines.append(f"  {key:10} " + " ".join(f"{v:9.4f}" for v in stats[part][key]))
   return "\n".join(lines)
 
 
