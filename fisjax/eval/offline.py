@@ -22,6 +22,10 @@ compares two predictions with the demonstrated action, in robot units:
   the true dx), so the decoded row, not the teacher-forced one, is the fair comparison with
   System 1.
 
+The demonstrations compared are the training targets un-normalised, so what the normalisation's
+bounds clip away is missing from both sides: a motion the bounds clip (``clip_share`` in the
+statistics, ``python -m fisjax.data.stats``) is invisible here.
+
 Errors about as large as a policy that never moves mean the model has not fit its data (more
 steps, a larger model); small errors here and failures in closed loop point at the rollout
 (compounding drift, the latent's age, observations that differ from the data), which
