@@ -118,7 +118,9 @@ def main(argv):
   for i, (name, options) in enumerate(every[k] for k in keys):
     if name in rows:  # a repeated row keeps its own entry
       name = f"{name} (row {i + 1})"
+    t0 = time.perf_counter()
     with Runner(policy_fn, params, **options) as runner:
+      print(f"{name}: runner made in {time.perf_counter() - t0:.1f} s", flush=True)
       rows[name] = time_runner(runner, obs, _STEPS.value, _WARMUP.value, _REPEATS.value)
       if runner.asynchronous:
         rows[name]["max_staleness"] = runner.max_staleness

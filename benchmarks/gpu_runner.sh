@@ -3,14 +3,19 @@
 #   1. Runner.act back to back, sync 1:1, sync 1:4, async 1:4, sync 1:4 with stacked params
 #      (benchmarks/control_frequency.py);
 #   2. the policy server's added latency over the in-process call (benchmarks/serve_latency.py).
-# Run from the repo root with the wheels of fisjax's dependencies missing there in .whl:
+# Run from the repo root with the wheels of fisjax's dependencies missing there in .whl
+# (the sim's, tfds', websockets and msgpack for the server):
 #   device run, carry [".whl"], command "bash benchmarks/gpu_runner.sh"
 set -u
 source benchmarks/gpu_env.sh
 set -o pipefail
-timeout 300 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
+# Two processes, each with its own time: on the H200 (2026-12-24) a row's compile took ~60 s
+# and the stacked row had not finished 270 s after it started.
+timeout 230 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --params_dtype bfloat16 --steps 40 --repeats 3 \
-  --rows sync1,sync,async,stacked \
-  2>&1 | tee "$OUT/control_frequency.log"
-timeout 270 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
+  --rows sync1,sync,async 2>&1 | tee "$OUT/control_frequency.log"
+timeout 230 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
+  --config.model.text.tokenizer=byte --params_dtype bfloat16 --steps 40 --repeats 3 \
+  --rows sync,stacked 2>&1 | tee "$OUT/control_frequency_stacked.log"
+timeout 120 python3 benchmarks/serve_latency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --requests 200 2>&1 | tee "$OUT/serve.log"
