@@ -28,6 +28,9 @@
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
 #
+# configs/sim_gpu.py normalises with min/max since the bounds experiment; the runs before it
+# (E, K1, NS, R1, X0-X2, ...) had q01/q99: add --config.data.normalization=q01_q99 to repeat them.
+#
 # Run through the device tool from the repo root, with the experiment's sim dataset copied to
 # .gpudata/<data_dir>/fisjax_sim (scaling: data, oracle: data_oracle) and the wheels of
 # fisjax's dependencies missing there (the sim's and the data's: mujoco, mujoco-mjx, tfds, ...)
