@@ -59,8 +59,7 @@ def format_stats(name: str, stats: dict) -> str:
     lines.append(f"  {part:10} " + " ".join(f"{'dim ' + str(k):>9}"
                                            for k in range(len(stats[part]["mean"]))))
     for key in _SHOWN:
-      if key in stats[part]:  # clip_share: statistics computed since it was added
-        lines.append(f"  {key:10} " + " ".join(f"{v:9.4f}" for v in stats[part][key]))
+      lines.append(f"  {key:10} " + " ".join(f"{v:9.4f}" for v in stats[part][key]))
   return "\n".join(lines)
 
 
