@@ -16,20 +16,24 @@
 #     E with image augmentation (AUG: random shift + colour jitter)
 #   bash docs/experiments/gpu_runs.sh data      # issue 30: E on 300 demonstrations per task
 #     (.gpudata/data300, X0-X2: training seeds 0-2) and X0 with augmentation (XA)
-#   bash docs/experiments/gpu_runs.sh dagger    # issue 30: E's seeds 1, 2 (E1, E2) and E with a
-#     DAgger round beside its demonstrations (configs/sim_gpu.py:dagger, DG0, DG1: seeds 0, 1);
-#     the round (`python -m fisjax.datagen.dagger --workdir E --rollouts 100 --data-dir D`)
-#     staged into /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations (see below)
 #   bash docs/experiments/gpu_runs.sh bounds    # issue 30: E normalised by the data's min/max, not
 #     q01/q99 (`--config.data.normalization=min_max`: the rotation tasks' single-step tilts and
 #     turns are clipped by q01/q99), training seeds 0-2 (MM0-MM2), and the OpenVLA-like baseline
 #     so (MMA)
+#   bash docs/experiments/gpu_runs.sh paper     # issue 30: the paper's orderings at the min/max
+#     recipe (configs/sim_gpu.py): System 1 without the point cloud (PCM), 1 shared block (K1M),
+#     L_slow off (NSM), slow:fast 1:1 (R1M)
+#   bash docs/experiments/gpu_runs.sh dagger    # issue 30: configs/sim_gpu.py with a DAgger round
+#     beside its demonstrations (configs/sim_gpu.py:dagger), training seeds 0-2 (DG0-DG2), and the
+#     CogACT-like baseline at the min/max recipe (SHM); the round (`python -m
+#     fisjax.datagen.dagger --workdir MM1 --rollouts 100 --data-dir D`) staged into
+#     /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations (see below)
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
 #
-# configs/sim_gpu.py normalises with min/max since the bounds experiment; the runs before it
-# (E, K1, NS, R1, X0-X2, ...) had q01/q99: add --config.data.normalization=q01_q99 to repeat them.
+# configs/sim_gpu.py normalises with min/max since the bounds experiment; the experiments before
+# it (scaling .. data) ran with q01/q99, which they pass ($Q99) to repeat what they measured.
 #
 # Run through the device tool from the repo root, with the experiment's sim dataset copied to
 # .gpudata/<data_dir>/fisjax_sim (scaling: data, oracle: data_oracle) and the wheels of
@@ -42,7 +46,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|dagger|bounds|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|oracle"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -51,50 +55,64 @@ END_S=${END_S:-535}  # seconds into the call by which training must end (the cal
 T0=$(date +%s)
 elapsed() { echo $(( $(date +%s) - T0 )); }
 declare -A CONFIG FLAGS
+Q99=""  # the experiments before min/max became configs/sim_gpu.py's: --config.data.normalization=q01_q99
 case "$EXPERIMENT" in
   scaling)  # C and D: configs/sim_gpu.py's larger model (D is that config at 3000 steps)
+    Q99=--config.data.normalization=q01_q99
     NAMES="A B C D"
     CONFIG=([A]=configs/tiny.py [B]=configs/tiny.py
             [C]=configs/sim_gpu.py [D]=configs/sim_gpu.py)
     FLAGS=([A]="" [B]="--config.data.batch_size=64" [C]="--config.data.batch_size=16" [D]="") ;;
   recipe)  # configs/sim_gpu.py (= D at 3000 steps): D's seeds 1, 2; the baselines trained as D
+    Q99=--config.data.normalization=q01_q99
     NAMES="D1 D2 AR SH"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([D1]="--config.seed=1" [D2]="--config.seed=2"
            [AR]="--config.model.variant=autoregressive"
            [SH]="--config.model.variant=separate_head") ;;
   orderings)  # D at twice the steps (E), and three of the paper's orderings at D's recipe
+    Q99=--config.data.normalization=q01_q99
     NAMES="E K1 NS R1"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([E]="" [K1]="--config.model.s1_blocks=1" [NS]="--config.model.loss.use_slow=False"
            [R1]="--config.model.slow_fast_ratio=1") ;;
   seeds)  # configs/sim_gpu.py as is (E): its seeds 1, 2; the point cloud off; augmentation
+    Q99=--config.data.normalization=q01_q99
     NAMES="E1 E2 PC AUG"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([E1]="--config.seed=1" [E2]="--config.seed=2"
            [PC]="--config.model.system1_inputs=('image','state')"
            [AUG]="--config.data.augment=True") ;;
   data)  # E on three times the demonstrations
+    Q99=--config.data.normalization=q01_q99
     NAMES="X0 X1 X2 XA"
     D300="--config.data.datasets[0].data_dir=data300 --config.data.episodes_per_task=300"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([X0]="$D300" [X1]="$D300 --config.seed=1" [X2]="$D300 --config.seed=2"
            [XA]="$D300 --config.data.augment=True") ;;
-  dagger)  # E's seeds 1, 2 and E with a DAgger round (seeds 0, 1)
-    NAMES="E1 E2 DG0 DG1"
-    CONFIG=([E1]=configs/sim_gpu.py [E2]=configs/sim_gpu.py
-            [DG0]=configs/sim_gpu.py:dagger [DG1]=configs/sim_gpu.py:dagger)
-    FLAGS=([E1]="--config.seed=1" [E2]="--config.seed=2" [DG0]="" [DG1]="--config.seed=1") ;;
+  dagger)  # configs/sim_gpu.py with a DAgger round (seeds 0-2); the CogACT-like head at min/max
+    NAMES="DG0 DG1 DG2 SHM"
+    CONFIG=([DG0]=configs/sim_gpu.py:dagger [DG1]=configs/sim_gpu.py:dagger
+            [DG2]=configs/sim_gpu.py:dagger [SHM]=configs/sim_gpu.py)
+    FLAGS=([DG0]="" [DG1]="--config.seed=1" [DG2]="--config.seed=2"
+           [SHM]="--config.model.variant=separate_head") ;;
   bounds)  # E with min/max normalisation: seeds 0-2; the OpenVLA-like baseline
     NAMES="MM0 MM1 MM2 MMA"
     MM="--config.data.normalization=min_max"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([MM0]="$MM" [MM1]="$MM --config.seed=1" [MM2]="$MM --config.seed=2"
            [MMA]="$MM --config.model.variant=autoregressive") ;;
+  paper)  # the paper's orderings at configs/sim_gpu.py's recipe (min/max), seed 0
+    NAMES="PCM K1M NSM R1M"
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([PCM]="--config.model.system1_inputs=('image','state')"
+           [K1M]="--config.model.s1_blocks=1" [NSM]="--config.model.loss.use_slow=False"
+           [R1M]="--config.model.slow_fast_ratio=1") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
-  *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, dagger, bounds or oracle," \
+  *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger or" \
+       "oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -109,7 +127,7 @@ python3 -c "import tensorflow_datasets, array_record, ml_collections, mujoco.mjx
 for d in .gpudata/*/ /tmp/gpudata/*/; do [ -d "$d" ] && ln -sfn "$(realpath "$d")" "$(basename "$d")"; done
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
 R=/tmp/runs; mkdir -p $R
-COMMON="--config.model.pointcloud.fps=auto --config.train.tensorboard=False"
+COMMON="--config.model.pointcloud.fps=auto --config.train.tensorboard=False $Q99"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
 
 train() {  # name steps
@@ -126,7 +144,8 @@ train() {  # name steps
 declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [AR]=3000
                       [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [E1]=6000 [E2]=6000
                       [PC]=6000 [AUG]=6000 [X0]=6000 [X1]=6000 [X2]=6000 [XA]=6000 [DG0]=6000
-                      [DG1]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
+                      [DG1]=6000 [DG2]=6000 [SHM]=6000 [PCM]=6000 [K1M]=6000 [NSM]=6000
+                      [R1M]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
