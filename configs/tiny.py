@@ -251,7 +251,8 @@ def get_config(arg: str | None = None):
   # Bounds of the action/state normalisation: "q01_q99" (OpenVLA's BOUNDS_Q99, the paper's) or
   # "min_max" (nothing clipped; a rare large action keeps its size: fisjax/data/normalization.py).
   # The suite's rotations lose most of their size to q01/q99 (the loader warns); min_max lifts
-  # the GPU recipe by 0.08 (sim_gpu.py). Not yet measured at this config's 800 steps.
+  # the GPU recipe by 0.08 (sim_gpu.py), not these 800 steps (0.192 over three seeds:
+  # docs/experiments/normalisation_bounds.md).
   data.normalization = "q01_q99"
   data.augment = False  # random shift + colour jitter of the training images
   data.augment_shift = 4  # pixels, max shift each way (edge-padded)
