@@ -60,7 +60,7 @@ def clip_warning(stats: Mapping[str, Any], dataset: str) -> str | None:
   """A message when q01/q99 bounds clip away more than :data:`CLIP_SHARE_WARNING` of a
   normalised action dimension's motion (rare large actions, as single-step turns), else None."""
   action = stats["action"]
-  if bounds_keys(action) != BOUNDS["q01_q99"] or "clip_share" not in action:
+  if bounds_keys(action) != BOUNDS["q01_q99"]:
     return None
   lost = {d: share for d, (share, m) in enumerate(zip(action["clip_share"], action["mask"]))
           if m and share > CLIP_SHARE_WARNING}

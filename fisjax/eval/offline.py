@@ -38,11 +38,13 @@ of the sim suite (and of OpenVLA's datasets), other action spaces get the per-di
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from fisjax import actions as actions_lib
@@ -165,16 +167,12 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
 
   if batches < 1:
     raise ValueError(f"batches: expected at least 1, got {batches}")
-  config = policy.config
-  norm_stats = None
-  if data_dir is not None:
-    config = _on_episodes(config, data_dir)
-    norm_stats = policy.norm_stats
-    if "action" in norm_stats:  # one dataset's statistics, unnamed
-      norm_stats = {config.data.datasets[0].name: norm_stats}
+  config = policy.config if data_dir is None else _on_episodes(policy.config, data_dir)
   c = config.model
   names = [d.name for d in config.data.datasets]
   post = [policy.policy_fn(dataset=n) for n in names]  # each dataset's statistics
+  # Other episodes are read with the statistics the policy un-normalises with, not their own.
+  norm_stats = None if data_dir is None else {n: p.stats for n, p in zip(names, post)}
   _, action_tok = tokenizers.make_tokenizers(c)
   predict = make_predict_fn(c, jit)
   n_tok = c.action_chunk * c.action_dim
@@ -230,10 +228,6 @@ def offline_errors(policy, batches: int = 16, seed: int = 0, log=print,
 
 def _on_episodes(config, data_dir: str):
   """``config`` reading only its first dataset, from ``data_dir``, each window once."""
-  import os  # noqa: PLC0415
-
-  import ml_collections  # noqa: PLC0415
-
   if not os.path.isdir(data_dir):
     raise ValueError(f"data_dir: expected a folder of episodes (a tfds data_dir), got "
                      f"{data_dir!r}, which is not a folder")
