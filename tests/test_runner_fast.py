@@ -88,6 +88,16 @@ def test_fast_path_gives_the_previous_paths_actions(setup):
     actions = np.stack([runner.act(pfx.robot_obs(c, None, seed=t)) for t in range(8)])
     runs[path] = actions, [(e["system1"], e["latent_step"]) for e in runner.log]
     assert runner.system2_calls == 2
+    if path != "previous":  # the fast path donates its carry: each step reuses its buffers
+      carry = runner._state
+      runner.act(pfx.robot_obs(c, None, seed=8))
+      # (A leaf the step does not read, as the latent a refresh replaces, is pruned from its
+      # arguments and left alone.)
+      assert carry.chunks.is_deleted() and carry.rng.is_deleted() and carry.step.is_deleted()
+      # A new episode starts from a fresh carry (init's rng0 and zeros were not donated away).
+      runner.reset("close the box")
+      np.testing.assert_allclose(runner.act(pfx.robot_obs(c, None, seed=0)), actions[0],
+                                 rtol=1e-6, atol=1e-7)
   np.testing.assert_allclose(runs["fast"][0], runs["previous"][0], rtol=1e-5, atol=1e-6)
   # Slices of a stacked buffer are the leaves themselves: the same programs' arithmetic.
   np.testing.assert_allclose(runs["stacked"][0], runs["fast"][0], rtol=1e-6, atol=1e-7)
@@ -99,6 +109,7 @@ def test_fast_path_gives_the_previous_paths_actions(setup):
   # The observation check is cached by shape, its value checks are not.
   obs = pfx.robot_obs(c, None)
   obs["state"][0] = np.nan
+  logged = len(runner.log)
   with pytest.raises(ValueError, match=r"obs\['state'\]: 1 non-finite"):
     runner.act(obs)
-  assert len(runner.log) == 8
+  assert len(runner.log) == logged  # no step taken

@@ -500,10 +500,12 @@ class Runner:
     """``{kind: (jax.jit(program), leaves)}`` for the step kinds the schedule reaches:
     ``"refresh"`` (both systems), ``"system1"`` (on the cached latent, when ``n > 1``) and
     ``"emit"`` (the chunk's next action, open loop with ``execute > 1``). ``program(leaves,
-    state, obs)`` takes the selected params as one flat tuple (the tree is flattened here, once)
-    and one robot's observation, and returns ``(state, action [A])``. With ``stack_params``
-    every kind is handed the same few buffers (:func:`stack_leaves` over the union of the
-    kinds' leaves) and slices its own leaves out of them."""
+    state, obs, prompt)`` takes the selected params as one flat tuple (the tree is flattened
+    here, once), one robot's observation without its prompt and the prompt (placed once per
+    episode), and returns ``(state, action [A])``; the state is donated, so its buffers are
+    reused, not copied, every step. With ``stack_params`` every kind is handed the same few
+    buffers (:func:`stack_leaves` over the union of the kinds' leaves) and slices its own
+    leaves out of them."""
     loop = self.loop
     kinds = {"refresh": (True, True, "refresh")}
     if loop.n > 1:
@@ -524,15 +526,18 @@ class Runner:
       stacked = self.stack_params and bool(leaves)  # emit reads no params: handed none
       where = tuple(index[position[id(x)]] for x in leaves) if stacked else None
 
-      def program(args, state, obs, treedef=treedef, where=where, run1=run1, run2=run2):
+      def program(args, state, obs, prompt, treedef=treedef, where=where, run1=run1,
+                  run2=run2):
         leaves = args if where is None else unstack_leaves(args, where)
-        batched = jax.tree.map(lambda a: jnp.asarray(a)[None], obs)
+        batched = jax.tree.map(lambda a: jnp.asarray(a)[None], {**obs, **prompt})
         state, action, _ = loop.scheduled_step(jax.tree_util.tree_unflatten(treedef, leaves),
                                                state, batched, run1, run2)
         return state, action[0]
 
       program.__name__ = f"control_step_{kind}"
-      out[kind] = (jax.jit(program), buffers if stacked else tuple(leaves))
+      # The carry donated: not copied from input to output every step (0.09 ms of host time
+      # for its 10 leaves on the CPU, docs/benchmarks.md "Dispatch"; a copy kernel each on a GPU).
+      out[kind] = (jax.jit(program, donate_argnums=1), buffers if stacked else tuple(leaves))
     return out
 
   def _system1_step(self, params, state, model_obs, aux, latent_step, k1, robot_state):
@@ -544,6 +549,8 @@ class Runner:
   def reset(self, instruction: str) -> None:
     """A new episode with ``instruction``: the cached latent and chunks are dropped."""
     self._prompt = self.policy.tokenize(instruction)
+    # The fast path's programs take the prompt placed where the params are, once an episode.
+    self._prompt_placed = placed_like(jax.device_put(self._prompt), self.params)
     self._state = None
     self._host = {"step": 0, "s1_calls": 0, "since_s1": 0, "num_chunks": 0, "latent_step": -1}
     self.log = []
@@ -564,7 +571,7 @@ class Runner:
     step = self._host["step"]
     entry = {"step": step, "system1": False, "latent_step": None, "waited": False}
     if self.fast_path:
-      action = self._act_fast(dict(obs), entry)
+      action = self._act_fast({k: v for k, v in obs.items() if k not in self._prompt}, entry)
       entry["dt"] = time.perf_counter() - t0
       self.log.append(entry)
       self._host["step"] += 1
@@ -591,13 +598,15 @@ class Runner:
     counters = types.SimpleNamespace(**h)
     run1 = bool(self.loop.needs_system1(counters))
     run2 = run1 and bool(self.loop.needs_system2(counters))
+    prompt = self._prompt_placed
     if self._state is None:
-      batched = jax.tree.map(lambda x: np.asarray(x)[None], obs)
-      self._state = self.loop.init(self.params, batched, self._rng0)
+      batched = jax.tree.map(lambda x: np.asarray(x)[None], {**obs, **self._prompt})
+      # Fresh buffers: the programs donate the carry, and init's share a zero (and the rng0).
+      self._state = jax.tree.map(jnp.copy, self.loop.init(self.params, batched, self._rng0))
       for program, leaves in self._programs.values():  # every kind now: no compile mid-episode
-        program.lower(leaves, self._state, obs).compile()
+        program.lower(leaves, self._state, obs, prompt).compile()
     program, leaves = self._programs["refresh" if run2 else "system1" if run1 else "emit"]
-    self._state, action = program(leaves, self._state, obs)
+    self._state, action = program(leaves, self._state, obs, prompt)
     if run1:
       h["s1_calls"] += 1
       h["since_s1"] = 0
