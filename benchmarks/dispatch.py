@@ -12,6 +12,8 @@ whole tree, as the runner passed it until issue 31) and "after":
 - ``system1``, ``refresh``: the policy's calls on the whole tree; System 1 on its subtree's
   flat leaves, by ``jax.jit`` and by the AOT-compiled executable;
 - ``check_obs``: the observation check in full and cached by shape signature;
+- ``host_share``: ``Runner.act`` with programs that compute nothing: the host's share of a
+  step alone (the issue-31 goal: <= 0.1 ms), before and after the carry was donated;
 - ``runner.act``: one synchronous control step of :class:`fisjax.inference.Runner` at 1:n,
   ``fast_path=False`` (``ControlLoop.step`` on the whole tree, schedule read back) and the fast
   path (one call a step, the schedule on the host, each kind of step handed its leaves) and the
@@ -84,6 +86,30 @@ def identity_stats(dim: int) -> dict:
   return {"action": part, "state": part}
 
 
+def host_share(pf, params, robot, iters: int) -> dict:
+  """``Runner.act``'s host time alone: the stacked runner with every program replaced by one of
+  the same arguments that computes nothing (returns the carry and a zero action), so what is
+  left is the runner's Python, the arguments' passing and the action's read. "before": the
+  carry copied from input to output and the prompt passed from the host every step, as until
+  the carry was donated; "after": the runner's own way (donated carry, prompt placed once)."""
+  zeros = jnp.zeros(pf.model_config.action_dim, jnp.float32)
+  copied = jax.jit(lambda leaves, state, obs: (state, zeros), keep_unused=True)
+  donated = jax.jit(lambda leaves, state, obs, prompt: (state, zeros), keep_unused=True,
+                    donate_argnums=1)
+  runners = {}
+  for name in ("before", "after"):
+    r = runners[name] = Runner(pf, params, stack_params=True)
+    r.reset("close the box")
+    r.act(robot)  # compiles the real programs and makes the carry
+    for kind, (_, leaves) in r._programs.items():
+      noop = donated if name == "after" else (
+          lambda leaves, state, obs, prompt, r=r: copied(leaves, state, {**obs, **r._prompt}))
+      r._programs[kind] = (noop, leaves)
+  return {f"{name}: runner.act, programs that compute nothing (the host's share)": stats
+          for name, stats in paired_ms({name: (lambda r=r: r.act(robot))
+                                        for name, r in runners.items()}, iters * 10).items()}
+
+
 def main(argv=None) -> dict:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--iters", type=int, default=200)
@@ -146,7 +172,8 @@ def main(argv=None) -> dict:
                         args.iters))
 
   # The two runners in lockstep (the same schedule), each step timed per kind; after the fast
-  # step its program alone on the same arguments: the rest of act is the runner's Python.
+  # step its program alone on the same arguments (a copy of the carry, which it donates): the
+  # rest of act is the runner's Python.
   old, new = Runner(pf, params, fast_path=False), Runner(pf, params)
   stacked = Runner(pf, params, stack_params=True)
   counts["runner, stacked buffers"] = len(stacked._programs["refresh"][1])
@@ -154,6 +181,14 @@ def main(argv=None) -> dict:
     r.reset("close the box")
     for _ in range(2 * mc.slow_fast_ratio):  # compile every branch of the schedule
       r.act(robot)
+
+  def program_alone(runner, kind):
+    program, leaves = runner._programs[kind]
+    carry = jax.block_until_ready(jax.tree.map(jnp.copy, runner._state))
+    t = time.perf_counter()
+    jax.block_until_ready(program(leaves, carry, robot, runner._prompt_placed))
+    return time.perf_counter() - t
+
   times: dict = {}
   for _ in range(args.iters):
     t0 = time.perf_counter()
@@ -163,26 +198,25 @@ def main(argv=None) -> dict:
     t2 = time.perf_counter()
     e = new.log[-1]
     kind = "refresh" if e["latent_step"] == e["step"] else "system1"
-    program, flat = new._programs[kind]
-    jax.block_until_ready(program(flat, new._state, obs))
+    alone = program_alone(new, kind)
     t3 = time.perf_counter()
     stacked.act(robot)
     t4 = time.perf_counter()
-    program, buffers = stacked._programs[kind]
-    jax.block_until_ready(program(buffers, stacked._state, obs))
-    t5 = time.perf_counter()
+    alone_stacked = program_alone(stacked, kind)
     for name, t in ((f"before: runner.act, {kind} steps, fast_path=False", t1 - t0),
                     (f"after: runner.act, {kind} steps, fast path", t2 - t1),
-                    (f"after: its program alone, {kind} steps", t3 - t2),
-                    (f"after: act minus its program, {kind} steps", (t2 - t1) - (t3 - t2)),
+                    (f"after: its program alone, {kind} steps", alone),
+                    (f"after: act minus its program, {kind} steps", (t2 - t1) - alone),
                     (f"stacked: runner.act, {kind} steps", t4 - t3),
-                    (f"stacked: its program alone, {kind} steps", t5 - t4),
-                    (f"stacked: act minus its program, {kind} steps", (t4 - t3) - (t5 - t4)),
+                    (f"stacked: its program alone, {kind} steps", alone_stacked),
+                    (f"stacked: act minus its program, {kind} steps",
+                     (t4 - t3) - alone_stacked),
                     ("before: runner.act (1:n), fast_path=False", t1 - t0),
                     ("after: runner.act (1:n), fast path", t2 - t1),
                     ("stacked: runner.act (1:n), stack_params=True", t4 - t3)):
       times.setdefault(name, []).append(t)
   rows.update({name: stats_ms(t) for name, t in sorted(times.items())})
+  rows.update(host_share(pf, params, robot, args.iters))
 
   result = {"machine": f"{platform.node()} {platform.machine()}, {jax.device_count()} "
                        f"{jax.devices()[0].platform} device(s)",
