@@ -28,6 +28,12 @@
 #     CogACT-like baseline at the min/max recipe (SHM); the round (`python -m
 #     fisjax.datagen.dagger --workdir MM1 --rollouts 100 --data-dir D`) staged into
 #     /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations (see below)
+#   bash docs/experiments/gpu_runs.sh collect   # issue 30: 1000 demonstrations a task collected
+#     on the GPU into /tmp/gpudata/data1000 (EPISODES, BATCH; interrupted runs resume: call it
+#     again on the warm machine until it prints the dataset), for `layouts`
+#   bash docs/experiments/gpu_runs.sh layouts   # issue 30: configs/sim_gpu.py on those 1000
+#     demonstrations a task (ten times the layouts: at 100 the policy memorises its layouts,
+#     gpu_scaling.md), training seeds 0-2 (L0-L2), and the OpenVLA-like baseline so (LA)
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -46,7 +52,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|collect|layouts|oracle"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -108,11 +114,18 @@ case "$EXPERIMENT" in
     FLAGS=([PCM]="--config.model.system1_inputs=('image','state')"
            [K1M]="--config.model.s1_blocks=1" [NSM]="--config.model.loss.use_slow=False"
            [R1M]="--config.model.slow_fast_ratio=1") ;;
+  collect) NAMES="" ;;  # no training: the data for `layouts`, below
+  layouts)  # configs/sim_gpu.py on ten times the demonstrations (collected by `collect`)
+    NAMES="L0 L1 L2 LA"
+    D1000="--config.data.datasets[0].data_dir=data1000 --config.data.episodes_per_task=1000"
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([L0]="$D1000" [L1]="$D1000 --config.seed=1" [L2]="$D1000 --config.seed=2"
+           [LA]="$D1000 --config.model.variant=autoregressive") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
-  *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger or" \
-       "oracle," \
+  *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
+       "collect, layouts or oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -126,6 +139,14 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 python3 -c "import tensorflow_datasets, array_record, ml_collections, mujoco.mjx" || exit 1
 for d in .gpudata/*/ /tmp/gpudata/*/; do [ -d "$d" ] && ln -sfn "$(realpath "$d")" "$(basename "$d")"; done
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/device.txt"
+if [ "$EXPERIMENT" = collect ]; then  # the whole card, its time to END_S
+  EPISODES=${EPISODES:-1000}
+  timeout $(( END_S - $(elapsed) )) python3 -m fisjax.datagen.collect --tasks all \
+    --episodes $EPISODES --batch ${BATCH:-250} --out /tmp/gpudata/data$EPISODES \
+    --config configs/tiny.py > "$OUT/collect.log" 2>&1
+  echo "collect: exit $? at $(elapsed) s"; tail -n 30 "$OUT/collect.log"; du -sh /tmp/gpudata/*
+  exit
+fi
 R=/tmp/runs; mkdir -p $R
 COMMON="--config.model.pointcloud.fps=auto --config.train.tensorboard=False $Q99"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
@@ -145,7 +166,8 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [E1]=6000 [E2]=6000
                       [PC]=6000 [AUG]=6000 [X0]=6000 [X1]=6000 [X2]=6000 [XA]=6000 [DG0]=6000
                       [DG1]=6000 [DG2]=6000 [SHM]=6000 [PCM]=6000 [K1M]=6000 [NSM]=6000
-                      [R1M]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
+                      [R1M]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000
+                      [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
