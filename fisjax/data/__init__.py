@@ -7,15 +7,21 @@ DROID by name, fisjax/data/oxe.py), windows, normalisation, mixtures.
     fisjax.data.write_rlds_dataset("data", "fisjax_sim", episodes, fisjax.data.sim_features())
 """
 
-from fisjax.data.lerobot import LeRobotSource
-from fisjax.data.mappings import FeatureMapping, get_mapping, register_mapping
-from fisjax.data.normalization import normalize, unnormalize
-from fisjax.data.pipeline import TrainLoader, make_train_loader
-from fisjax.data.rlds import RldsSource, find_version_dir
-from fisjax.data.rlds_writer import sim_features, write_rlds_dataset
+import importlib
 
-__all__ = [
-    "FeatureMapping", "LeRobotSource", "get_mapping", "register_mapping", "normalize",
-    "unnormalize", "TrainLoader", "make_train_loader", "RldsSource", "find_version_dir",
-    "sim_features", "write_rlds_dataset",
-]
+# Each name from its module on first use: a policy (fisjax.inference, fisjax.serve) reads only
+# normalization and transforms, and must not need tensorflow_datasets on a robot's computer.
+_LAZY = {
+    "LeRobotSource": "lerobot", "FeatureMapping": "mappings", "get_mapping": "mappings",
+    "register_mapping": "mappings", "normalize": "normalization", "unnormalize": "normalization",
+    "TrainLoader": "pipeline", "make_train_loader": "pipeline", "RldsSource": "rlds",
+    "find_version_dir": "rlds", "sim_features": "rlds_writer",
+    "write_rlds_dataset": "rlds_writer",
+}
+__all__ = list(_LAZY)
+
+
+def __getattr__(name):
+  if name in _LAZY:
+    return getattr(importlib.import_module(f"fisjax.data.{_LAZY[name]}"), name)
+  raise AttributeError(f"module 'fisjax.data' has no attribute {name!r}")
