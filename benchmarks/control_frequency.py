@@ -37,7 +37,7 @@ import jax
 import numpy as np
 from absl import app, flags, logging
 from ml_collections import config_flags
-from synthetic import synthetic_stats  # benchmarks/, the script's own folder
+from synthetic import robot_obs, synthetic_stats  # benchmarks/, the script's own folder
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file.")
 _STEPS = flags.DEFINE_integer("steps", 48, "Timed control steps per row (a multiple of ratio).")
@@ -50,15 +50,6 @@ _ROWS = flags.DEFINE_string("rows", "", "Comma-separated keys of the rows to run
 _PARAMS_DTYPE = flags.DEFINE_string(
     "params_dtype", "", "Store the float params in this dtype (e.g. bfloat16, as a GPU policy "
     "would be served); default: as init_params makes them (float32).")
-
-
-def robot_obs(model, seed: int = 0) -> dict:
-  rng = np.random.default_rng(seed)
-  s = model.image_size
-  return {"images": {c: rng.integers(0, 256, (s, s, 3), np.uint8) for c in model.cameras},
-          "point_cloud": rng.uniform(-0.5, 0.5, (model.pointcloud.num_points, 3)).astype(
-              np.float32),
-          "state": rng.uniform(0.0, 0.5, (model.state_dim,)).astype(np.float32)}
 
 
 def time_runner(runner, obs, steps: int, warmup: int, repeats: int) -> dict:

@@ -8,7 +8,13 @@ bound) with its weights as:
 - ``separate``: ``n`` arguments, the layout fisjax uses;
 - ``static slices``: one [n, d, d] argument, ``W[i]`` per layer;
 - ``dynamic index``: one argument, ``lax.dynamic_index_in_dim`` per layer;
+- ``runtime offsets``: one argument, ``lax.dynamic_index_in_dim`` at ``n`` int32 scalars
+  passed as arguments (placed once), so the compiler sees the same slice-and-matmul per layer;
 - ``scan``: one argument, ``lax.scan`` over it (the layout of a scanned decoder).
+
+Each case's compile time is reported beside its call: on a GPU the stacked fis7b runner compiled
+3.4x longer than the plain one, and a static offset per layer may make every layer's kernel
+unique (docs/benchmarks.md).
 
     python benchmarks/stacked_weights.py [--n 8] [--d 1024] [--iters 200] [--json FILE]
 
@@ -48,6 +54,7 @@ def main(argv=None) -> dict:
   separate = tuple(jnp.asarray(rng.normal(size=(d, d)).astype(np.float32) / np.sqrt(d))
                    for _ in range(n))
   stacked = jnp.stack(separate)
+  offsets = tuple(jnp.asarray(i, jnp.int32) for i in range(n))
   x = jnp.ones((1, d), jnp.float32)
 
   def scan(w, x):
@@ -58,8 +65,16 @@ def main(argv=None) -> dict:
       "static slices": (jax.jit(lambda w, x: chain([w[i] for i in range(n)], x)), stacked),
       "dynamic index": (jax.jit(lambda w, x: chain(
           [jax.lax.dynamic_index_in_dim(w, i, keepdims=False) for i in range(n)], x)), stacked),
+      "runtime offsets": (jax.jit(lambda w, x: chain(
+          [jax.lax.dynamic_index_in_dim(w[0], i, keepdims=False) for i in w[1]], x)),
+          (stacked, offsets)),
       "scan": (jax.jit(scan), stacked),
   }
+  compile_s = {}
+  for name, (fn, w) in cases.items():
+    t0 = time.perf_counter()
+    fn.lower(w, x).compile()
+    compile_s[name] = round(time.perf_counter() - t0, 3)
   reference = np.asarray(cases["separate"][0](separate, x))
   times = {name: [] for name in cases}
   for name, (fn, w) in cases.items():
@@ -74,9 +89,10 @@ def main(argv=None) -> dict:
   print(f"{n} matmuls [1, {d}] x [{d}, {d}] f32, {jax.devices()[0].platform}, jax "
         f"{jax.__version__}, median of {args.iters}")
   for name, ms in rows.items():
-    print(f"  {name:<14s} {ms:8.3f} ms  {ms / base:5.2f}x separate")
+    print(f"  {name:<15s} {ms:8.3f} ms  {ms / base:5.2f}x separate   compile "
+          f"{compile_s[name]:6.2f} s")
   result = {"machine": f"{platform.node()} {platform.machine()}, {jax.devices()[0].platform}",
-            "jax": jax.__version__, "n": n, "d": d, "median_ms": rows}
+            "jax": jax.__version__, "n": n, "d": d, "median_ms": rows, "compile_s": compile_s}
   if args.json:
     pathlib.Path(args.json).write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
   return result

@@ -73,6 +73,13 @@ def test_stacked_leaves_give_back_each_leaf():
   for got, want in zip(back, leaves, strict=True):
     assert got.dtype == want.dtype
     np.testing.assert_array_equal(np.asarray(got), want)
+  # From shapes alone (a runner's programs compiled ahead, benchmarks/runner_compile.py): the
+  # same grouping, abstract buffers.
+  shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+  abstract, abstract_index = runner_lib.stack_leaves(shapes)
+  assert abstract_index == index
+  assert all(isinstance(b, jax.ShapeDtypeStruct) for b in abstract)
+  assert [(b.shape, b.dtype) for b in abstract] == [(b.shape, b.dtype) for b in buffers]
 
 
 @pytest.mark.slow  # ~3 min on 2 CPU cores: five programs (the previous path's, two per fast path)

@@ -308,7 +308,8 @@ def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | 
   ``(buffers, index)`` with ``leaves[j] == buffers[g][i]`` for ``(g, i) = index[j]`` (``i``
   None: a leaf alone in its group, passed as it is). fis7b's 1,199 refresh leaves become 30
   buffers (a call's host cost is ~1 µs per buffer); the stacked copies take the leaves' memory a
-  second time."""
+  second time. Abstract leaves (``jax.ShapeDtypeStruct``) give abstract buffers, so that a
+  runner's programs can be lowered and compiled from shapes alone."""
   groups: dict = {}
   for j, x in enumerate(leaves):
     groups.setdefault((tuple(x.shape), jnp.dtype(x.dtype)), []).append(j)
@@ -319,7 +320,9 @@ def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | 
       buffers.append(leaves[members[0]])
       index[members[0]] = (g, None)
       continue
-    buffers.append(jnp.stack([leaves[j] for j in members]))
+    group = [leaves[j] for j in members]
+    abstract = isinstance(group[0], jax.ShapeDtypeStruct)
+    buffers.append(jax.eval_shape(jnp.stack, group) if abstract else jnp.stack(group))
     for i, j in enumerate(members):
       index[j] = (g, i)
   return tuple(buffers), tuple(index)
@@ -438,7 +441,8 @@ class Runner:
       (:func:`stack_leaves`, made once here) instead of a buffer per leaf, so a call passes 30
       buffers for fis7b, not ~1,200. Costs the params' memory a second time; on XLA:CPU each
       slice of a stack is copied before its matmul (docs/benchmarks.md, "Dispatch"), so there
-      it saves no time; on a GPU slices are read in place.
+      it saves no time; on a GPU slices are read in place, but fis7b's stacked programs compile
+      3.4x longer (every layer's slice is a kernel of its own).
     fast_path: synchronous only: one device call per control step with the schedule decided on
       the host's counters (the same as the carry's), a program per kind of step (refresh,
       System 1 on the cached latent, emit only) compiled at the first ``act``, each handed
