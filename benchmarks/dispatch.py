@@ -24,7 +24,7 @@ whole tree, as the runner passed it until issue 31) and "after":
 The calls of a group are timed in turn every iteration, so that the load of the shared machine
 falls on each alike.
 
-    python benchmarks/dispatch.py [--iters 200] [--json FILE] [--cache DIR]
+    python benchmarks/dispatch.py [--iters 200] [--json FILE] [--cache DIR] [--host-share-only]
 
 Results in docs/benchmarks.md ("Dispatch").
 """
@@ -91,18 +91,20 @@ def host_share(pf, params, robot, iters: int) -> dict:
   the same arguments that computes nothing (returns the carry and a zero action), so what is
   left is the runner's Python, the arguments' passing and the action's read. "before": the
   carry copied from input to output and the prompt passed from the host every step, as until
-  the carry was donated; "after": the runner's own way (donated carry, prompt placed once)."""
+  the carry was donated; "after": the runner's own way (donated carry, prompt placed once);
+  "after, offsets": the same with ``stack_params="offsets"`` (the matrices' offsets passed too)."""
   zeros = jnp.zeros(pf.model_config.action_dim, jnp.float32)
   copied = jax.jit(lambda leaves, state, obs: (state, zeros), keep_unused=True)
   donated = jax.jit(lambda leaves, state, obs, prompt: (state, zeros), keep_unused=True,
                     donate_argnums=1)
   runners = {}
-  for name in ("before", "after"):
-    r = runners[name] = Runner(pf, params, stack_params=True)
+  for name in ("before", "after", "after, offsets"):
+    r = runners[name] = Runner(pf, params,
+                               stack_params="offsets" if name.endswith("offsets") else True)
     r.reset("close the box")
     r.act(robot)  # compiles the real programs and makes the carry
     for kind, (_, leaves) in r._programs.items():
-      noop = donated if name == "after" else (
+      noop = donated if name.startswith("after") else (
           lambda leaves, state, obs, prompt, r=r: copied(leaves, state, {**obs, **r._prompt}))
       r._programs[kind] = (noop, leaves)
   return {f"{name}: runner.act, programs that compute nothing (the host's share)": stats
@@ -115,6 +117,7 @@ def main(argv=None) -> dict:
   p.add_argument("--iters", type=int, default=200)
   p.add_argument("--json", default="")
   p.add_argument("--cache", default="", help="a persistent compilation cache directory")
+  p.add_argument("--host-share-only", action="store_true", help="only the host_share rows")
   args = p.parse_args(argv)
   if args.cache:
     compile_cache.use_compilation_cache(args.cache)
@@ -139,6 +142,9 @@ def main(argv=None) -> dict:
   counts = {"whole": leaves, "system1": len(s1_flat),
             "system2": len(jax.tree.leaves(pf.select_params(params, "system2"))),
             "refresh": len(jax.tree.leaves(pf.select_params(params, "refresh")))}
+
+  if args.host_share_only:
+    return report(counts, mc, host_share(pf, params, robot, args.iters), args.json)
 
   x = jnp.zeros(())
   empty = jax.jit(lambda p_, x_: x_ + 1, keep_unused=True)
@@ -217,7 +223,11 @@ def main(argv=None) -> dict:
       times.setdefault(name, []).append(t)
   rows.update({name: stats_ms(t) for name, t in sorted(times.items())})
   rows.update(host_share(pf, params, robot, args.iters))
+  return report(counts, mc, rows, args.json)
 
+
+def report(counts: dict, mc, rows: dict, json_path: str) -> dict:
+  """Prints ``rows`` and writes them, with the leaf counts and machine, to ``json_path``."""
   result = {"machine": f"{platform.node()} {platform.machine()}, {jax.device_count()} "
                        f"{jax.devices()[0].platform} device(s)",
             "jax": jax.__version__, "params_leaves": counts,
@@ -225,8 +235,8 @@ def main(argv=None) -> dict:
   print(f"params leaves (fis7b's structure, tiny leaves): {counts}; jax {jax.__version__}")
   for name, r in rows.items():
     print(f"  {name:<48s} {r['median_ms']:8.3f} ms median  ({r['p90_ms']:.3f} p90)")
-  if args.json:
-    with open(args.json, "w", encoding="utf-8") as f:
+  if json_path:
+    with open(json_path, "w", encoding="utf-8") as f:
       json.dump(result, f, indent=1)
   return result
 

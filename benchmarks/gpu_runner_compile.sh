@@ -1,10 +1,9 @@
 #!/bin/bash
 # One device call (<= 10 min): why the stacked-params runner of fis7b takes minutes to compile on
 # a GPU (benchmarks/runner_compile.py, abstract bf16 params, both kinds of control step).
-# Hypothesis: XLA:GPU autotunes each matmul fused with its static slice of a stack separately
-# (the slice's offset makes every layer's fusion unique), where the plain program's repeated
-# layers share one autotuned kernel per shape. With autotuning off the two compiles should be
-# level; with it on, the stacked one minutes longer.
+# With autotuning off the stacked (static-slice) refresh already compiled 3.4x longer (H200,
+# 2026-12-24). Hypothesis: each static offset makes a layer's slice-and-matmul a kernel of its
+# own; the "offsets" row (offsets passed as int32 arguments) should then compile like "plain".
 #   device run, carry [".whl"], command "bash benchmarks/gpu_runner_compile.sh"
 set -u
 source benchmarks/gpu_env.sh
@@ -16,5 +15,5 @@ run() {  # name, XLA_FLAGS, rows
     --config configs/fis7b.py --config.model.text.tokenizer=byte --rows "$3" \
     --json "$OUT/runner_compile_$1.json" 2>&1 | tee "$OUT/runner_compile_$1.log"
 }
-run autotune0 "--xla_gpu_autotune_level=0" stacked,plain
-run default "" plain,stacked
+run autotune0 "--xla_gpu_autotune_level=0" offsets,stacked,plain
+run default "" offsets,plain,stacked

@@ -5,12 +5,13 @@ out inside it. On the H100 (2026-12-24) the stacked fis7b runner printed no step
 was made, where the plain one compiled in ~50 s. This script lowers and compiles each kind of
 control step (refresh, System 1 on the cached latent) for both, from abstract params
 (``jax.ShapeDtypeStruct``, no memory), one kind after the other, and reports the seconds and
-XLA's temp memory, so the two compiles are compared in one process on one machine. Run it
+XLA's temp memory (also for ``stack_params="offsets"``, the stacked matrices read at offsets
+passed as arguments), so the two compiles are compared in one process on one machine. Run it
 again with other ``XLA_FLAGS`` (e.g. ``--xla_gpu_autotune_level=0``) to see what the
 compiler's time goes to.
 
     python benchmarks/runner_compile.py --config configs/fis7b.py \
-        --config.model.text.tokenizer=byte [--rows plain,stacked] [--json FILE]
+        --config.model.text.tokenizer=byte [--rows plain,stacked,offsets] [--json FILE]
 
 Results in docs/benchmarks.md ("Dispatch").
 """
@@ -31,7 +32,9 @@ from ml_collections import config_flags
 from synthetic import robot_obs, synthetic_stats  # benchmarks/, the script's own folder
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/fis7b.py", "Config file.")
-_ROWS = flags.DEFINE_string("rows", "plain,stacked", "Comma-separated: plain, stacked.")
+_ROWS = flags.DEFINE_string("rows", "plain,stacked,offsets",
+                            "Comma-separated: plain, stacked (static slices), offsets (the "
+                            "stacked matrices at offsets passed as arguments).")
 _RATIO = flags.DEFINE_integer("ratio", 4, "Slow/fast ratio n of the runner (1:n).")
 _PARAMS_DTYPE = flags.DEFINE_string("params_dtype", "bfloat16",
                                     "dtype of the float params (as a GPU policy is served).")
@@ -59,7 +62,7 @@ def compile_row(runner, obs) -> dict:
     compiled = lowered.compile()
     t2 = time.perf_counter()
     memory = compiled.memory_analysis()
-    row[kind] = {"buffers": len(leaves), "lower_s": round(t1 - t0, 2),
+    row[kind] = {"buffers": len(jax.tree.leaves(leaves)), "lower_s": round(t1 - t0, 2),
                  "compile_s": round(t2 - t1, 2),
                  "temp_gib": round(getattr(memory, "temp_size_in_bytes", 0) / 2**30, 3)}
     print(f"  {kind}: {row[kind]}", flush=True)
@@ -74,8 +77,9 @@ def main(argv):
 
   config = _CONFIG.value
   rows = [r.strip() for r in _ROWS.value.split(",") if r.strip()]
-  if unknown := [r for r in rows if r not in ("plain", "stacked")]:
-    raise ValueError(f"--rows: expected plain and/or stacked, got {unknown}")
+  modes = {"plain": False, "stacked": "static", "offsets": "offsets"}
+  if unknown := [r for r in rows if r not in modes]:
+    raise ValueError(f"--rows: expected some of {list(modes)}, got {unknown}")
   params = abstract_params(config, jnp.dtype(_PARAMS_DTYPE.value))
   policy_fn = policy_lib.make_policy_fn(config, synthetic_stats(config.model))
   obs = robot_obs(config.model)
@@ -84,7 +88,7 @@ def main(argv):
   for name in rows:
     print(f"{name}:", flush=True)
     runner = Runner(policy_fn, params, slow_fast_ratio=_RATIO.value,
-                    stack_params=name == "stacked")
+                    stack_params=modes[name])
     result["rows"][name] = compile_row(runner, obs)
   print(json.dumps(result, indent=1))
   if _JSON.value:

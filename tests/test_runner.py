@@ -185,6 +185,9 @@ def test_runner_rejects_bad_obs_and_config():
   assert runner.log == []  # no action went out
   with pytest.raises(ValueError, match="max_staleness"):
     Runner(StubPolicy(horizon=1, ratio=4), None, asynchronous=True, max_staleness=2)
+  with pytest.raises(ValueError, match="stack_params: expected False, True, 'static' or "
+                                       "'offsets', got 'dynamic'"):
+    Runner(StubPolicy(horizon=1, ratio=2), None, stack_params="dynamic")
 
 
 def test_runner_async_latent_never_older_than_max_staleness():

@@ -73,6 +73,16 @@ def test_stacked_leaves_give_back_each_leaf():
   for got, want in zip(back, leaves, strict=True):
     assert got.dtype == want.dtype
     np.testing.assert_array_equal(np.asarray(got), want)
+  # The matrices read at offsets passed as arguments: one offset per member of the largest
+  # matrix group (three [3, 2] leaves), the same leaves.
+  offsets = runner_lib.stack_offsets(buffers, index)
+  assert [int(o) for o in offsets] == [0, 1, 2]
+  lowered = jax.jit(runner_lib.unstack_leaves, static_argnums=1).lower(buffers, index, offsets)
+  assert "dynamic_slice" in lowered.as_text() and "dynamic_slice" not in jax.jit(
+      runner_lib.unstack_leaves, static_argnums=1).lower(buffers, index).as_text()
+  back = jax.jit(runner_lib.unstack_leaves, static_argnums=1)(buffers, index, offsets)
+  for got, want in zip(back, leaves, strict=True):
+    np.testing.assert_array_equal(np.asarray(got), want)
   # From shapes alone (a runner's programs compiled ahead, benchmarks/runner_compile.py): the
   # same grouping, abstract buffers.
   shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
@@ -88,8 +98,11 @@ def test_fast_path_gives_the_previous_paths_actions(setup):
   # latent at 2 and 6, the chunk's second action at the odd steps).
   c, pf, params = setup["config"].model, setup["pf"], setup["params"]
   runs = {}
+  # "stacked": the stacked matrices read at offsets passed as arguments (static slices are
+  # the same code with constant offsets: test_stacked_leaves_give_back_each_leaf).
   for path in ("previous", "fast", "stacked"):
-    runner = Runner(pf, params, fast_path=path != "previous", stack_params=path == "stacked",
+    runner = Runner(pf, params, fast_path=path != "previous",
+                    stack_params="offsets" if path == "stacked" else False,
                     slow_fast_ratio=2, rng=jax.random.PRNGKey(7))
     runner.reset("close the box")
     actions = np.stack([runner.act(pfx.robot_obs(c, None, seed=t)) for t in range(8)])
@@ -110,9 +123,9 @@ def test_fast_path_gives_the_previous_paths_actions(setup):
   np.testing.assert_allclose(runs["stacked"][0], runs["fast"][0], rtol=1e-6, atol=1e-7)
   assert runs["fast"][1] == runs["previous"][1] == runs["stacked"][1] == [
       (True, 0), (False, 0), (True, 0), (False, 0), (True, 4), (False, 4), (True, 4), (False, 4)]
-  # Each kind of step is handed the same few stacked buffers, not a buffer per leaf.
+  # Each kind of step is handed the same few stacked buffers and offsets, not a buffer per leaf.
   (_, refresh), (_, system1) = runner._programs["refresh"], runner._programs["system1"]
-  assert refresh is system1 and len(refresh) < len(jax.tree.leaves(params)) / 4
+  assert refresh is system1 and len(jax.tree.leaves(refresh)) < len(jax.tree.leaves(params)) / 2
   # The observation check is cached by shape, its value checks are not.
   obs = pfx.robot_obs(c, None)
   obs["state"][0] = np.nan

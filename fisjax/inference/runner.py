@@ -328,9 +328,26 @@ def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | 
   return tuple(buffers), tuple(index)
 
 
-def unstack_leaves(buffers, index) -> list:
-  """The leaves of :func:`stack_leaves`, back out of ``buffers`` (static slices, traced)."""
-  return [buffers[g] if i is None else buffers[g][i] for g, i in index]
+def stack_offsets(buffers, index) -> tuple[jax.Array, ...]:
+  """int32 scalars ``0 .. K-1``, one per position a stacked matrix is read at (K: the largest
+  matrix group), for :func:`unstack_leaves`'s ``offsets``."""
+  k = max((i + 1 for g, i in index if i is not None and buffers[g].ndim >= 3), default=0)
+  return tuple(jnp.asarray(i, jnp.int32) for i in range(k))
+
+
+def unstack_leaves(buffers, index, offsets=None) -> list:
+  """The leaves of :func:`stack_leaves`, back out of ``buffers`` (traced). Static slices, or,
+  with ``offsets`` (:func:`stack_offsets`, passed as arguments), the matrices at those runtime
+  offsets: a static offset makes every layer's slice-and-matmul a kernel of its own, which the
+  compiler builds (and on a GPU autotunes) once per layer instead of once per shape
+  (docs/benchmarks.md, "Dispatch"); vectors keep static slices (no matmul reads them)."""
+  def leaf(g, i):
+    if i is None:
+      return buffers[g]
+    if offsets is not None and buffers[g].ndim >= 3:
+      return jax.lax.dynamic_index_in_dim(buffers[g], offsets[i], keepdims=False)
+    return buffers[g][i]
+  return [leaf(g, i) for g, i in index]
 
 
 def _select(policy, params, system: str):
@@ -437,12 +454,14 @@ class Runner:
     system2_device: async only: where System 2 runs; default the second local device if there
       is one, else the same device as System 1.
     rng: PRNG key (default ``PRNGKey(0)``).
-    stack_params: fast path only: the programs read their params out of a few stacked buffers
-      (:func:`stack_leaves`, made once here) instead of a buffer per leaf, so a call passes 30
-      buffers for fis7b, not ~1,200. Costs the params' memory a second time; on XLA:CPU each
-      slice of a stack is copied before its matmul (docs/benchmarks.md, "Dispatch"), so there
-      it saves no time; on a GPU slices are read in place, but fis7b's stacked programs compile
-      3.4x longer (every layer's slice is a kernel of its own).
+    stack_params: fast path only: False (default), a buffer per leaf; True (or ``"static"``),
+      the programs read their params out of a few stacked buffers (:func:`stack_leaves`, made
+      once here), so a call passes 44 buffers for fis7b, not ~1,200; ``"offsets"``, the same
+      with the stacked matrices read at int32 offsets passed as arguments (~180 buffers for
+      fis7b), so that every layer's read compiles as one kernel. Costs the params' memory a
+      second time; on XLA:CPU each slice of a stack is copied before its matmul
+      (docs/benchmarks.md, "Dispatch"), so there it saves no time; on a GPU static slices are
+      read in place, but fis7b's static-slice programs compile 3.4x longer.
     fast_path: synchronous only: one device call per control step with the schedule decided on
       the host's counters (the same as the carry's), a program per kind of step (refresh,
       System 1 on the cached latent, emit only) compiled at the first ``act``, each handed
@@ -478,7 +497,12 @@ class Runner:
     self._emit_fn = jax.jit(self.loop.emit)
     self._obs_fn = jax.jit(self._prepare)
     self.fast_path = bool(fast_path) and not self.asynchronous
-    self.stack_params = bool(stack_params) and self.fast_path
+    modes = {False: None, True: "static", "static": "static", "offsets": "offsets"}
+    if not isinstance(stack_params, (bool, str)) or stack_params not in modes:
+      raise ValueError(f"stack_params: expected False, True, 'static' or 'offsets', got "
+                       f"{stack_params!r}")
+    # None, "static" or "offsets" (see the docstring).
+    self.stack_params = modes[stack_params] if self.fast_path else None
     # kind of step -> (jitted program, the params leaves it reads); see _fast_programs.
     self._programs = self._fast_programs(policy, params) if self.fast_path else {}
     self._worker = None
@@ -524,15 +548,18 @@ class Runner:
       union = {id(x): x for leaves, _ in flat.values() for x in leaves}
       position = {key: j for j, key in enumerate(union)}
       buffers, index = stack_leaves(list(union.values()))
+      offsets = None if self.stack_params == "static" else placed_like(
+          stack_offsets(buffers, index), buffers)
+      shared = (buffers, offsets)  # one tuple, handed to every kind that reads params
     out = {}
     for kind, (run1, run2, _) in kinds.items():
       leaves, treedef = flat[kind]
-      stacked = self.stack_params and bool(leaves)  # emit reads no params: handed none
+      stacked = self.stack_params is not None and bool(leaves)  # emit reads no params
       where = tuple(index[position[id(x)]] for x in leaves) if stacked else None
 
       def program(args, state, obs, prompt, treedef=treedef, where=where, run1=run1,
                   run2=run2):
-        leaves = args if where is None else unstack_leaves(args, where)
+        leaves = args if where is None else unstack_leaves(args[0], where, args[1])
         batched = jax.tree.map(lambda a: jnp.asarray(a)[None], {**obs, **prompt})
         state, action, _ = loop.scheduled_step(jax.tree_util.tree_unflatten(treedef, leaves),
                                                state, batched, run1, run2)
@@ -541,7 +568,7 @@ class Runner:
       program.__name__ = f"control_step_{kind}"
       # The carry donated: not copied from input to output every step (0.09 ms of host time
       # for its 10 leaves on the CPU, docs/benchmarks.md "Dispatch"; a copy kernel each on a GPU).
-      out[kind] = (jax.jit(program, donate_argnums=1), buffers if stacked else tuple(leaves))
+      out[kind] = (jax.jit(program, donate_argnums=1), shared if stacked else tuple(leaves))
     return out
 
   def _system1_step(self, params, state, model_obs, aux, latent_step, k1, robot_state):
