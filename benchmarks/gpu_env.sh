@@ -6,3 +6,5 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/device.txt"
 python3 -c "import jax, torch; print('jax', jax.__version__, jax.devices(), 'torch', torch.__version__)" \
   | tee -a "$OUT/device.txt"
+T0=$(date +%s)
+left() { echo $(( ${END_S:-570} - $(date +%s) + T0 )); }  # seconds to the call's end (600 s limit)

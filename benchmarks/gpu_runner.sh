@@ -12,8 +12,6 @@ source benchmarks/gpu_env.sh
 set -o pipefail
 # Two processes, each with its own time: on the H200 (2026-12-24) a row's compile took ~60 s
 # and the stacked row had not finished 270 s after it started, so it goes first, with the most.
-T0=$(date +%s)
-left() { echo $(( ${END_S:-570} - $(date +%s) + T0 )); }  # seconds to the call's end
 timeout 300 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --params_dtype bfloat16 --steps 40 --repeats 3 \
   --rows stacked,sync 2>&1 | tee "$OUT/control_frequency_stacked.log"

@@ -8,8 +8,6 @@
 set -u
 source benchmarks/gpu_env.sh
 set -o pipefail
-T0=$(date +%s)
-left() { echo $(( ${END_S:-570} - $(date +%s) + T0 )); }
 run() {  # name, XLA_FLAGS, rows
   XLA_FLAGS="$2" timeout $(( $(left) > 300 ? 300 : $(left) )) python3 benchmarks/runner_compile.py \
     --config configs/fis7b.py --config.model.text.tokenizer=byte --rows "$3" \

@@ -125,7 +125,9 @@ def test_fast_path_gives_the_previous_paths_actions(setup):
       (True, 0), (False, 0), (True, 0), (False, 0), (True, 4), (False, 4), (True, 4), (False, 4)]
   # Each kind of step is handed the same few stacked buffers and offsets, not a buffer per leaf.
   (_, refresh), (_, system1) = runner._programs["refresh"], runner._programs["system1"]
-  assert refresh is system1 and len(jax.tree.leaves(refresh)) < len(jax.tree.leaves(params)) / 2
+  buffers, offsets = refresh
+  assert refresh is system1 and len(buffers) < len(jax.tree.leaves(params)) / 4
+  assert [int(o) for o in offsets] == list(range(len(offsets))) and offsets
   # The observation check is cached by shape, its value checks are not.
   obs = pfx.robot_obs(c, None)
   obs["state"][0] = np.nan

@@ -306,10 +306,10 @@ class ControlLoop:
 def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | None], ...]]:
   """``leaves`` grouped by shape and dtype, each group of two or more stacked into one buffer:
   ``(buffers, index)`` with ``leaves[j] == buffers[g][i]`` for ``(g, i) = index[j]`` (``i``
-  None: a leaf alone in its group, passed as it is). fis7b's 1,199 refresh leaves become 30
-  buffers (a call's host cost is ~1 µs per buffer); the stacked copies take the leaves' memory a
-  second time. Abstract leaves (``jax.ShapeDtypeStruct``) give abstract buffers, so that a
-  runner's programs can be lowered and compiled from shapes alone."""
+  None: a leaf alone in its group, passed as it is). fis7b's 1,199 refresh leaves become 44
+  buffers at full width (a call's host cost is ~1 µs per buffer); the stacked copies take the
+  leaves' memory a second time. Abstract leaves (``jax.ShapeDtypeStruct``) give abstract
+  buffers, so that a runner's programs can be lowered and compiled from shapes alone."""
   groups: dict = {}
   for j, x in enumerate(leaves):
     groups.setdefault((tuple(x.shape), jnp.dtype(x.dtype)), []).append(j)
@@ -328,10 +328,15 @@ def stack_leaves(leaves) -> tuple[tuple[jax.Array, ...], tuple[tuple[int, int | 
   return tuple(buffers), tuple(index)
 
 
+def _matrix_stack(buffer) -> bool:
+  """Whether a stacked buffer holds matrices (read at offsets), not vectors."""
+  return buffer.ndim >= 3
+
+
 def stack_offsets(buffers, index) -> tuple[jax.Array, ...]:
   """int32 scalars ``0 .. K-1``, one per position a stacked matrix is read at (K: the largest
   matrix group), for :func:`unstack_leaves`'s ``offsets``."""
-  k = max((i + 1 for g, i in index if i is not None and buffers[g].ndim >= 3), default=0)
+  k = max((i + 1 for g, i in index if i is not None and _matrix_stack(buffers[g])), default=0)
   return tuple(jnp.asarray(i, jnp.int32) for i in range(k))
 
 
@@ -344,7 +349,7 @@ def unstack_leaves(buffers, index, offsets=None) -> list:
   def leaf(g, i):
     if i is None:
       return buffers[g]
-    if offsets is not None and buffers[g].ndim >= 3:
+    if offsets is not None and _matrix_stack(buffers[g]):
       return jax.lax.dynamic_index_in_dim(buffers[g], offsets[i], keepdims=False)
     return buffers[g][i]
   return [leaf(g, i) for g, i in index]
