@@ -15,6 +15,8 @@ process and one run so that they compare as ratios on a noisy shared machine:
   never waits for it unless its latent would be older than ``max_staleness`` steps.
 - ``sync 1:n, stacked params``: ``sync 1:n`` with ``stack_params=True`` (the programs read their
   params out of a few stacked buffers instead of one buffer per leaf).
+- ``sync 1:n, offsets``: the same with ``stack_params="offsets"`` (the stacked matrices read at
+  int32 offsets passed as arguments, so identical layers compile as one kernel).
 
 Control Hz = ``act`` calls per second; actions/s = actions System 1 produced per second
 (``action_chunk`` per call). Random params of the config's shapes (speed does not depend on the
@@ -102,7 +104,8 @@ def main(argv):
   every = {"sync1": ("sync 1:1", dict(slow_fast_ratio=1)),
            "sync": (f"sync 1:{n}", dict(slow_fast_ratio=n)),
            "async": (f"async 1:{n}", dict(slow_fast_ratio=n, asynchronous=True)),
-           "stacked": (f"sync 1:{n}, stacked params", dict(slow_fast_ratio=n, stack_params=True))}
+           "stacked": (f"sync 1:{n}, stacked params", dict(slow_fast_ratio=n, stack_params=True)),
+           "offsets": (f"sync 1:{n}, offsets", dict(slow_fast_ratio=n, stack_params="offsets"))}
   keys = [k.strip() for k in _ROWS.value.split(",") if k.strip()] or list(every)
   if unknown := [k for k in keys if k not in every]:
     raise ValueError(f"--rows: expected keys of {sorted(every)}, got {unknown}")

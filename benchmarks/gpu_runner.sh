@@ -1,6 +1,8 @@
 #!/bin/bash
 # One device call (<= 10 min): fis7b through the product's control loop and server, bf16 params:
-#   1. Runner.act back to back: sync 1:4 with stacked params, then sync 1:1, sync 1:4, async 1:4
+#   1. Runner.act back to back: sync 1:4 with the stacked matrices read at offsets (their
+#      refresh compiled in 17 s against 14 s plain on an H100, with 7.8 GiB of temp memory),
+#      then sync 1:1, sync 1:4, async 1:4
 #      (benchmarks/control_frequency.py);
 #   2. the policy server's added latency over the in-process call (benchmarks/serve_latency.py),
 #      in the time left.
@@ -11,10 +13,11 @@ set -u
 source benchmarks/gpu_env.sh
 set -o pipefail
 # Two processes, each with its own time: on the H200 (2026-12-24) a row's compile took ~60 s
-# and the stacked row had not finished 270 s after it started, so it goes first, with the most.
+# and the stacked (static slices) row had not finished 270 s after it started; the offsets row,
+# which compiles like the plain one, goes first beside its plain twin.
 timeout 300 python3 benchmarks/control_frequency.py --config configs/fis7b.py \
   --config.model.text.tokenizer=byte --params_dtype bfloat16 --steps 40 --repeats 3 \
-  --rows stacked,sync 2>&1 | tee "$OUT/control_frequency_stacked.log"
+  --rows offsets,sync 2>&1 | tee "$OUT/control_frequency_offsets.log"
 timeout $(( $(left) > 230 ? 230 : $(left) )) python3 benchmarks/control_frequency.py \
   --config configs/fis7b.py --config.model.text.tokenizer=byte --params_dtype bfloat16 \
   --steps 40 --repeats 3 --rows sync1,sync,async 2>&1 | tee "$OUT/control_frequency.log"
