@@ -21,13 +21,20 @@
 #     turns are clipped by q01/q99), training seeds 0-2 (MM0-MM2), and the OpenVLA-like baseline
 #     so (MMA)
 #   bash docs/experiments/gpu_runs.sh paper     # issue 30: the paper's orderings at the min/max
-#     recipe (configs/sim_gpu.py): System 1 without the point cloud (PCM), 1 shared block (K1M),
-#     L_slow off (NSM), slow:fast 1:1 (R1M)
+#     recipe (configs/sim_gpu.py) beside that recipe itself in the same call (M0, seed 0, the
+#     control for the card's steps): System 1 without the point cloud (PCM), 1 shared block
+#     (K1M), L_slow off (NSM), slow:fast 1:1 (R1M)
 #   bash docs/experiments/gpu_runs.sh dagger    # issue 30: configs/sim_gpu.py with a DAgger round
 #     beside its demonstrations (configs/sim_gpu.py:dagger), training seeds 0-2 (DG0-DG2), and the
 #     CogACT-like baseline at the min/max recipe (SHM); the round (`python -m
 #     fisjax.datagen.dagger --workdir MM1 --rollouts 100 --data-dir D`) staged into
 #     /tmp/gpudata/data/fisjax_sim_dagger beside the demonstrations (see below)
+#   bash docs/experiments/gpu_runs.sh dart      # issue 30: configs/sim_gpu.py on DART-style
+#     demonstrations (1 cm of noise on the executed translation at every decision, the stored
+#     action the expert's correction: states off the expert's path without a trained policy),
+#     `python -m fisjax.datagen.collect --tasks all --episodes 100 --action-noise 0.01 --out
+#     .gpudata_dart/data_dart --config configs/tiny.py`, training seeds 0-2 (DN0-DN2), and the
+#     CogACT-like baseline at the min/max recipe on the clean data (SHM; staged beside it)
 #   bash docs/experiments/gpu_runs.sh collect   # issue 30: 1000 demonstrations a task collected
 #     on the GPU into /tmp/gpudata/data1000 (EPISODES, BATCH; interrupted runs resume: call it
 #     again on the warm machine until it prints the dataset), for `layouts`
@@ -52,7 +59,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|collect|layouts|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|collect|layouts|oracle"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -108,12 +115,18 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([MM0]="$MM" [MM1]="$MM --config.seed=1" [MM2]="$MM --config.seed=2"
            [MMA]="$MM --config.model.variant=autoregressive") ;;
-  paper)  # the paper's orderings at configs/sim_gpu.py's recipe (min/max), seed 0
-    NAMES="PCM K1M NSM R1M"
-    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
-    FLAGS=([PCM]="--config.model.system1_inputs=('image','state')"
+  paper)  # the paper's orderings at configs/sim_gpu.py's recipe (min/max), seed 0, beside it
+    NAMES="M0 PCM K1M NSM R1M"  # ONLY="M1 M2": M0's training seeds 1, 2
+    for n in $NAMES M1 M2; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([M0]="" [M1]="--config.seed=1" [M2]="--config.seed=2" [PCM]="--config.model.system1_inputs=('image','state')"
            [K1M]="--config.model.s1_blocks=1" [NSM]="--config.model.loss.use_slow=False"
            [R1M]="--config.model.slow_fast_ratio=1") ;;
+  dart)  # configs/sim_gpu.py on DART-style demonstrations (seeds 0-2); the CogACT-like head
+    NAMES="DN0 DN1 DN2 SHM"
+    DART="--config.data.datasets[0].data_dir=data_dart --config.data.collect_action_noise=0.01"
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([DN0]="$DART" [DN1]="$DART --config.seed=1" [DN2]="$DART --config.seed=2"
+           [SHM]="--config.model.variant=separate_head") ;;
   collect) NAMES="" ;;  # no training: the data for `layouts`, below
   layouts)  # configs/sim_gpu.py on ten times the demonstrations (collected by `collect`)
     NAMES="L0 L1 L2 LA"
@@ -125,7 +138,7 @@ case "$EXPERIMENT" in
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
-       "collect, layouts or oracle," \
+       "dart, collect, layouts or oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -149,7 +162,8 @@ if [ "$EXPERIMENT" = collect ]; then  # the whole card, its time to END_S
 fi
 R=/tmp/runs; mkdir -p $R
 COMMON="--config.model.pointcloud.fps=auto --config.train.tensorboard=False $Q99"
-export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # up to four runs share the card
+N_RUNS=$(wc -w <<< "$NAMES")  # the runs share the card's memory
+export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.88 / $N_RUNS, 3))")
 
 train() {  # name steps
   local name=$1 steps=$2
@@ -166,7 +180,8 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [SH]=3000 [E]=6000 [K1]=3000 [NS]=3000 [R1]=3000 [E1]=6000 [E2]=6000
                       [PC]=6000 [AUG]=6000 [X0]=6000 [X1]=6000 [X2]=6000 [XA]=6000 [DG0]=6000
                       [DG1]=6000 [DG2]=6000 [SHM]=6000 [PCM]=6000 [K1M]=6000 [NSM]=6000
-                      [R1M]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000
+                      [R1M]=6000 [M0]=6000 [M1]=6000 [M2]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000
+                      [DN0]=6000 [DN1]=6000 [DN2]=6000
                       [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
