@@ -21,7 +21,8 @@ def get_config(arg: str | None = None):
   model.pointcloud.fps = "auto"  # the Pallas kernel on a GPU, the XLA loop elsewhere
   config.data.batch_size = 64  # tiny: 16; the batch moved success most (gpu_scaling.md)
   # The data's min/max, not q01/q99 (tiny, the paper): q01/q99 clip away the rotation tasks'
-  # single-step tilts; 0.487-0.532 over three seeds against 0.435 (gpu_scaling.md).
+  # single-step tilts; 0.533-0.552 over three seeds (H100, full schedule; 0.487-0.532 stopped
+  # at ~5500 steps) against 0.435 (gpu_scaling.md).
   config.data.normalization = "min_max"
   config.train.steps = 6000  # 3000: 0.365-0.397 over three seeds; 6000: 0.435 (q01/q99, one seed)
   config.train.checkpoint_every = 1500
