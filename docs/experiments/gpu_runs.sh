@@ -35,6 +35,10 @@
 #     `python -m fisjax.datagen.collect --tasks all --episodes 100 --action-noise 0.01 --out
 #     .gpudata_dart/data_dart --config configs/tiny.py`, training seeds 0-2 (DN0-DN2), and the
 #     CogACT-like baseline at the min/max recipe on the clean data (SHM; staged beside it)
+#   bash docs/experiments/gpu_runs.sh chunks    # issue 30: configs/sim_gpu.py predicting action
+#     chunks of 4 (the paper's chunk ablation: 0.66 at 4, phone on base 0.50 -> 0.70), training
+#     seeds 0-2 (C40-C42), and chunks of 8, seed 0 (C80); eval.py runs a chunk open loop
+#     (--config.eval.temporal_ensemble=True: System 1 every step, the chunks averaged)
 #   bash docs/experiments/gpu_runs.sh collect   # issue 30: 1000 demonstrations a task collected
 #     on the GPU into /tmp/gpudata/data1000 (EPISODES, BATCH; interrupted runs resume: call it
 #     again on the warm machine until it prints the dataset), for `layouts`
@@ -59,7 +63,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|collect|layouts|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|oracle"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -127,6 +131,11 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([DN0]="$DART" [DN1]="$DART --config.seed=1" [DN2]="$DART --config.seed=2"
            [SHM]="--config.model.variant=separate_head") ;;
+  chunks)  # configs/sim_gpu.py with action chunks of 4 (seeds 0-2) and of 8 (seed 0)
+    NAMES="C40 C41 C42 C80"
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
+    FLAGS=([C40]="--config.model.action_chunk=4" [C41]="--config.model.action_chunk=4 --config.seed=1"
+           [C42]="--config.model.action_chunk=4 --config.seed=2" [C80]="--config.model.action_chunk=8") ;;
   collect) NAMES="" ;;  # no training: the data for `layouts`, below
   layouts)  # configs/sim_gpu.py on ten times the demonstrations (collected by `collect`)
     NAMES="L0 L1 L2 LA"
@@ -138,7 +147,7 @@ case "$EXPERIMENT" in
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
-       "dart, collect, layouts or oracle," \
+       "dart, chunks, collect, layouts or oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -181,7 +190,7 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [PC]=6000 [AUG]=6000 [X0]=6000 [X1]=6000 [X2]=6000 [XA]=6000 [DG0]=6000
                       [DG1]=6000 [DG2]=6000 [SHM]=6000 [PCM]=6000 [K1M]=6000 [NSM]=6000
                       [R1M]=6000 [M0]=6000 [M1]=6000 [M2]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000
-                      [DN0]=6000 [DN1]=6000 [DN2]=6000
+                      [DN0]=6000 [DN1]=6000 [DN2]=6000 [C40]=6000 [C41]=6000 [C42]=6000 [C80]=6000
                       [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
