@@ -134,8 +134,9 @@ case "$EXPERIMENT" in
   chunks)  # configs/sim_gpu.py with action chunks of 4 (seeds 0-2) and of 8 (seed 0)
     NAMES="C40 C41 C42 C80"
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
-    FLAGS=([C40]="--config.model.action_chunk=4" [C41]="--config.model.action_chunk=4 --config.seed=1"
-           [C42]="--config.model.action_chunk=4 --config.seed=2" [C80]="--config.model.action_chunk=8") ;;
+    C4="--config.model.action_chunk=4 --config.model.text.max_len=128"  # 51 + 46 tokens at most
+    FLAGS=([C40]="$C4" [C41]="$C4 --config.seed=1" [C42]="$C4 --config.seed=2"
+           [C80]="--config.model.action_chunk=8 --config.model.text.max_len=144") ;;  # 51 + 85
   collect) NAMES="" ;;  # no training: the data for `layouts`, below
   layouts)  # configs/sim_gpu.py on ten times the demonstrations (collected by `collect`)
     NAMES="L0 L1 L2 LA"
