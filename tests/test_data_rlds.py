@@ -87,6 +87,9 @@ def test_source_reads_array_record_ranges(sim_dir):
   whole = [int(e["steps/action"][0, 1]) for e in source.read(0, 12, ["steps/action"])]
   assert [int(e["steps/action"][0, 1]) for e in episodes] == whole[3:7]
   assert sorted(whole) == list(range(12))
+  outside = r"dataset 'fisjax_sim': episodes \[12, 13\] outside \[0, 12\)"
+  with pytest.raises(ValueError, match=outside):
+    list(source.read_indices([11, 12, 13], ["steps/action"]))
 
 
 def test_source_reads_tfrecord_bridge_layout(bridge_dir):

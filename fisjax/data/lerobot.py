@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from etils import epath
 
+from fisjax.data import validation
 from fisjax.data.mappings import FeatureMapping
 
 TASK = "task"  # the pseudo-feature of the task string (from task_index and meta/tasks)
@@ -179,11 +180,7 @@ class LeRobotSource:
 
   def read_indices(self, indices: Sequence[int], paths: Sequence[str]) -> Iterator[dict]:
     """Yields the episodes ``indices``, in that order."""
-    indices = [int(i) for i in indices]
-    bad = [i for i in indices if not 0 <= i < self.num_episodes]
-    if bad:
-      raise ValueError(f"dataset {self.name!r}: episodes {bad[:5]} outside "
-                       f"[0, {self.num_episodes})")
+    indices = validation.episode_indices(self.name, indices, self.num_episodes)
     unknown = [p for p in paths if p not in self._features]
     if unknown:
       raise ValueError(f"dataset {self.name!r}: unknown feature(s) {unknown}; it has "

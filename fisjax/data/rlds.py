@@ -24,6 +24,8 @@ import numpy as np
 import tensorflow_datasets as tfds
 from etils import epath
 
+from fisjax.data import validation
+
 _VERSION_RE = re.compile(r"^\d+\.\d+\.\d+$")
 
 
@@ -215,11 +217,7 @@ class RldsSource:
 
   def read_indices(self, indices: Sequence[int], paths: Sequence[str]) -> Iterator[dict]:
     """Yields the episodes ``indices``, in that order (tfrecord: one read per contiguous run)."""
-    indices = [int(i) for i in indices]
-    bad = [i for i in indices if not 0 <= i < self.num_episodes]
-    if bad:
-      raise ValueError(f"dataset {self.name!r}: episodes {bad[:5]} outside "
-                       f"[0, {self.num_episodes})")
+    indices = validation.episode_indices(self.name, indices, self.num_episodes)
     if self.random_access:
       return self._read_array_record(indices, paths)
     return self._read_runs(indices, paths)

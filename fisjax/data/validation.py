@@ -26,6 +26,16 @@ from fisjax import geometry
 from fisjax.data.mappings import FeatureMapping, path_parts
 
 
+def episode_indices(dataset: str, indices, num_episodes: int) -> list[int]:
+  """``indices`` as ints, each checked to lie in ``[0, num_episodes)`` (ValueError naming the
+  dataset and the first few outside)."""
+  indices = [int(i) for i in indices]
+  bad = [i for i in indices if not 0 <= i < num_episodes]
+  if bad:
+    raise ValueError(f"dataset {dataset!r}: episodes {bad[:5]} outside [0, {num_episodes})")
+  return indices
+
+
 def expected_image_size(entry: Mapping[str, Any], model_config) -> tuple[int, int] | None:
   """(H, W) of the images stored in the dataset of ``entry`` (see the module docstring); None
   for ``image_size="any"`` (every camera resized, whatever its size: the named OXE mixtures,
