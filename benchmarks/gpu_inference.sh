@@ -14,6 +14,9 @@ source benchmarks/gpu_env.sh
 set -o pipefail
 timeout 40 python3 benchmarks/stacked_weights.py --n 8 --d 4096 \
   --json "$OUT/stacked_weights.json" 2>&1 | tee "$OUT/stacked_weights.log"
+# fis7b's depth and dtype: does the chain copy its sliced weights out (temp ~ 1 GiB) on the GPU?
+timeout 60 python3 benchmarks/stacked_weights.py --n 32 --d 4096 --dtype bfloat16 \
+  --json "$OUT/stacked_weights_bf16.json" 2>&1 | tee "$OUT/stacked_weights_bf16.log"
 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_dynamic_slice_fusion=true" timeout 40 python3 \
   benchmarks/stacked_weights.py --n 8 --d 4096 --json "$OUT/stacked_weights_dsf.json" 2>&1 \
   | tee "$OUT/stacked_weights_dsf.log"
