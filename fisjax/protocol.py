@@ -15,6 +15,7 @@ evaluation's remote controller (``fisjax.eval.remote``) import it; it imports ne
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from typing import Any
 
@@ -172,11 +173,13 @@ class Client:
 
   def __init__(self, url: str, *, open_timeout: float = 30.0):
     self.url = url if url.startswith("ws") else f"ws://{url}"
+    self._stack = contextlib.ExitStack()  # websockets >= 17.1 wants connect() entered
     try:
-      self._ws = ws_client.connect(self.url, compression=None, max_size=None,
-                                   open_timeout=open_timeout)
+      self._ws = self._stack.enter_context(ws_client.connect(
+          self.url, compression=None, max_size=None, open_timeout=open_timeout))
       self.metadata = unpackb(self._ws.recv())
     except (OSError, ValueError, ws_exceptions.WebSocketException) as e:
+      self._stack.close()
       raise ConnectionError(f"no policy server at {self.url}: {type(e).__name__}: {e}") from e
 
   def send(self, obs: Mapping[str, Any]) -> None:
@@ -193,7 +196,7 @@ class Client:
     return self.recv()
 
   def close(self) -> None:
-    self._ws.close()
+    self._stack.close()
 
   def __enter__(self):
     return self

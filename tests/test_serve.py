@@ -251,10 +251,9 @@ def test_huge_message_refused_unread_and_disconnect_mid_request(served):
   # A client that sends a request and leaves before the answer.
   from websockets.sync import client as ws_client
 
-  ws = ws_client.connect(served["url"], max_size=None)
-  ws.recv()
-  ws.send(protocol.packb(_wire(pfx.robot_obs(mc, None, seed=2))))
-  ws.close()
+  with ws_client.connect(served["url"], max_size=None) as ws:
+    ws.recv()
+    ws.send(protocol.packb(_wire(pfx.robot_obs(mc, None, seed=2))))
   time.sleep(1.0)
   client = openpi.WebsocketClientPolicy(host="127.0.0.1", port=served["port"])
   assert client.infer(_wire(pfx.robot_obs(mc, None)))["actions"].shape == (2, mc.action_dim)
