@@ -74,6 +74,6 @@ def write(root, num_episodes: int = 4, cameras=("front", "wrist"), height: int =
       for c in cameras:
         frame[f"observation.images.{c}"] = front[t] if c == "front" else 255 - front[t]
       ds.add_frame(frame)
-    ds.save_episode()
+    ds.save_episode(parallel_encoding=False)  # its process pool forks JAX's threads: deadlocks
   ds.finalize()
   return root
