@@ -37,8 +37,9 @@
 #     CogACT-like baseline at the min/max recipe on the clean data (SHM; staged beside it)
 #   bash docs/experiments/gpu_runs.sh chunks    # issue 30: configs/sim_gpu.py predicting action
 #     chunks of 4 (the paper's chunk ablation: 0.66 at 4, phone on base 0.50 -> 0.70), training
-#     seeds 0-2 (C40-C42), and chunks of 8, seed 0 (C80); eval.py runs a chunk open loop
-#     (--config.eval.temporal_ensemble=True: System 1 every step, the chunks averaged)
+#     seeds 0-2 (C40-C42), and chunks of 8, seed 0 (C80); eval.py runs each chunk open loop, as
+#     trained (--config.eval.temporal_ensemble=True instead: System 1 every step, chunks averaged).
+#     Cold, four side by side stop at ~2400 steps: resume them two at a time (ONLY="C40 C80")
 #   bash docs/experiments/gpu_runs.sh collect   # issue 30: 1000 demonstrations a task collected
 #     on the GPU into /tmp/gpudata/data1000 (EPISODES, BATCH; interrupted runs resume: call it
 #     again on the warm machine until it prints the dataset), for `layouts`
