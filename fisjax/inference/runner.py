@@ -466,7 +466,8 @@ class Runner:
       fis7b), so that every layer's read compiles as one kernel. Costs the params' memory a
       second time; on XLA:CPU each slice of a stack is copied before its matmul
       (docs/benchmarks.md, "Dispatch"), so there it saves no time; on a GPU static slices are
-      read in place, but fis7b's static-slice programs compile 3.4x longer.
+      read in place, but fis7b's static-slice programs compile 3.4x longer, and with offsets
+      XLA copies the weights out (7.8 GiB temp), so fis7b runs 1.33x slower (52.6 / 70.2 Hz).
     fast_path: synchronous only: one device call per control step with the schedule decided on
       the host's counters (the same as the carry's), a program per kind of step (refresh,
       System 1 on the cached latent, emit only) compiled at the first ``act``, each handed
