@@ -11,10 +11,10 @@ override given on the command line is applied on top of the checkpoint's model c
 inference-time settings such as ``slow_fast_ratio`` or ``diffusion.sample_timesteps``).
 Each evaluation writes ``results.json``, ``results.md``, ``success.png`` and ``gifs/`` into a
 folder of its own under ``--out`` (default ``<workdir>/eval``), named by step, tasks, episodes x
-seeds, seed and domain variations (``step800_all_20x3_seed0``; a time stamp is appended when the
-name is taken): no evaluation overwrites another. ``eval/index.md`` and ``index.json`` list
-them, ``eval/latest`` (a symlink) and ``eval/latest.txt`` name the newest. The last line printed
-is ``mean success: <m> +- <s>``.
+seeds, seed, domain variations and temporal ensembling (``step800_all_20x3_seed0``; a time
+stamp is appended when the name is taken): no evaluation overwrites another. ``eval/index.md``
+and ``index.json`` list them, ``eval/latest`` (a symlink) and ``eval/latest.txt`` name the
+newest. The last line printed is ``mean success: <m> +- <s>``.
 
 JAX's persistent compilation cache: ``~/.cache/fisjax/xla`` (``$XDG_CACHE_HOME/fisjax/xla``;
 ``--compilation_cache=DIR`` another of your own, ``--compilation_cache=`` none). A compilation
@@ -134,8 +134,8 @@ def _use_compilation_cache(config, workdir) -> None:
 
 
 def _new_evaluation_dir(config, workdir, step, tag, prefix=""):
-  """``(root, out)``: a new folder under ``--out`` named by step, tasks, episodes x seeds, seed
-  and domain (ValueError naming an unknown task)."""
+  """``(root, out)``: a new folder under ``--out`` named by step, tasks, episodes x seeds, seed,
+  domain and temporal ensembling (ValueError naming an unknown task)."""
   root = os.path.abspath(_OUT.value or os.path.join(workdir, "eval"))
   ev = config.eval
   requested = ev.tasks if _TASKS.value is None else _TASKS.value
@@ -143,7 +143,8 @@ def _new_evaluation_dir(config, workdir, step, tag, prefix=""):
   tasks = "all" if isinstance(requested, str) and requested.strip() == "all" else task_list
   name = prefix + eval_lib.report.evaluation_name(
       step, tasks, ev.episodes if _EPISODES.value is None else _EPISODES.value,
-      ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag)
+      ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag,
+      temporal_ensemble=bool(ev.get("temporal_ensemble", False)))
   return root, eval_lib.report.new_evaluation_dir(root, name)
 
 

@@ -472,6 +472,8 @@ def test_evaluations_never_overwrite_each_other(tmp_path, monkeypatch):
 
   # Folder names: "all", long task lists (shortened with a hash), domain variations.
   assert report.evaluation_name(5, "all", 20, 3, 1, "colours") == "step5_all_20x3_seed1_colours"
+  assert (report.evaluation_name(5, "all", 20, 3, 0, "none", temporal_ensemble=True)
+          == "step5_all_20x3_seed0_ensemble")
   many = [f"task_number_{i}" for i in range(10)]
   name = report.evaluation_name(5, many, 20, 3)
   assert name.startswith("step5_task_number_0+task_number_1+8more-") and len(name) < 80

@@ -203,10 +203,11 @@ INDEX_JSON, INDEX_MD, LATEST, LATEST_TXT = "index.json", "index.md", "latest", "
 
 
 def evaluation_name(step: int, tasks: Sequence[str] | str, episodes: int, seeds: int,
-                    seed: int = 0, domain: str = "") -> str:
-  """``step800_all_20x3_seed0`` (``_<domain>`` appended with domain variations): an
-  evaluation's folder name. ``tasks`` is ``"all"`` or the task names (joined by ``+``; a long
-  list is shortened to its first two names and a hash of all)."""
+                    seed: int = 0, domain: str = "", temporal_ensemble: bool = False) -> str:
+  """``step800_all_20x3_seed0`` (``_<domain>`` appended with domain variations, ``_ensemble``
+  with temporal ensembling, which changes the policy's actions): an evaluation's folder name.
+  ``tasks`` is ``"all"`` or the task names (joined by ``+``; a long list is shortened to its
+  first two names and a hash of all)."""
   if isinstance(tasks, str):
     tasks = [t.strip() for t in tasks.split(",") if t.strip()]
   label = "+".join(tasks)
@@ -216,6 +217,8 @@ def evaluation_name(step: int, tasks: Sequence[str] | str, episodes: int, seeds:
   name = f"step{int(step)}_{label}_{int(episodes)}x{int(seeds)}_seed{int(seed)}"
   if domain and domain != "none":
     name += f"_{domain}"
+  if temporal_ensemble:
+    name += "_ensemble"
   return re.sub(r"[^A-Za-z0-9_.+-]", "-", name)
 
 
