@@ -144,7 +144,7 @@ def _new_evaluation_dir(config, workdir, step, tag, prefix=""):
   name = prefix + eval_lib.report.evaluation_name(
       step, tasks, ev.episodes if _EPISODES.value is None else _EPISODES.value,
       ev.seeds if _SEEDS.value is None else _SEEDS.value, _SEED.value, tag,
-      temporal_ensemble=bool(ev.get("temporal_ensemble", False)))
+      temporal_ensemble=bool(ev.temporal_ensemble))
   return root, eval_lib.report.new_evaluation_dir(root, name)
 
 
