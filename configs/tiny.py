@@ -5,6 +5,7 @@
     python train.py --config configs/tiny.py:variant1 --workdir runs/tiny_v1   # input variant 1
     python train.py --config configs/tiny.py:dagger --workdir runs/tiny_dagger  # + DAgger data
     python train.py --config configs/tiny.py:oracle --workdir runs/tiny_oracle  # a diagnostic
+    python train.py --config configs/tiny.py:wrist --workdir runs/tiny_wrist    # + wrist camera
 
 Every field is documented where it is defined; `configs/fis7b.py` starts from this file and
 changes only values (mostly sizes). Units: metres, radians, pixels; images are uint8 RGB.
@@ -37,15 +38,16 @@ def get_config(arg: str | None = None):
   comma-separated options: at most one entry of :data:`INPUT_VARIANTS` (default ``paper``),
   ``dagger`` (also train on :data:`DAGGER_DATASET`, weight 1 beside the demonstrations') and
   ``oracle`` (the privileged-state diagnostic: the objects' poses in the state, its own sim
-  dataset in ``data_oracle``; never a policy for a robot)."""
+  dataset in ``data_oracle``; never a policy for a robot) and ``wrist`` (the wrist camera
+  beside the front one, its own sim dataset in ``data_wrist``)."""
   options = [a.strip() for a in (arg or "").split(",") if a.strip()]
-  dagger, oracle = "dagger" in options, "oracle" in options
-  variants = [a for a in options if a not in ("dagger", "oracle")] or ["paper"]
+  dagger, oracle, wrist = "dagger" in options, "oracle" in options, "wrist" in options
+  variants = [a for a in options if a not in ("dagger", "oracle", "wrist")] or ["paper"]
   inputs = INPUT_VARIANTS.get(variants[0]) if len(variants) == 1 else None
   if inputs is None:
     raise ValueError(f"configs/tiny.py:{arg}: unknown input variant; expected one of "
-                     f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger' and 'oracle' (e.g. "
-                     "'variant1,dagger')")
+                     f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger', 'oracle' and "
+                     "'wrist' (e.g. 'variant1,dagger')")
   config = ml_collections.ConfigDict()
   config.seed = 0  # params init and the training PRNG; also the sim collection's seed
 
@@ -54,7 +56,7 @@ def get_config(arg: str | None = None):
   model = config.model = ml_collections.ConfigDict()
   # Views, in the order they are stacked on axis 1 of obs["images"]; the sim suite has "front"
   # and "wrist" (the collection renders these, "front" first: the point cloud is its depth's).
-  model.cameras = ("front",)
+  model.cameras = ("front", "wrist") if wrist else ("front",)
   model.image_size = 64  # square images, pixels (the paper: 224)
   model.state_dim = 7  # ee xyz (m), ee roll/pitch/yaw (rad, relative to top-down), gripper (0..1)
   # Sim only, a diagnostic: the task bodies' poses appended to the state (state_dim 7 + 18).
@@ -216,6 +218,11 @@ def get_config(arg: str | None = None):
   )
   if oracle:  # its state differs: a dataset of its own
     data.datasets[0].data_dir = "data_oracle"
+  if wrist and oracle:
+    raise ValueError(f"configs/tiny.py:{arg}: 'wrist' and 'oracle' each need a dataset of their "
+                     "own; expected at most one of them")
+  if wrist:  # its observations have a second view: a dataset of its own
+    data.datasets[0].data_dir = "data_wrist"
   if dagger:
     data.datasets += (ml_collections.ConfigDict(DAGGER_DATASET),)
   # A named Open X-Embodiment mixture (fisjax/data/oxe.py: oxe_magic_soup, fis_pretrain, ...)

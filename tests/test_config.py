@@ -31,6 +31,17 @@ def test_a_config_built_on_another_passes_its_option_on():
     fisjax.load_config(os.path.join(ROOT, "configs", "sim_gpu.py:dager"))
 
 
+def test_the_wrist_option_renders_both_views_into_a_dataset_of_its_own():
+  # The collection renders config.model.cameras; a two-view dataset beside the one-view one in
+  # the same folder would be refused by train.py, so ":wrist" reads (and builds) its own.
+  gpu = fisjax.load_config(os.path.join(ROOT, "configs", "sim_gpu.py:wrist"))
+  plain = fisjax.load_config(os.path.join(ROOT, "configs", "sim_gpu.py"))
+  assert (gpu.model.cameras, plain.model.cameras) == (("front", "wrist"), ("front",))
+  assert (gpu.data.datasets[0].data_dir, plain.data.datasets[0].data_dir) == ("data_wrist", "data")
+  with pytest.raises(ValueError, match=r"tiny.py:wrist,oracle: .*at most one of them"):
+    fisjax.load_config(os.path.join(ROOT, "configs", "tiny.py:wrist,oracle"))
+
+
 def test_bare_name_and_overrides():
   config = fisjax.load_config("tiny", {"model.s1_blocks": 3, "train": {"steps": 7}})
   assert config.model.s1_blocks == 3 and config.train.steps == 7

@@ -46,6 +46,11 @@
 #   bash docs/experiments/gpu_runs.sh layouts   # issue 30: configs/sim_gpu.py on those 1000
 #     demonstrations a task (ten times the layouts: at 100 the policy memorises its layouts,
 #     gpu_scaling.md), training seeds 0-2 (L0-L2), and the OpenVLA-like baseline so (LA)
+#   bash docs/experiments/gpu_runs.sh wrist     # issue 30: configs/sim_gpu.py:wrist, the wrist
+#     camera beside the front one (the grasp seen from the fingers), training seeds 0-2 (W0-W2),
+#     and the OpenVLA-like baseline so (WA); its dataset (`python -m fisjax.datagen.collect
+#     --tasks all --episodes 100 --out .gpudata_w/data_wrist --config configs/tiny.py:wrist`)
+#     staged with STAGE=.gpudata_w
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -64,7 +69,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|wrist|oracle"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -145,11 +150,16 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py; done
     FLAGS=([L0]="$D1000" [L1]="$D1000 --config.seed=1" [L2]="$D1000 --config.seed=2"
            [LA]="$D1000 --config.model.variant=autoregressive") ;;
+  wrist)  # configs/sim_gpu.py with the wrist camera (seeds 0-2); the OpenVLA-like head so
+    NAMES="W0 W1 W2 WA"
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py:wrist; done
+    FLAGS=([W0]="" [W1]="--config.seed=1" [W2]="--config.seed=2"
+           [WA]="--config.model.variant=autoregressive") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
-       "dart, chunks, collect, layouts or oracle," \
+       "dart, chunks, collect, layouts, wrist or oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -193,7 +203,8 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [DG1]=6000 [DG2]=6000 [SHM]=6000 [PCM]=6000 [K1M]=6000 [NSM]=6000
                       [R1M]=6000 [M0]=6000 [M1]=6000 [M2]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000
                       [DN0]=6000 [DN1]=6000 [DN2]=6000 [C40]=6000 [C41]=6000 [C42]=6000 [C80]=6000
-                      [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
+                      [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [W0]=6000 [W1]=6000 [W2]=6000
+                      [WA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
