@@ -17,6 +17,11 @@ Inputs: ``image`` (the front camera's RGB, a 4-layer stride-2 CNN) and ``points`
 per-point MLP, max-pool) from the same render's depth: ``N`` points of every seen surface or,
 ``cropped``, of those inside the workspace box :data:`CROP`. A diagnostic: slow on a CPU (one
 reset program per task and image size), minutes on a GPU.
+
+``--after-miss CM`` asks the question of the next decision instead: the approach is executed with
+an error drawn uniformly within +-CM per axis (the size of a trained policy's miss), and the probe
+predicts the expert's next translation from that state (the move that corrects the miss, m),
+reading the robot state beside the front view, the wrist view, or both (channels stacked).
 """
 
 from __future__ import annotations
@@ -63,6 +68,36 @@ def observations(task: str, image_size: int, samples: int, seed: int = 0) -> dic
   out = jax.device_get(jax.jit(jax.vmap(one))(keys))
   return {**{k: np.asarray(v) for k, v in out.items()},
           "intrinsics": np.asarray(env.cameras[0].intrinsics)}
+
+
+def missed_observations(task: str, image_size: int, samples: int, miss: float,
+                        seed: int = 0) -> dict:
+  """``samples`` states of ``task`` after an approach that missed the expert's by an offset
+  uniform in ``[-miss, miss]`` m per axis, seen by the front and the wrist camera.
+
+  Returns:
+    ``image``, ``image_wrist`` uint8 [n, S, S, 3], ``state`` float32 [n, 7] (the robot's), and
+    ``target`` float32 [n, 3]: the expert's next translation from that state (m), which
+    corrects the miss.
+  """
+  env = sim.make(task, image_size=image_size, num_points=1, cameras=("front", "wrist"))
+
+  def one(rng):
+    reset_key, miss_key = jax.random.split(rng)
+    state = env.reset(reset_key)
+    approach, _ = env.expert(state)
+    offset = jax.random.uniform(miss_key, (3,), minval=-miss, maxval=miss)
+    state = env.step(state, approach.at[:3].add(offset))
+    correction, _ = env.expert(state)
+    return {"image": state.obs["image"], "image_wrist": state.obs["image_wrist"],
+            "state": state.obs["state"], "target": correction[:3]}
+
+  keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), image_size), samples)
+  # In batches of 32: one program over hundreds of env steps at once stalled XLA:CPU (no load).
+  run = jax.jit(jax.vmap(one))
+  keys = np.concatenate([keys, np.repeat(keys[-1:], -samples % 32, 0)])
+  out = [jax.device_get(run(keys[i:i + 32])) for i in range(0, len(keys), 32)]
+  return {k: np.concatenate([o[k] for o in out])[:samples] for k in out[0]}
 
 
 def clouds(obs: dict, num: int, cropped: bool, seed: int = 0) -> np.ndarray:
@@ -185,6 +220,42 @@ def study(tasks: Sequence[str], image_sizes: Sequence[int], points: Sequence[int
   return rows
 
 
+def correction_study(tasks: Sequence[str], image_sizes: Sequence[int], samples: int,
+                     steps: int, miss: float, seed: int = 0, log=print) -> list[dict]:
+  """The probe's held-out errors (cm) predicting the correction after a missed approach
+  (:func:`missed_observations`) from the robot state beside each view; rows as :func:`study`'s,
+  ``input`` one of ``blind``, ``state``, ``front``, ``wrist``, ``front+wrist``."""
+  if samples <= TEST:
+    raise ValueError(f"--samples: expected more than the {TEST} held-out states per task, got "
+                     f"{samples}")
+  rows = []
+  for size in image_sizes:
+    t0 = time.perf_counter()
+    per_task = [missed_observations(t, size, samples, miss, seed) for t in tasks]
+    log(f"probe: {len(tasks)} tasks x {samples} missed approaches (+-{100 * miss:.1f} cm) at "
+        f"{size} px in {time.perf_counter() - t0:.0f} s")
+    task_id = np.repeat(np.arange(len(tasks)), samples)
+    # The robot state rides beside the task one-hot: the front view needs it to turn the
+    # object's place into a move from the gripper.
+    state = np.concatenate([o["state"] for o in per_task]).astype(np.float32)
+    known = np.concatenate([np.eye(len(tasks), dtype=np.float32)[task_id], state], axis=-1)
+    target = np.concatenate([o["target"] for o in per_task]).astype(np.float32)
+    train = np.tile(np.arange(samples) >= TEST, len(tasks))
+    front = np.concatenate([o["image"] for o in per_task])
+    wrist = np.concatenate([o["image_wrist"] for o in per_task])
+    views = {"state": np.zeros_like(front[:, :4, :4]),  # no pixels: the state alone
+             "front": front, "wrist": wrist, "front+wrist": np.concatenate([front, wrist], -1)}
+    for kind in ("blind", *views):
+      pred = (blind(target, task_id, train) if kind == "blind" else
+              fit(ImageProbe(), views[kind], known, target, train, steps, seed=seed))
+      r = _row(tasks, task_id, target, ~train, pred, input=kind, image_size=size,
+               miss_cm=100 * miss)
+      log(f"probe: {kind:11s} {size:3d} px: mean {r['all']['mean']:.2f} cm, "
+          f"p90 {r['all']['p90']:.2f} cm")
+      rows.append(r)
+  return rows
+
+
 def table(rows: Sequence[dict]) -> str:
   """Markdown: one row per input, mean / p90 error (cm) over all tasks' held-out states."""
   lines = ["| input | image px | points | cropped | mean error (cm) | p90 (cm) |",
@@ -215,18 +286,27 @@ def main(argv=None) -> int:
                       help=f"initial states per task ({TEST} of them held out)")
   parser.add_argument("--steps", type=int, default=1500, help="training steps of each probe")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--after-miss", type=float, default=0.0, metavar="CM",
+                      help="probe the correction after an approach missed by up to CM per axis "
+                           "(front, wrist, both views) instead of the approach target")
   parser.add_argument("--out", default="", help="also write the rows as JSON to this file")
   args = parser.parse_args(argv)
+  if args.after_miss < 0:
+    parser.error(f"--after-miss: expected a miss >= 0 cm, got {args.after_miss}")
   tasks, _ = resolve_tasks(args.tasks)
-  rows = study(tasks, _ints(args.image_sizes, "--image-sizes"),
-               _ints(args.points, "--points") if args.points else [], args.samples, args.steps,
-               args.seed)
+  sizes = _ints(args.image_sizes, "--image-sizes")
+  if args.after_miss:
+    rows = correction_study(tasks, sizes, args.samples, args.steps, args.after_miss / 100,
+                            args.seed)
+  else:
+    rows = study(tasks, sizes, _ints(args.points, "--points") if args.points else [],
+                 args.samples, args.steps, args.seed)
   print(table(rows))
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
       json.dump({"tasks": list(tasks), "samples": args.samples, "steps": args.steps,
-                 "rows": rows}, f, indent=1)
+                 "after_miss_cm": args.after_miss, "rows": rows}, f, indent=1)
   return 0
 
 
