@@ -43,21 +43,26 @@ def test_clouds_crop_to_the_workspace_box():
 
 
 def test_correction_study_reads_the_view_that_holds_the_correction(monkeypatch):
-  # Synthetic states: the wrist view's three colour planes are the correction, the front view
-  # is noise, so only the wrist (and both views) can beat the blind probe.
+  # Synthetic states: the wrist view's colour planes are the correction (a move from the
+  # gripper), the front view's the grasp's world position (the correction + the gripper's).
+  # Each view is read best in its own frame, and the world rows must take the gripper off.
   def missed(task, image_size, samples, miss, seed=0):
     rng = np.random.default_rng(seed)
     target = rng.uniform(-miss, miss, (samples, 3)).astype(np.float32)
-    wrist = np.broadcast_to((127.5 + target / miss * 120)[:, None, None, :],
-                            (samples, image_size, image_size, 3)).astype(np.uint8)
-    front = rng.integers(0, 256, wrist.shape).astype(np.uint8)
-    return {"image": front, "image_wrist": wrist, "state": np.zeros((samples, 7), np.float32),
-            "target": target}
+    state = np.zeros((samples, 7), np.float32)
+    state[:, :3] = rng.uniform(0.3, 0.6, (samples, 3))
+    def planes(v, low, high):
+      return np.broadcast_to((255 * (v - low) / (high - low))[:, None, None, :],
+                             (samples, image_size, image_size, 3)).astype(np.uint8)
+    return {"image": planes(target + state[:, :3], 0.25, 0.65),
+            "image_wrist": planes(target, -miss, miss), "state": state, "target": target}
 
   monkeypatch.setattr(probe, "missed_observations", missed)
   rows = probe.correction_study(["close_box"], [8], samples=probe.TEST + 192, steps=300,
                                 miss=0.04, log=lambda _: None)
   error = {r["input"]: r["all"]["mean"] for r in rows}
-  assert list(error) == ["blind", "state", "front", "wrist", "front+wrist"]
+  assert list(error) == ["blind", "state", "front", "wrist", "front+wrist",
+                         "state (world target)", "front (world target)", "wrist (world target)"]
   assert error["wrist"] < 0.3 * error["blind"] and error["front+wrist"] < 0.5 * error["blind"]
-  assert error["front"] > 0.7 * error["blind"]  # noise: nothing to read
+  assert error["front (world target)"] < 0.3 * error["blind"]
+  assert error["state"] > 0.7 * error["blind"]  # the state alone: the gripper, not the object

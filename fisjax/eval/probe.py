@@ -224,7 +224,8 @@ def correction_study(tasks: Sequence[str], image_sizes: Sequence[int], samples: 
                      steps: int, miss: float, seed: int = 0, log=print) -> list[dict]:
   """The probe's held-out errors (cm) predicting the correction after a missed approach
   (:func:`missed_observations`) from the robot state beside each view; rows as :func:`study`'s,
-  ``input`` one of ``blind``, ``state``, ``front``, ``wrist``, ``front+wrist``."""
+  ``input`` one of ``blind``, ``state``, ``front``, ``wrist``, ``front+wrist`` and the first
+  three with ``(world target)``."""
   if samples <= TEST:
     raise ValueError(f"--samples: expected more than the {TEST} held-out states per task, got "
                      f"{samples}")
@@ -245,12 +246,21 @@ def correction_study(tasks: Sequence[str], image_sizes: Sequence[int], samples: 
     wrist = np.concatenate([o["image_wrist"] for o in per_task])
     views = {"state": np.zeros_like(front[:, :4, :4]),  # no pixels: the state alone
              "front": front, "wrist": wrist, "front+wrist": np.concatenate([front, wrist], -1)}
-    for kind in ("blind", *views):
-      pred = (blind(target, task_id, train) if kind == "blind" else
-              fit(ImageProbe(), views[kind], known, target, train, steps, seed=seed))
+    # "(world target)": the probe predicts the grasp's world position and the gripper's is
+    # subtracted after, so a view is not also asked to learn that subtraction.
+    tcp = state[:, :3]
+    for kind in ("blind", *views, "state (world target)", "front (world target)",
+                 "wrist (world target)"):
+      view = kind.split(" ")[0]
+      if kind == "blind":
+        pred = blind(target, task_id, train)
+      elif kind == view:
+        pred = fit(ImageProbe(), views[view], known, target, train, steps, seed=seed)
+      else:
+        pred = fit(ImageProbe(), views[view], known, target + tcp, train, steps, seed=seed) - tcp
       r = _row(tasks, task_id, target, ~train, pred, input=kind, image_size=size,
                miss_cm=100 * miss)
-      log(f"probe: {kind:11s} {size:3d} px: mean {r['all']['mean']:.2f} cm, "
+      log(f"probe: {kind:20s} {size:3d} px: mean {r['all']['mean']:.2f} cm, "
           f"p90 {r['all']['p90']:.2f} cm")
       rows.append(r)
   return rows
