@@ -183,13 +183,17 @@ def _row(tasks, task_id, target, test, pred, **keys) -> dict:
                        for i, t in enumerate(tasks)}}
 
 
+def _check_samples(samples: int) -> None:
+  if samples <= TEST:
+    raise ValueError(f"--samples: expected more than the {TEST} held-out states per task, got "
+                     f"{samples}")
+
+
 def study(tasks: Sequence[str], image_sizes: Sequence[int], points: Sequence[int],
           samples: int, steps: int, seed: int = 0, log=print) -> list[dict]:
   """The probe's held-out errors for each input; rows ``{"input", "image_size", "points",
   "cropped", "all": {...}, "per_task": {task: {...}}}`` (cm)."""
-  if samples <= TEST:
-    raise ValueError(f"--samples: expected more than the {TEST} held-out states per task, got "
-                     f"{samples}")
+  _check_samples(samples)
   rows = []
   for size in image_sizes:
     t0 = time.perf_counter()
@@ -226,9 +230,7 @@ def correction_study(tasks: Sequence[str], image_sizes: Sequence[int], samples: 
   (:func:`missed_observations`) from the robot state beside each view; rows as :func:`study`'s,
   ``input`` one of ``blind``, ``state``, ``front``, ``wrist``, ``front+wrist`` and the first
   three with ``(world target)``."""
-  if samples <= TEST:
-    raise ValueError(f"--samples: expected more than the {TEST} held-out states per task, got "
-                     f"{samples}")
+  _check_samples(samples)
   rows = []
   for size in image_sizes:
     t0 = time.perf_counter()
