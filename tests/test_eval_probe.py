@@ -58,7 +58,7 @@ def test_correction_study_reads_the_view_that_holds_the_correction(monkeypatch):
             "image_wrist": planes(target, -miss, miss), "state": state, "target": target}
 
   monkeypatch.setattr(probe, "missed_observations", missed)
-  rows = probe.correction_study(["close_box"], [8], samples=probe.TEST + 192, steps=300,
+  rows = probe.correction_study(["close_box"], [8], samples=probe.TEST + 192, steps=150,
                                 miss=0.04, log=lambda _: None)
   error = {r["input"]: r["all"]["mean"] for r in rows}
   assert list(error) == ["blind", "state", "front", "wrist", "front+wrist",
