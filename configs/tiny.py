@@ -48,6 +48,9 @@ def get_config(arg: str | None = None):
     raise ValueError(f"configs/tiny.py:{arg}: unknown input variant; expected one of "
                      f"{sorted(INPUT_VARIANTS)}, optionally with 'dagger', 'oracle' and "
                      "'wrist' (e.g. 'variant1,dagger')")
+  if wrist and oracle:
+    raise ValueError(f"configs/tiny.py:{arg}: 'wrist' and 'oracle' each need a dataset of their "
+                     "own; expected at most one of them")
   config = ml_collections.ConfigDict()
   config.seed = 0  # params init and the training PRNG; also the sim collection's seed
 
@@ -218,9 +221,6 @@ def get_config(arg: str | None = None):
   )
   if oracle:  # its state differs: a dataset of its own
     data.datasets[0].data_dir = "data_oracle"
-  if wrist and oracle:
-    raise ValueError(f"configs/tiny.py:{arg}: 'wrist' and 'oracle' each need a dataset of their "
-                     "own; expected at most one of them")
   if wrist:  # its observations have a second view: a dataset of its own
     data.datasets[0].data_dir = "data_wrist"
   if dagger:

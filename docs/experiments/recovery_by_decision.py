@@ -30,6 +30,8 @@ def main():
   parser.add_argument("--rollouts", type=int, default=200, help="per task, in whole batches")
   parser.add_argument("--json", default=None)
   args = parser.parse_args()
+  if args.rollouts < 1:
+    parser.error(f"--rollouts must be >= 1, got {args.rollouts}")
   policy = fisjax.load_policy(args.workdir)
   compile_cache.use_run_compilation_cache(policy.config, args.workdir)
   driver = dagger.policy_driver(policy)

@@ -251,15 +251,15 @@ def correction_study(tasks: Sequence[str], image_sizes: Sequence[int], samples: 
     # "(world target)": the probe predicts the grasp's world position and the gripper's is
     # subtracted after, so a view is not also asked to learn that subtraction.
     tcp = state[:, :3]
-    for kind in ("blind", *views, "state (world target)", "front (world target)",
-                 "wrist (world target)"):
-      view = kind.split(" ")[0]
-      if kind == "blind":
+    inputs = [("blind", None, False)] + [(v, v, False) for v in views] + [
+        (f"{v} (world target)", v, True) for v in ("state", "front", "wrist")]
+    for kind, view, world in inputs:
+      if view is None:
         pred = blind(target, task_id, train)
-      elif kind == view:
-        pred = fit(ImageProbe(), views[view], known, target, train, steps, seed=seed)
-      else:
+      elif world:
         pred = fit(ImageProbe(), views[view], known, target + tcp, train, steps, seed=seed) - tcp
+      else:
+        pred = fit(ImageProbe(), views[view], known, target, train, steps, seed=seed)
       r = _row(tasks, task_id, target, ~train, pred, input=kind, image_size=size,
                miss_cm=100 * miss)
       log(f"probe: {kind:20s} {size:3d} px: mean {r['all']['mean']:.2f} cm, "
