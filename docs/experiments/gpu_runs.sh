@@ -42,7 +42,9 @@
 #     Cold, four side by side stop at ~2400 steps: resume them two at a time (ONLY="C40 C80")
 #   bash docs/experiments/gpu_runs.sh collect   # issue 30: 1000 demonstrations a task collected
 #     on the GPU into /tmp/gpudata/data1000 (EPISODES, BATCH; interrupted runs resume: call it
-#     again on the warm machine until it prints the dataset), for `layouts`
+#     again on the warm machine until it prints the dataset), for `layouts`; with
+#     COLLECT_CONFIG=configs/tiny.py:wrist COLLECT_OUT=data_wrist1000 the wrist camera too, for
+#     `wrist_layouts`
 #   bash docs/experiments/gpu_runs.sh layouts   # issue 30: configs/sim_gpu.py on those 1000
 #     demonstrations a task (ten times the layouts: at 100 the policy memorises its layouts,
 #     gpu_scaling.md), training seeds 0-2 (L0-L2), and the OpenVLA-like baseline so (LA)
@@ -51,6 +53,9 @@
 #     and the OpenVLA-like baseline so (WA); its dataset (`python -m fisjax.datagen.collect
 #     --tasks all --episodes 100 --out .gpudata_w/data_wrist --config configs/tiny.py:wrist`)
 #     staged with STAGE=.gpudata_w
+#   bash docs/experiments/gpu_runs.sh wrist_layouts  # issue 30: `wrist` on 1000 demonstrations a
+#     task (`collect` with the wrist camera, above), training seeds 0-2 (WL0-WL2), and the
+#     OpenVLA-like baseline so (WLA)
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -155,11 +160,17 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py:wrist; done
     FLAGS=([W0]="" [W1]="--config.seed=1" [W2]="--config.seed=2"
            [WA]="--config.model.variant=autoregressive") ;;
+  wrist_layouts)  # the wrist camera on ten times the demonstrations (`collect`, wrist camera)
+    NAMES="WL0 WL1 WL2 WLA"
+    DW1000="--config.data.datasets[0].data_dir=data_wrist1000 --config.data.episodes_per_task=1000"
+    for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py:wrist; done
+    FLAGS=([WL0]="$DW1000" [WL1]="$DW1000 --config.seed=1" [WL2]="$DW1000 --config.seed=2"
+           [WLA]="$DW1000 --config.model.variant=autoregressive") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
-       "dart, chunks, collect, layouts, wrist or oracle," \
+       "dart, chunks, collect, layouts, wrist, wrist_layouts or oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -176,8 +187,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/devic
 if [ "$EXPERIMENT" = collect ]; then  # the whole card, its time to END_S
   EPISODES=${EPISODES:-1000}
   timeout $(( END_S - $(elapsed) )) python3 -m fisjax.datagen.collect --tasks all \
-    --episodes $EPISODES --batch ${BATCH:-250} --out /tmp/gpudata/data$EPISODES \
-    --config configs/tiny.py > "$OUT/collect.log" 2>&1
+    --episodes $EPISODES --batch ${BATCH:-250} --out /tmp/gpudata/${COLLECT_OUT:-data$EPISODES} \
+    --config ${COLLECT_CONFIG:-configs/tiny.py} > "$OUT/collect.log" 2>&1
   echo "collect: exit $? at $(elapsed) s"; tail -n 30 "$OUT/collect.log"; du -sh /tmp/gpudata/*
   exit
 fi
@@ -204,7 +215,8 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [R1M]=6000 [M0]=6000 [M1]=6000 [M2]=6000 [MM0]=6000 [MM1]=6000 [MM2]=6000 [MMA]=6000
                       [DN0]=6000 [DN1]=6000 [DN2]=6000 [C40]=6000 [C41]=6000 [C42]=6000 [C80]=6000
                       [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [W0]=6000 [W1]=6000 [W2]=6000
-                      [WA]=6000 [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
+                      [WA]=6000 [WL0]=6000 [WL1]=6000 [WL2]=6000 [WLA]=6000
+                      [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
