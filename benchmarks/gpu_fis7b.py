@@ -350,6 +350,8 @@ def fisjax_inference(params, chunk: int, variant: dict, pieces: bool = True,
     if pieces:
       denoise, prefix, t, x_t = PIECES["denoise"]
       calls["denoise_step"] = lambda: denoise(params, prefix, t, x_t)
+      vision, images = PIECES["vision"]
+      calls["vision"] = lambda: vision(params, images)  # the towers' kernel count (issue 31)
     r["profile"] = profile_calls(calls, os.path.join(ARGS.profile,
                                                      f"{variant['name']}_chunk{chunk}"))
   return fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key)
@@ -363,6 +365,7 @@ def fisjax_pieces(params, model, mc, chunk, obs, aux, key) -> dict:
   vision = jax.jit(lambda p, im: apply(p, im, method=FiSVLA.encode_images))
   r["vision"] = jax_timed("  vision towers + projector (1 image)", vision, params,
                           obs[1]["images"])
+  PIECES["vision"] = (vision, obs[1]["images"])
   points = jax.jit(lambda p, x: apply(p, x, method=FiSVLA.encode_points))
   r["points"] = jax_timed("  point tokens (tokenizer + both towers)", points, params,
                           obs[1]["point_cloud"])
@@ -493,14 +496,17 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
   # The keys made before the loop, for the variant that leaves out the per-step fold_in.
   keys = jax.block_until_ready([jax.random.fold_in(key, i) for i in range(steps)])
 
-  def loop(fused: bool, fixed: bool = False):
+  def loop(fused: bool, fixed: bool = False, same: bool = False):
     """``fixed``: the keys made beforehand and one observation throughout, to tell what of the
-    loop's cost beyond its calls is the per-step key and the alternating observations."""
+    loop's cost beyond its calls is the per-step key and the alternating observations.
+    ``same``: also one key buffer every step, so each step's arguments live at the addresses of
+    the step before (as in the calls timed alone); a gap to ``fixed`` would point at work done
+    per new argument address (e.g. updating a recorded command buffer)."""
     aux_ = None
     out = None
     for i in range(steps):
-      k = keys[i] if fixed else jax.random.fold_in(key, i)
-      o = obs[0] if fixed else obs[i % 2]
+      k = key if same else keys[i] if fixed else jax.random.fold_in(key, i)
+      o = obs[0] if fixed or same else obs[i % 2]
       if i % n == 0 and fused:
         out, aux_ = both(params, k, o)
       else:
@@ -519,6 +525,8 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
                                       max(3, ARGS.iters // 10)))
   r["loop_step_fixed"] = per(timed(lambda: loop(True, fixed=True), jax.block_until_ready, 1,
                                    max(3, ARGS.iters // 10)))
+  r["loop_step_same"] = per(timed(lambda: loop(True, same=True), jax.block_until_ready, 1,
+                                  max(3, ARGS.iters // 10)))
   if [f._cache_size() for f in fns] != sizes:
     raise RuntimeError("control loop recompiled System 1 or System 2")
   r["step_amortised_ms"] = (r["refresh"]["ms"] + (n - 1) * r["system1"]["ms"]) / n
@@ -528,6 +536,7 @@ def fisjax_loop(r, params, s1, s2, both, mc, chunk, obs, key) -> dict:
       f"= {r['hz']:.1f} Hz, {r['actions_per_s']:.0f} actions/s")
   log(f"  control step, measured loop (S2, S1 apart)      {r['loop_step_separate']['ms']:8.3f} ms")
   log(f"  control step, loop with keys made before, one obs {r['loop_step_fixed']['ms']:8.3f} ms")
+  log(f"  control step, loop with one key, one obs buffer {r['loop_step_same']['ms']:8.3f} ms")
   log(f"  control step, (refresh + {n - 1} x S1) / {n} from the medians  "
       f"{r['step_amortised_ms']:8.3f} ms")
   use_attention("xla")
@@ -1024,6 +1033,7 @@ def summary():
                  rc.get("loop_step", {}).get("ms")))
     if "loop_step_fixed" in r:
       rows.append((f"{key} loop, keys before, one obs", r["loop_step_fixed"]["ms"], None))
+      rows.append((f"{key} loop, one key, one obs buffer", r["loop_step_same"]["ms"], None))
     rows.append((f"{key} control step (S2, S1 apart)", r["loop_step_separate"]["ms"],
                  rc.get("loop_step", {}).get("ms")))
   log(f"{'what':<52s} {'fisjax ms':>10s} {'ref ms':>10s} {'ref/fisjax':>10s}")
