@@ -494,6 +494,33 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
             else node) == have, key
 
 
+def test_a_dataset_with_more_cameras_serves_a_model_reading_fewer(collected, tmp_path):
+  """A dataset collected with the front and wrist cameras trains a front-only model (the same
+  episodes, one view fewer); a model reading a camera the dataset lacks is refused. (A model's
+  cameras start with the front one, whose cloud the dataset holds: Settings checks that.)"""
+  import shutil
+  src = rlds.find_version_dir(str(collected[0]), "fisjax_sim", None)
+  dst = tmp_path / "fisjax_sim" / os.path.basename(src)
+  shutil.copytree(src, dst)
+  meta_path = dst / "metadata.json"
+  meta = json.loads(meta_path.read_text())
+  meta["settings"]["cameras"] = ["front", "wrist"]
+  meta_path.write_text(json.dumps(meta))
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
+      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
+      "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
+      "data.episodes_per_task": EPISODES})
+  ds = config.data.datasets[0]
+  ds.data_dir = str(tmp_path)
+  for cameras in (("front",), ("front", "wrist")):
+    config.model.cameras = cameras
+    assert sim_dataset.sim_dataset_mismatches(config, ds) == {}, cameras
+  ds.data_dir = str(collected[0])  # front only: a model that also reads the wrist is refused
+  assert sim_dataset.sim_dataset_mismatches(config, ds) == {
+      "model.cameras": (["front"], ["front", "wrist"])}
+
+
 def test_dagger_cli_loads_the_run_and_rejects_bad_arguments(trained_run, tmp_path, capsys):
   """``python -m fisjax.datagen.dagger``'s path up to the first env: the run's policy loads and
   becomes a driver named by its checkpoint; a bad task is an error naming the valid ones, and a

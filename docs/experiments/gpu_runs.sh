@@ -56,6 +56,13 @@
 #   bash docs/experiments/gpu_runs.sh wrist_layouts  # issue 30: `wrist` on 1000 demonstrations a
 #     task (`collect` with the wrist camera, above), training seeds 0-2 (WL0-WL2), and the
 #     OpenVLA-like baseline so (WLA)
+#   bash docs/experiments/gpu_runs.sh wrist_dart  # issue 30: `wrist` on DART demonstrations whose
+#     noise is 0.1 x the expert's move (~1.5-3 cm at the approach, the policy's miss; the
+#     stored action the expert's correction, so the descent after a miss is in the data),
+#     training seeds 0-2 (WD0-WD2), and the front view alone on the same data (FD); its dataset
+#     (`python -m fisjax.datagen.collect --tasks all --episodes 100 --action-noise-relative 0.1
+#     --out .gpudata_wd/data_wrist_dart --config configs/tiny.py:wrist`) staged with
+#     STAGE=.gpudata_wd
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
@@ -74,7 +81,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|wrist|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|wrist|wrist_layouts|wrist_dart|oracle"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -166,11 +173,18 @@ case "$EXPERIMENT" in
     for n in $NAMES; do CONFIG[$n]=configs/sim_gpu.py:wrist; done
     FLAGS=([WL0]="$DW1000" [WL1]="$DW1000 --config.seed=1" [WL2]="$DW1000 --config.seed=2"
            [WLA]="$DW1000 --config.model.variant=autoregressive") ;;
+  wrist_dart)  # the wrist camera on DART demonstrations whose noise scales with the move
+    NAMES="WD0 WD1 WD2 FD"
+    WDART="--config.data.datasets[0].data_dir=data_wrist_dart --config.data.collect_action_noise_relative=0.1"
+    CONFIG=([WD0]=configs/sim_gpu.py:wrist [WD1]=configs/sim_gpu.py:wrist
+            [WD2]=configs/sim_gpu.py:wrist [FD]=configs/sim_gpu.py)
+    FLAGS=([WD0]="$WDART" [WD1]="$WDART --config.seed=1" [WD2]="$WDART --config.seed=2"
+           [FD]="$WDART") ;;
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
-       "dart, chunks, collect, layouts, wrist, wrist_layouts or oracle," \
+       "dart, chunks, collect, layouts, wrist, wrist_layouts, wrist_dart or oracle," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -216,6 +230,7 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [DN0]=6000 [DN1]=6000 [DN2]=6000 [C40]=6000 [C41]=6000 [C42]=6000 [C80]=6000
                       [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [W0]=6000 [W1]=6000 [W2]=6000
                       [WA]=6000 [WL0]=6000 [WL1]=6000 [WL2]=6000 [WLA]=6000
+                      [WD0]=6000 [WD1]=6000 [WD2]=6000 [FD]=6000
                       [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"

@@ -46,6 +46,7 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   Read from the ``metadata.json`` that :func:`fisjax.datagen.collect.collect` writes. A dataset
   without it (written by another tool) is not checked: ``{}``. A setting an older collector did
   not record counts as :class:`fisjax.sim.episodes.Settings`' default, which it then was.
+  A dataset with more cameras than the model reads is no mismatch (:func:`_cameras_cover`).
   """
   path = _version_dir(ds)
   meta_path = None if path is None else os.path.join(str(path), "metadata.json")
@@ -70,9 +71,19 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
     have, want = _jsonable(stored.get(key)), _jsonable(wanted[key])
     if have is None and key in ("tasks", "episodes_per_task"):
       continue  # not recorded: nothing to compare with
+    if key == "cameras" and _cameras_cover(have, want):
+      continue
     if have != want:
       out[config_key] = (have, want)
   return out
+
+
+def _cameras_cover(have, want) -> bool:
+  """Whether a dataset collected with cameras ``have`` serves a model reading ``want``: each of
+  the model's cameras is stored, and the first is the same (the stored cloud is the first
+  camera's, and an env made with the model's cameras takes its cloud from the model's first)."""
+  return (isinstance(have, list) and isinstance(want, list) and bool(want)
+          and want[0] == have[0] and set(want) <= set(have))
 
 
 def _train_flag(key: str, value) -> str:
