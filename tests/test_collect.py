@@ -33,6 +33,7 @@ TASK = "close_box"
 BATCH = 4  # = tests/test_sim_env.py's BATCH: the replay reuses sim_cache's compiled functions
 SETTINGS = episodes_lib.Settings(batch=BATCH, image_size=16, num_points=32)
 EPISODES = 3
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PATHS = ("steps/observation/image", "steps/observation/depth", "steps/observation/point_cloud",
          "steps/observation/state", "steps/observation/joint_pos", "steps/action", "steps/plan",
          "steps/language_instruction", "steps/reward", "steps/discount", "steps/is_first",
@@ -218,8 +219,7 @@ def test_eval_builds_the_collections_env_programs(collected):
   eval.py the env programs that train.py's collection compiled (docs/benchmarks.md,
   "Evaluation", has the cross-process measurement). Both are traced here, one after the other:
   a program's private-function names follow its process's trace history (fisjax.sim.warm_up)."""
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
+  config = fisjax.load_config(os.path.join(ROOT, "configs", "tiny.py"), {
       "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
       "model.pointcloud.num_points": 32, "eval.episodes": BATCH})
   settings = episodes_lib.settings_from_config(config)
@@ -439,16 +439,20 @@ def test_task_selection_and_bad_arguments(monkeypatch):
     collect_lib.collect(TASK, 0, "unused", progress=False)
 
 
+def _collection_config():
+  """configs/tiny.py matching the ``collected`` fixture's collection settings."""
+  return fisjax.load_config(os.path.join(ROOT, "configs", "tiny.py"), {
+      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
+      "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
+      "data.episodes_per_task": EPISODES})
+
+
 def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   """train.py's ensure_sim_dataset reads the collector's metadata.json: a config that matches the
   collection passes; each changed collection setting (which would not rebuild the dataset) is
   an error naming the config key, both values and the train.py flag that matches the dataset."""
   from fisjax.training import trainer
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
-      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
-      "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
-      "data.episodes_per_task": EPISODES})
+  config = _collection_config()
   ds = config.data.datasets[0]
   ds.data_dir = str(collected[0])
   assert sim_dataset.sim_dataset_mismatches(config, ds) == {}
@@ -481,7 +485,7 @@ def test_train_refuses_a_dataset_collected_with_other_settings(collected):
   from absl import flags as absl_flags
   from ml_collections import config_flags
   given = shlex.split(msg.split("matching the config (train.py ")[1].removesuffix(")."))
-  config_path = os.path.join(root, "configs", "tiny.py")
+  config_path = os.path.join(ROOT, "configs", "tiny.py")
   argv = ["train.py", f"--config={config_path}", *given]
   values = absl_flags.FlagValues()  # the override flags are defined from the argv they parse
   config_flags.DEFINE_config_file("config", config_path, flag_values=values, sys_argv=argv)
@@ -506,11 +510,7 @@ def test_a_dataset_with_more_cameras_serves_a_model_reading_fewer(collected, tmp
   meta = json.loads(meta_path.read_text())
   meta["settings"]["cameras"] = ["front", "wrist"]
   meta_path.write_text(json.dumps(meta))
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {
-      "sim.image_size": 16, "model.image_size": 16, "sim.num_points": 32,
-      "model.pointcloud.num_points": 32, "eval.episodes": BATCH, "sim.tasks": TASK,
-      "data.episodes_per_task": EPISODES})
+  config = _collection_config()
   ds = config.data.datasets[0]
   ds.data_dir = str(tmp_path)
   for cameras in (("front",), ("front", "wrist")):
