@@ -303,6 +303,35 @@ def test_imitation_cli_loads_the_run_and_rejects_an_unknown_task(trained_run):
     imitation.main(["--workdir", trained_run["workdir"], "--tasks", "closebox"])
 
 
+def test_imitation_train_split_uses_the_datasets_collection_seed(tmp_path):
+  """A run trained with config.seed=2 on data collected with seed 0 and batch 20: the train
+  split's reset keys are the collection's (from its metadata.json), not the run's seed; with no
+  metadata found, the config's settings, and a line saying so."""
+  import json
+  import os
+
+  import fisjax
+  from fisjax.eval import imitation
+  from fisjax.sim import episodes as episodes_lib
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  config = fisjax.load_config(os.path.join(root, "configs", "tiny.py"), {"seed": 2})
+  name = config.data.datasets[0].name
+  version = tmp_path / name / "1.0.0"
+  version.mkdir(parents=True)
+  (version / "dataset_info.json").write_text("{}")
+  (version / "metadata.json").write_text(json.dumps({"settings": {"seed": 0, "batch": 20}}))
+  lines = []
+  got = imitation.train_split_settings(config, str(tmp_path), log=lines.append)
+  own = episodes_lib.settings_from_config(config)
+  assert (got.seed, got.batch, own.seed) == (0, 20, 2) and not lines
+  keys = episodes_lib.episode_keys("close_box", 0, got)
+  assert keys.shape[0] == 20
+  assert not np.array_equal(keys, episodes_lib.episode_keys("close_box", 0, own)[:20])
+  assert imitation.train_split_settings(config, str(tmp_path / "none"), log=lines.append) == own
+  assert len(lines) == 1 and "config.seed=2" in lines[0] and "--data-dir" in lines[0]
+
+
 @pytest.mark.parametrize("tool", ["fisjax.eval.imitation", "fisjax.eval.offline",
                                   "fisjax.datagen.dagger"])
 def test_policy_tools_name_a_missing_run_without_a_traceback(tool, tmp_path):

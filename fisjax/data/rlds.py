@@ -16,6 +16,7 @@ strings), ``episode_metadata/...`` values as they are (text as ``str``).
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -52,6 +53,18 @@ def find_version_dir(data_dir: epath.PathLike, name: str,
   if not versions:
     return None
   return max(versions, key=lambda p: tuple(int(x) for x in p.name.split(".")))
+
+
+def read_metadata(data_dir: epath.PathLike, name: str,
+                  version: str | None = None) -> dict | None:
+  """The ``metadata.json`` (how the dataset was made, :mod:`fisjax.data.rlds_writer`) of the
+  dataset ``<data_dir>/<name>/<version>`` (:func:`find_version_dir`), or None when the dataset
+  or the file is not there or holds no JSON object."""
+  path = find_version_dir(data_dir, name, version)
+  if path is None or not (path / "metadata.json").exists():
+    return None
+  meta = json.loads((path / "metadata.json").read_text())
+  return meta if isinstance(meta, dict) else None
 
 
 class DatasetError(ValueError):

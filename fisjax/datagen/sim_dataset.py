@@ -48,13 +48,8 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   not record counts as :class:`fisjax.sim.episodes.Settings`' default, which it then was.
   A dataset with more cameras than the model reads is no mismatch (:func:`_cameras_cover`).
   """
-  path = _version_dir(ds)
-  meta_path = None if path is None else os.path.join(str(path), "metadata.json")
-  if meta_path is None or not os.path.exists(meta_path):
-    return {}
-  with open(meta_path) as f:
-    meta = json.load(f)
-  if not isinstance(meta, dict) or not isinstance(meta.get("settings"), dict):
+  meta = rlds.read_metadata(ds.data_dir, ds.name, ds.get("version", None) or None)
+  if meta is None or not isinstance(meta.get("settings"), dict):
     return {}
   stored = dataclasses.asdict(episodes.Settings())
   stored.update(meta["settings"])

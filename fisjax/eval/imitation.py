@@ -7,8 +7,9 @@ scripted expert (teacher forcing: the expert's action is the one executed) and a
 also asks the policy what it would do in the same state, then compares the two actions. It does
 so on two sets of initial states:
 
-* ``train``: the collection's own reset keys (:func:`fisjax.sim.episodes.episode_keys`, shard 0),
-  so the observations are exactly those of training episodes;
+* ``train``: the collection's own reset keys (:func:`fisjax.sim.episodes.episode_keys`, shard 0,
+  under the seed and batch the training dataset's ``metadata.json`` records, else the config's:
+  :func:`train_split_settings`), so the observations are exactly those of training episodes;
 * ``unseen``: the reset keys ``eval.py`` uses (:func:`fisjax.eval.rollout.reset_keys`), which the
   policy never saw.
 
@@ -35,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fisjax import compile_cache, sim
+from fisjax.data import rlds
 from fisjax.eval import cli
 from fisjax.eval import rollout as rollout_lib
 from fisjax.eval.evaluate import resolve_tasks, sim_stats_dataset
@@ -170,8 +172,27 @@ def policy_act_for(policy) -> Callable:
   return act_for
 
 
+def train_split_settings(config, data_dir: str | None = None, log=print
+                         ) -> episodes_lib.Settings:
+  """The collection settings whose :func:`~fisjax.sim.episodes.episode_keys` are the training
+  data's layouts: the seed and batch recorded in the metadata.json of the run's first dataset
+  (under ``data_dir`` if given, else its config's ``data_dir``), or, where none is found, the
+  config's (what train.py collects with). A run trained with another ``config.seed`` than its
+  data's collection would otherwise be compared on layouts it never saw."""
+  settings = episodes_lib.settings_from_config(config)
+  ds = config.data.datasets[0]
+  where = data_dir or ds.data_dir
+  meta = rlds.read_metadata(where, ds.name, ds.get("version", None) or None)
+  recorded = (meta or {}).get("settings")
+  if not isinstance(recorded, dict) or not {"seed", "batch"} <= set(recorded):
+    log(f"imitation: no collection settings found for {ds.name!r} under {where!r}; the train "
+        f"split uses config.seed={settings.seed}'s reset keys (--data-dir: the training data)")
+    return settings
+  return dataclasses.replace(settings, seed=int(recorded["seed"]), batch=int(recorded["batch"]))
+
+
 def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=print,
-                   drive: str = "expert") -> list[Gap]:
+                   drive: str = "expert", data_dir: str | None = None) -> list[Gap]:
   """:class:`Gap` of every task on its ``train`` and ``unseen`` initial states (module doc),
   along the episodes of ``drive`` (:data:`DRIVERS`).
 
@@ -180,6 +201,7 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
   """
   act_for = policy_act_for(policy)
   settings = episodes_lib.settings_from_config(config)
+  train_settings = train_split_settings(config, data_dir, log)
   if not 1 <= episodes <= settings.batch:
     raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
                      f"config.eval.episodes), got {episodes}")
@@ -189,7 +211,7 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
     fns = sim.batched(env)
     sim.warm_up(fns, episodes)  # the collection's trace order: its cached programs load
     act = act_for(env)
-    splits = {"train": episodes_lib.episode_keys(task, 0, settings)[:episodes],
+    splits = {"train": episodes_lib.episode_keys(task, 0, train_settings)[:episodes],
               "unseen": rollout_lib.reset_keys(0, 0, task, episodes)}
     for split, keys in splits.items():
       gap = action_gap(task, split, *paired_rollout(fns, act, keys, drive))
@@ -247,6 +269,9 @@ def main(argv=None) -> int:
                            "(its own episodes, each decision compared with the expert's from "
                            "the state the policy reached; its table defaults to "
                            "<workdir>/imitation_policy.md)")
+  parser.add_argument("--data-dir", default=None,
+                      help="the training data's tfds data_dir, whose metadata.json gives the "
+                           "train split's collection seed (default: the run's config's)")
   args = parser.parse_args(argv)
 
   policy, overrides = cli.load_policy(args, "imitation")
@@ -256,7 +281,8 @@ def main(argv=None) -> int:
   for t, why in skipped.items():
     print(f"imitation: skipping {t!r}: {why}")
   episodes = int(config.eval.episodes)
-  gaps = imitation_gaps(policy, config, tasks, episodes, drive=args.drive)
+  gaps = imitation_gaps(policy, config, tasks, episodes, drive=args.drive,
+                        data_dir=args.data_dir)
   along = "the expert's episodes" if args.drive == "expert" else "the policy's own episodes"
   text = (f"Policy {policy.path} ({cli.describe(policy, overrides)}) against the scripted "
           f"expert along {along}, {episodes} per split "
