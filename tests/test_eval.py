@@ -330,6 +330,11 @@ def test_imitation_train_split_uses_the_datasets_collection_seed(tmp_path):
   assert not np.array_equal(keys, episodes_lib.episode_keys("close_box", 0, own)[:20])
   assert imitation.train_split_settings(config, str(tmp_path / "none"), log=lines.append) == own
   assert len(lines) == 1 and "config.seed=2" in lines[0] and "--data-dir" in lines[0]
+  # A train split larger than the collection's batch would come back short: refused.
+  (version / "metadata.json").write_text(json.dumps({"settings": {"seed": 0, "batch": 8}}))
+  with pytest.raises(ValueError, match=r"at most the training data's collection batch, 8 .*got 20"):
+    imitation.imitation_gaps(None, config, ["close_box"], 20, log=lines.append,
+                             data_dir=str(tmp_path))
 
 
 @pytest.mark.parametrize("tool", ["fisjax.eval.imitation", "fisjax.eval.offline",

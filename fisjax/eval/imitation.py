@@ -199,12 +199,16 @@ def imitation_gaps(policy, config, tasks: Sequence[str], episodes: int, log=prin
   ``episodes`` per split, at most the collection's batch (``config.eval.episodes``); equal to
   it, the env programs are the collection's and load from the compilation cache.
   """
-  act_for = policy_act_for(policy)
   settings = episodes_lib.settings_from_config(config)
   train_settings = train_split_settings(config, data_dir, log)
   if not 1 <= episodes <= settings.batch:
     raise ValueError(f"episodes must be in [1, {settings.batch}] (the collection's batch, "
                      f"config.eval.episodes), got {episodes}")
+  if episodes > train_settings.batch:  # its keys: a batch of the collection's shard 0
+    raise ValueError(f"episodes must be at most the training data's collection batch, "
+                     f"{train_settings.batch} (its metadata.json), for the train split; got "
+                     f"{episodes}")
+  act_for = policy_act_for(policy)
   gaps = []
   for task in tasks:
     env = rollout_lib.make_env(task, config)
