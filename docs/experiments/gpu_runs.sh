@@ -66,6 +66,11 @@
 #   bash docs/experiments/gpu_runs.sh oracle    # issue 30: perception or control?
 #     O0-O2: configs/tiny.py:oracle (the objects' poses in the state), training seeds 0-2,
 #     STEPS steps each (default 800, the main job's).
+#   bash docs/experiments/gpu_runs.sh oracle_gpu  # issue 30: perception or control at the GPU
+#     recipe? configs/sim_gpu.py:oracle (the objects' poses in the state), training seeds 0-2
+#     (OG0-OG2), beside M0-M2; its dataset (`python -m fisjax.datagen.collect --tasks all
+#     --episodes 100 --out .gpudata_o/data_oracle --config configs/tiny.py:oracle`) staged with
+#     STAGE=.gpudata_o
 #
 # configs/sim_gpu.py normalises with min/max since the bounds experiment; the experiments before
 # it (scaling .. data) ran with q01/q99, which they pass ($Q99) to repeat what they measured.
@@ -81,7 +86,7 @@
 # /tmp/gpudata/data beside the demonstrations)
 #   carry [".whl_sim"], command "WHL=.whl_sim bash docs/experiments/gpu_runs.sh oracle"
 set -u
-EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|wrist|wrist_layouts|wrist_dart|oracle"}
+EXPERIMENT=${1:?"usage: gpu_runs.sh stage|scaling|recipe|orderings|seeds|data|bounds|paper|dagger|dart|chunks|collect|layouts|wrist|wrist_layouts|wrist_dart|oracle|oracle_gpu"}
 if [ "$EXPERIMENT" = stage ]; then  # STAGE: the carried folder (.gpudata_a, .gpudata_dag, ...)
   mkdir -p /tmp/gpudata && cp -r "${STAGE:-.gpudata}"/. /tmp/gpudata/ && du -sh /tmp/gpudata/*
   exit
@@ -183,8 +188,11 @@ case "$EXPERIMENT" in
   oracle)
     NAMES="O0 O1 O2"
     for s in 0 1 2; do CONFIG[O$s]=configs/tiny.py:oracle; FLAGS[O$s]="--config.seed=$s"; done ;;
+  oracle_gpu)  # the objects' poses in the state at configs/sim_gpu.py's recipe
+    NAMES="OG0 OG1 OG2"
+    for s in 0 1 2; do CONFIG[OG$s]=configs/sim_gpu.py:oracle; FLAGS[OG$s]="--config.seed=$s"; done ;;
   *) echo "gpu_runs.sh: expected scaling, recipe, orderings, seeds, data, bounds, paper, dagger," \
-       "dart, chunks, collect, layouts, wrist, wrist_layouts, wrist_dart or oracle," \
+       "dart, chunks, collect, layouts, wrist, wrist_layouts, wrist_dart, oracle or oracle_gpu," \
        "got $EXPERIMENT" >&2
      exit 2 ;;
 esac
@@ -231,7 +239,8 @@ declare -A RUN_STEPS=([A]=3000 [B]=3000 [C]=3000 [D]=3000 [D1]=3000 [D2]=3000 [A
                       [L0]=6000 [L1]=6000 [L2]=6000 [LA]=6000 [W0]=6000 [W1]=6000 [W2]=6000
                       [WA]=6000 [WL0]=6000 [WL1]=6000 [WL2]=6000 [WLA]=6000
                       [WD0]=6000 [WD1]=6000 [WD2]=6000 [FD]=6000
-                      [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800})
+                      [O0]=${STEPS:-800} [O1]=${STEPS:-800} [O2]=${STEPS:-800}
+                      [OG0]=6000 [OG1]=6000 [OG2]=6000)
 for n in $NAMES; do
   echo "run $n: ${RUN_STEPS[$n]} steps, at most $(( END_S - $(elapsed) )) s"
   FLAGS[$n]="${FLAGS[$n]} --config.train.time_limit_s=$(( END_S - $(elapsed) ))"
