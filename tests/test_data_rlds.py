@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import _data_fixtures as fx
+import ml_collections
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
@@ -123,6 +124,16 @@ def test_find_version_dir(sim_dir, bridge_dir):
   assert rlds.find_version_dir(sim_dir, "nope") is None
   with pytest.raises(FileNotFoundError, match="nope.*holds.*fisjax_sim"):
     rlds.RldsSource("nope", sim_dir)
+
+
+def test_entry_version_dir(sim_dir, bridge_dir):
+  entry = ml_collections.ConfigDict({"name": "fisjax_sim", "data_dir": str(sim_dir), "version": ""})
+  assert rlds.entry_version(entry) is None  # "" takes the highest version present
+  assert rlds.entry_version_dir(entry).name == "1.0.0"
+  entry.version = "9.9.9"
+  assert rlds.entry_version(entry) == "9.9.9" and rlds.entry_version_dir(entry) is None
+  bridge = {"name": "bridge", "data_dir": str(bridge_dir), "version": "0.1.0"}  # a plain dict too
+  assert rlds.entry_version_dir(bridge).name == "0.1.0"
 
 
 def test_interrupted_write_leaves_no_dataset(tmp_path):

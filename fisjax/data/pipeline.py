@@ -89,7 +89,7 @@ def open_source(entry, model_config):
   name = entry["name"]
   if kind == "rlds":
     mapping_name = entry.get("mapping", "") or name
-    source = rlds.RldsSource(name, entry["data_dir"], entry.get("version", None) or None,
+    source = rlds.RldsSource(name, entry["data_dir"], rlds.entry_version(entry),
                              entry.get("split", "train"))
     return source, mappings_lib.get_mapping(mapping_name), mapping_name
   if kind == "lerobot":

@@ -55,6 +55,18 @@ def find_version_dir(data_dir: epath.PathLike, name: str,
   return max(versions, key=lambda p: tuple(int(x) for x in p.name.split(".")))
 
 
+def entry_version(entry) -> str | None:
+  """A config's dataset entry's ``version``: None where it is missing or ``""`` (the highest
+  version present, :func:`find_version_dir`)."""
+  return entry.get("version", None) or None
+
+
+def entry_version_dir(entry) -> epath.Path | None:
+  """The ``<data_dir>/<name>/<version>`` folder of a config's dataset entry, or None when it is
+  not there."""
+  return find_version_dir(entry["data_dir"], entry["name"], entry_version(entry))
+
+
 def read_metadata(data_dir: epath.PathLike, name: str,
                   version: str | None = None) -> dict | None:
   """The ``metadata.json`` (how the dataset was made, :mod:`fisjax.data.rlds_writer`) of the

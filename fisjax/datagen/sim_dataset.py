@@ -30,11 +30,6 @@ from fisjax.sim import episodes
 from fisjax.training import trainer
 
 
-def _version_dir(ds):
-  """The dataset's ``<data_dir>/<name>/<version>`` folder, or None when it is not there."""
-  return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None)
-
-
 def _jsonable(value):
   return json.loads(json.dumps(value))  # tuples -> lists, numpy scalars are not expected here
 
@@ -48,7 +43,7 @@ def sim_dataset_mismatches(config: ml_collections.ConfigDict, ds) -> dict[str, t
   not record counts as :class:`fisjax.sim.episodes.Settings`' default, which it then was.
   A dataset with more cameras than the model reads is no mismatch (:func:`_cameras_cover`).
   """
-  meta = rlds.read_metadata(ds.data_dir, ds.name, ds.get("version", None) or None)
+  meta = rlds.read_metadata(ds.data_dir, ds.name, rlds.entry_version(ds))
   if meta is None or not isinstance(meta.get("settings"), dict):
     return {}
   stored = dataclasses.asdict(episodes.Settings())
@@ -126,7 +121,7 @@ def ensure_sim_dataset(config: ml_collections.ConfigDict, log=print) -> None:
   for ds in (() if config.data.get("mixture", "") else config.data.datasets):  # mixtures: none
     if ds.name not in (trainer.SIM_DATASET, trainer.DAGGER_DATASET):
       continue
-    if _version_dir(ds) is not None:
+    if rlds.entry_version_dir(ds) is not None:
       _check_sim_dataset(config, ds)
       continue
     if ds.name == trainer.DAGGER_DATASET or not config.data.build_if_missing:

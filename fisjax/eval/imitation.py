@@ -182,7 +182,7 @@ def train_split_settings(config, data_dir: str | None = None, log=print
   settings = episodes_lib.settings_from_config(config)
   ds = config.data.datasets[0]
   where = data_dir or ds.data_dir
-  meta = rlds.read_metadata(where, ds.name, ds.get("version", None) or None)
+  meta = rlds.read_metadata(where, ds.name, rlds.entry_version(ds))
   recorded = (meta or {}).get("settings")
   if not isinstance(recorded, dict) or not {"seed", "batch"} <= set(recorded):
     log(f"imitation: no collection settings found for {ds.name!r} under {where!r}; the train "

@@ -55,13 +55,8 @@ SIM_DATASET = "fisjax_sim"
 DAGGER_DATASET = "fisjax_sim_dagger"
 
 
-def _version_dir(ds):
-  """The dataset's ``<data_dir>/<name>/<version>`` folder, or None when it is not there."""
-  return rlds.find_version_dir(ds.data_dir, ds.name, ds.get("version", None) or None)
-
-
 def _dataset_present(ds) -> bool:
-  return _version_dir(ds) is not None
+  return rlds.entry_version_dir(ds) is not None
 
 
 def missing_dataset_error(config: ml_collections.ConfigDict, ds) -> UnavailableError:
