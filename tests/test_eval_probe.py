@@ -1,6 +1,7 @@
 """The observation probe (fisjax.eval.probe) on synthetic inputs with known answers."""
 
 import numpy as np
+import pytest
 
 from fisjax import geometry
 from fisjax.eval import probe
@@ -66,3 +67,31 @@ def test_correction_study_reads_the_view_that_holds_the_correction(monkeypatch):
   assert error["wrist"] < 0.3 * error["blind"] and error["front+wrist"] < 0.5 * error["blind"]
   assert error["front (world target)"] < 0.3 * error["blind"]
   assert error["state"] > 0.7 * error["blind"]  # the state alone: the gripper, not the object
+
+
+def test_study_probes_the_policys_towers_at_each_patch_size(monkeypatch):
+  # Synthetic renders whose colour planes are the target: readable by any image probe.
+  def rendered(task, image_size, samples, seed=0):
+    rng = np.random.default_rng(seed)
+    target = rng.uniform([0.2, -0.4, 0.0], [0.9, 0.4, 0.5], (samples, 3)).astype(np.float32)
+    scaled = 255 * (target - [0.2, -0.4, 0.0]) / [0.7, 0.8, 0.5]
+    image = np.broadcast_to(scaled[:, None, None, :], (samples, image_size, image_size, 3))
+    return {"image": image.astype(np.uint8), "target": target}
+
+  monkeypatch.setattr(probe, "observations", rendered)
+  rows = probe.study(["close_box"], [16], [], samples=probe.TEST + 192, steps=150,
+                     log=lambda _: None, towers="configs/tiny.py", patch_sizes=(8, 4),
+                     tower_lr=1e-3)
+  assert [(r["input"], r.get("patch_size")) for r in rows] == [
+      ("blind", None), ("image", None), ("towers", 8), ("towers", 4)]
+  error = {(r["input"], r.get("patch_size")): r["all"]["mean"] for r in rows}
+  for key in [("towers", 8), ("towers", 4)]:
+    assert error[key] < 0.3 * error[("blind", None)], (key, error)
+  assert "| towers | 16 | 4 |" in probe.table(rows)
+
+
+def test_tower_config_takes_the_probes_sizes_and_refuses_a_patch_that_does_not_divide():
+  model = probe.tower_config("configs/sim_gpu.py", 64, 4)
+  assert (model.image_size, model.vision.patch_size, model.vision.siglip.width) == (64, 4, 128)
+  with pytest.raises(ValueError, match="--patch-sizes: 5 px does not divide the 64 px image"):
+    probe.tower_config("configs/sim_gpu.py", 64, 5)

@@ -15,8 +15,10 @@ task's mean target, the error of a policy that ignores the observation.
 
 Inputs: ``image`` (the front camera's RGB, a 4-layer stride-2 CNN) and ``points`` (a PointNet:
 per-point MLP, max-pool) from the same render's depth: ``N`` points of every seen surface or,
-``cropped``, of those inside the workspace box :data:`CROP`. A diagnostic: slow on a CPU (one
-reset program per task and image size), minutes on a GPU.
+``cropped``, of those inside the workspace box :data:`CROP`. ``--towers CONFIG`` adds the
+policy's own vision towers (``config.model``'s DINOv2 + SigLIP pair, from scratch, at each of
+``--patch-sizes``) under the same head: told the target directly, do they read it as the CNN
+does? A diagnostic: slow on a CPU (one reset program per task and image size), minutes on a GPU.
 
 ``--after-miss CM`` asks the question of the next decision instead: the approach is executed with
 an error drawn uniformly within +-CM per axis (the size of a trained policy's miss), and the probe
@@ -39,9 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fisjax import config as config_lib
 from fisjax import sim
 from fisjax.data import transforms
 from fisjax.eval.evaluate import resolve_tasks
+from fisjax.models import vit
 
 #: The workspace box of ``--config.model.pointcloud.bounds`` (docs/experiments/point_cloud_crop.md).
 CROP = ((0.2, -0.45, 0.005), (0.9, 0.45, 0.6))
@@ -122,6 +126,29 @@ class ImageProbe(nn.Module):
     return nn.Dense(3)(nn.relu(nn.Dense(256)(x)))
 
 
+class TowerProbe(nn.Module):
+  """The policy's vision towers (:class:`fisjax.models.vit.DinoSigLIP` of ``model_config``):
+  uint8 [B, S, S, 3] + task one-hot [B, T] -> [B, 3]; every patch token projected to 16
+  channels and flattened, as :class:`ImageProbe` flattens its last feature map."""
+  model_config: object
+
+  @nn.compact
+  def __call__(self, image, task):
+    tokens = vit.DinoSigLIP(self.model_config)(image[:, None])  # [B, P, Wd + Ws]
+    x = nn.Dense(16)(tokens).reshape(image.shape[0], -1)
+    x = jnp.concatenate([x, task], axis=-1)
+    return nn.Dense(3)(nn.relu(nn.Dense(256)(x)))
+
+
+def tower_config(path: str, image_size: int, patch_size: int):
+  """``path``'s ``config.model`` with the probe's image and patch size."""
+  model = config_lib.load_config(path).model
+  if image_size % patch_size:
+    raise ValueError(f"--patch-sizes: {patch_size} px does not divide the {image_size} px image")
+  model.image_size, model.vision.patch_size = image_size, patch_size
+  return model
+
+
 class PointProbe(nn.Module):
   """float32 [B, N, 3] (m, world) + task one-hot [B, T] -> [B, 3]."""
 
@@ -190,9 +217,12 @@ def _check_samples(samples: int) -> None:
 
 
 def study(tasks: Sequence[str], image_sizes: Sequence[int], points: Sequence[int],
-          samples: int, steps: int, seed: int = 0, log=print) -> list[dict]:
+          samples: int, steps: int, seed: int = 0, log=print, towers: str = "",
+          patch_sizes: Sequence[int] = (8,), tower_lr: float = 3e-4) -> list[dict]:
   """The probe's held-out errors for each input; rows ``{"input", "image_size", "points",
-  "cropped", "all": {...}, "per_task": {task: {...}}}`` (cm)."""
+  "cropped", "patch_size", "all": {...}, "per_task": {task: {...}}}`` (cm). ``towers``: a
+  config file whose vision towers are probed too (:class:`TowerProbe`), at each of
+  ``patch_sizes`` and peak learning rate ``tower_lr``."""
   _check_samples(samples)
   rows = []
   for size in image_sizes:
@@ -216,6 +246,10 @@ def study(tasks: Sequence[str], image_sizes: Sequence[int], points: Sequence[int
       row("blind", blind(target, task_id, train))
     images = np.concatenate([o["image"] for o in per_task])
     row("image", fit(ImageProbe(), images, onehot, target, train, steps, seed=seed))
+    for patch in patch_sizes if towers else ():
+      module = TowerProbe(tower_config(towers, size, patch))
+      row("towers", fit(module, images, onehot, target, train, steps, lr=tower_lr, seed=seed),
+          patch_size=patch)
     for n in points:
       for cropped in (False, True):
         cloud = np.concatenate([clouds(o, n, cropped, seed) for o in per_task])
@@ -270,11 +304,12 @@ def correction_study(tasks: Sequence[str], image_sizes: Sequence[int], samples: 
 
 def table(rows: Sequence[dict]) -> str:
   """Markdown: one row per input, mean / p90 error (cm) over all tasks' held-out states."""
-  lines = ["| input | image px | points | cropped | mean error (cm) | p90 (cm) |",
-           "| --- | --- | --- | --- | --- | --- |"]
+  lines = ["| input | image px | patch px | points | cropped | mean error (cm) | p90 (cm) |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
   for r in rows:
-    lines.append(f"| {r['input']} | {r['image_size']} | {r.get('points', '-')} | "
-                 f"{r.get('cropped', '-')} | {r['all']['mean']:.2f} | {r['all']['p90']:.2f} |")
+    lines.append(f"| {r['input']} | {r['image_size']} | {r.get('patch_size', '-')} | "
+                 f"{r.get('points', '-')} | {r.get('cropped', '-')} | {r['all']['mean']:.2f} | "
+                 f"{r['all']['p90']:.2f} |")
   return "\n".join(lines)
 
 
@@ -301,6 +336,11 @@ def main(argv=None) -> int:
   parser.add_argument("--after-miss", type=float, default=0.0, metavar="CM",
                       help="probe the correction after an approach missed by up to CM per axis "
                            "(front, wrist, both views) instead of the approach target")
+  parser.add_argument("--towers", default="", metavar="CONFIG",
+                      help="also probe this config's vision towers (e.g. configs/sim_gpu.py)")
+  parser.add_argument("--patch-sizes", default="8", help="the towers' patch sides (px)")
+  parser.add_argument("--tower-lr", type=float, default=3e-4,
+                      help="the towers' peak learning rate (the CNN's: 1e-3)")
   parser.add_argument("--out", default="", help="also write the rows as JSON to this file")
   args = parser.parse_args(argv)
   if args.after_miss < 0:
@@ -312,13 +352,15 @@ def main(argv=None) -> int:
                             args.seed)
   else:
     rows = study(tasks, sizes, _ints(args.points, "--points") if args.points else [],
-                 args.samples, args.steps, args.seed)
+                 args.samples, args.steps, args.seed, towers=args.towers,
+                 patch_sizes=_ints(args.patch_sizes, "--patch-sizes"), tower_lr=args.tower_lr)
   print(table(rows))
   if args.out:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
       json.dump({"tasks": list(tasks), "samples": args.samples, "steps": args.steps,
-                 "after_miss_cm": args.after_miss, "rows": rows}, f, indent=1)
+                 "after_miss_cm": args.after_miss, "towers": args.towers, "rows": rows}, f,
+                indent=1)
   return 0
 
 
