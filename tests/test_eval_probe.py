@@ -1,10 +1,14 @@
 """The observation probe (fisjax.eval.probe) on synthetic inputs with known answers."""
 
+import os
+
 import numpy as np
 import pytest
 
 from fisjax import geometry
 from fisjax.eval import probe
+
+CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 
 
 def test_blind_and_errors_are_the_closed_forms():
@@ -80,8 +84,8 @@ def test_study_probes_the_policys_towers_at_each_patch_size(monkeypatch):
 
   monkeypatch.setattr(probe, "observations", rendered)
   rows = probe.study(["close_box"], [16], [], samples=probe.TEST + 192, steps=150,
-                     log=lambda _: None, towers="configs/tiny.py", patch_sizes=(8, 4),
-                     tower_lr=1e-3)
+                     log=lambda _: None, towers=os.path.join(CONFIGS, "tiny.py"),
+                     patch_sizes=(8, 4), tower_lr=1e-3)
   assert [(r["input"], r.get("patch_size")) for r in rows] == [
       ("blind", None), ("image", None), ("towers", 8), ("towers", 4)]
   error = {(r["input"], r.get("patch_size")): r["all"]["mean"] for r in rows}
@@ -90,8 +94,14 @@ def test_study_probes_the_policys_towers_at_each_patch_size(monkeypatch):
   assert "| towers | 16 | 4 |" in probe.table(rows)
 
 
-def test_tower_config_takes_the_probes_sizes_and_refuses_a_patch_that_does_not_divide():
-  model = probe.tower_config("configs/sim_gpu.py", 64, 4)
+def test_tower_config_takes_the_probes_sizes_and_refuses_a_patch_that_does_not_divide(
+    monkeypatch):
+  model = probe.tower_config(os.path.join(CONFIGS, "sim_gpu.py"), 64, 4)
   assert (model.image_size, model.vision.patch_size, model.vision.siglip.width) == (64, 4, 128)
   with pytest.raises(ValueError, match="--patch-sizes: 5 px does not divide the 64 px image"):
-    probe.tower_config("configs/sim_gpu.py", 64, 5)
+    probe.tower_config(os.path.join(CONFIGS, "sim_gpu.py"), 64, 5)
+  # In a study, before any rendering.
+  monkeypatch.setattr(probe, "observations", lambda *a, **k: pytest.fail("rendered"))
+  with pytest.raises(ValueError, match="--patch-sizes: 5 px"):
+    probe.study(["close_box"], [64], [], samples=probe.TEST + 1, steps=1,
+                towers=os.path.join(CONFIGS, "sim_gpu.py"), patch_sizes=(8, 5))

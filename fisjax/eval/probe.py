@@ -224,6 +224,9 @@ def study(tasks: Sequence[str], image_sizes: Sequence[int], points: Sequence[int
   config file whose vision towers are probed too (:class:`TowerProbe`), at each of
   ``patch_sizes`` and peak learning rate ``tower_lr``."""
   _check_samples(samples)
+  # Before any rendering: a wrong config or patch size fails at once, not after minutes.
+  tower_models = {(size, patch): tower_config(towers, size, patch)
+                  for size in image_sizes for patch in patch_sizes} if towers else {}
   rows = []
   for size in image_sizes:
     t0 = time.perf_counter()
@@ -246,10 +249,10 @@ def study(tasks: Sequence[str], image_sizes: Sequence[int], points: Sequence[int
       row("blind", blind(target, task_id, train))
     images = np.concatenate([o["image"] for o in per_task])
     row("image", fit(ImageProbe(), images, onehot, target, train, steps, seed=seed))
-    for patch in patch_sizes if towers else ():
-      module = TowerProbe(tower_config(towers, size, patch))
-      row("towers", fit(module, images, onehot, target, train, steps, lr=tower_lr, seed=seed),
-          patch_size=patch)
+    for (tower_size, patch), model_config in tower_models.items():
+      if tower_size == size:
+        row("towers", fit(TowerProbe(model_config), images, onehot, target, train, steps,
+                          lr=tower_lr, seed=seed), patch_size=patch)
     for n in points:
       for cropped in (False, True):
         cloud = np.concatenate([clouds(o, n, cropped, seed) for o in per_task])
